@@ -1,0 +1,26 @@
+# wayvla: the two commands are `make demo` and `make test`; both run `make setup` first.
+SHELL := /bin/bash
+.SHELLFLAGS := -eo pipefail -c
+ENV := . bringup_scripts/env.sh
+
+.PHONY: setup test lint demo lock clean policy bench
+
+setup:
+	@bash bringup_scripts/setup.sh
+
+lint: setup
+	@$(ENV) && ruff check .
+
+test: setup
+	@$(ENV) && ruff check . && python -m pytest tests
+
+demo: setup
+	@bash bringup_scripts/demo.sh
+
+# Regenerate the lock file from the current .venv.
+lock:
+	@.venv/bin/python -m pip freeze --exclude-editable | grep -v '^-e' | sed 's/^torch==.*/torch==2.13.0/' \
+	  | { echo "# Lock file: every package of .venv at an exact version (pip freeze of a working setup)."; echo "# Regenerate with: make lock"; cat; } > constraints.txt
+
+clean:
+	rm -rf build install log

@@ -1,0 +1,22 @@
+# Source this file (bash or zsh): the wayvla workspace environment.
+#   . bringup_scripts/env.sh
+# Activates .venv (the ROS 2 Jazzy prefix), overlays install/, keeps DDS discovery
+# on this host and picks a ROS_DOMAIN_ID for this run unless one is set.
+_wayvla_root="$(cd "$(dirname "${BASH_SOURCE[0]:-$0}")/.." && pwd)"
+if [ ! -x "$_wayvla_root/.venv/bin/python" ] || [ ! -f "$_wayvla_root/install/local_setup.sh" ]; then
+  echo "wayvla env.sh: the workspace is not set up; run 'make setup' first" >&2
+  return 1 2>/dev/null || exit 1
+fi
+export VIRTUAL_ENV="$_wayvla_root/.venv"
+case ":$PATH:" in *":$VIRTUAL_ENV/bin:"*) ;; *) export PATH="$VIRTUAL_ENV/bin:$PATH" ;; esac
+export AMENT_PREFIX_PATH="${AMENT_PREFIX_PATH:+$AMENT_PREFIX_PATH:}$VIRTUAL_ENV"
+export CMAKE_PREFIX_PATH="${CMAKE_PREFIX_PATH:+$CMAKE_PREFIX_PATH:}$VIRTUAL_ENV"
+COLCON_CURRENT_PREFIX="$_wayvla_root/install" . "$_wayvla_root/install/local_setup.sh"
+export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
+export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+# A per-run domain so concurrent runs on one machine do not see each other.
+export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( ( $$ % 90 ) + 10 ))}"
+export MUJOCO_GL="${MUJOCO_GL:-egl}"
+export PYTHONUNBUFFERED=1
+export WAYVLA_ROOT="$_wayvla_root"
+unset _wayvla_root

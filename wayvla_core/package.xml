@@ -1,0 +1,19 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>wayvla_core</name>
+  <version>0.1.0</version>
+  <description>ROS-free core of wayvla: robot profiles, waypoint extraction, tokenizer, models, decoders, flow matching, NGM, training, metrics, checkpoint I/O.</description>
+  <maintainer email="dev@wayvla.invalid">wayvla developers</maintainer>
+  <license>Apache-2.0</license>
+
+
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-torch</exec_depend>
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

@@ -1,0 +1,37 @@
+"""Plain data types shared by every part of wayvla (no ROS, no torch)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class Waypoint:
+    """w_i = (q_i, g_i, d_i) of the paper's eq. 1."""
+
+    q: np.ndarray  # (n_config,) target configuration, rad (dual_arm) or profile units (libero)
+    gripper_closed: np.ndarray  # (n_gripper,) bool, True = closed
+    duration: int  # control steps to reach q, 1..D
+
+
+@dataclass
+class Plan:
+    """A decoded plan: K <= M executable waypoints, and whether a d = 0 block ended it."""
+
+    waypoints: list[Waypoint]
+    ends: bool
+    decoder: str = "block_ar"  # "block_ar" | "token_ar"
+    backbone_passes: int = 0  # serial backbone passes, prefill included
+    pass_times_s: list[float] = field(default_factory=list)  # wall time of each pass, s
+
+
+@dataclass
+class Observation:
+    """What the policy sees at one instant. Images arrive as the cameras give them (H, W, 3 uint8 RGB)."""
+
+    images: dict[str, np.ndarray]  # camera name -> (H, W, 3) uint8
+    state: np.ndarray  # (n_config + n_gripper,) measured joints then gripper commands/values
+    instruction: str
+    stamp_s: float = 0.0  # observation time, s

@@ -1,0 +1,23 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>wayvla_planner_node</name>
+  <version>0.1.0</version>
+  <description>Planner node: decodes waypoint plans (Block-AR / Token-AR) on request and publishes them.</description>
+  <maintainer email="dev@wayvla.invalid">wayvla developers</maintainer>
+  <license>Apache-2.0</license>
+
+  <depend>rclpy</depend>
+  <depend>std_msgs</depend>
+  <depend>sensor_msgs</depend>
+  <depend>wayvla_msgs</depend>
+  <depend>wayvla_core</depend>
+  <depend>wayvla_ros</depend>
+
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

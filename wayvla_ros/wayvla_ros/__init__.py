@@ -1,0 +1,1 @@
+"""ROS helpers shared by the wayvla nodes: typed parameters, QoS profiles, message conversions, node runner."""

@@ -1,0 +1,1 @@
+"""Bag recorder and player nodes, telemetry report and timeline plots."""
