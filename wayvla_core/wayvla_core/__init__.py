@@ -1,1 +1,3 @@
-"""ROS-free core of wayvla: robot profiles, waypoint extraction, tokenizer, models, decoders, flow matching, NGM, training, metrics, checkpoint I/O."""
+"""ROS-free core of wayvla: robot profiles, waypoint extraction, tokenizer, models, decoders, flow
+matching, NGM, training, metrics, checkpoint I/O.
+"""

@@ -9,6 +9,7 @@ from __future__ import annotations
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
+
 from wayvla_msgs.msg import ExecutorState, PlanRequest, WaypointPlan
 from wayvla_ros.params import Param, declare_params
 from wayvla_ros.qos import RELIABLE, SENSOR
@@ -19,7 +20,8 @@ PARAMS = [
     Param("control_rate_hz", 30.0, "control loop rate", min=1.0, max=1000.0),
     Param("replan_mode", "wait", "receding-horizon replanning mode", choices=("wait", "overlap")),
     Param("stale_joint_state_s", 0.1, "joint states older than this make the executor hold", min=0.001, max=10.0),
-    Param("planner_timeout_s", 5.0, "no plan for this long after a request makes the executor hold", min=0.01, max=600.0),
+    Param("planner_timeout_s", 5.0, "no plan this long after a request makes the executor hold",
+          min=0.01, max=600.0),
 ]
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import String
+
 from wayvla_msgs.msg import PlanRequest, WaypointPlan
 from wayvla_ros.params import Param, declare_params
 from wayvla_ros.qos import LATCHED, RELIABLE, SENSOR

@@ -8,8 +8,9 @@ with a message that names the parameter.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 from rcl_interfaces.msg import (
     FloatingPointRange,

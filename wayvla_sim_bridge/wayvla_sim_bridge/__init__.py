@@ -1,1 +1,3 @@
-"""MuJoCo emulation of the dual AR5-5 robot: MJCF, tasks with success checks, scripted demonstrations, and the bridge node."""
+"""MuJoCo emulation of the dual AR5-5 robot: MJCF, tasks with success checks, scripted demonstrations,
+and the bridge node.
+"""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
+
 from wayvla_msgs.srv import ResetTask, TaskStatus
 from wayvla_ros.params import Param, declare_params
 from wayvla_ros.qos import RELIABLE, SENSOR

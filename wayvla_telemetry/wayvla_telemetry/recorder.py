@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from rclpy.node import Node
+
 from wayvla_ros.params import Param, declare_params
 from wayvla_ros.run import main_for
 
