@@ -12,6 +12,12 @@ case ":$PATH:" in *":$VIRTUAL_ENV/bin:"*) ;; *) export PATH="$VIRTUAL_ENV/bin:$P
 export AMENT_PREFIX_PATH="${AMENT_PREFIX_PATH:+$AMENT_PREFIX_PATH:}$VIRTUAL_ENV"
 export CMAKE_PREFIX_PATH="${CMAKE_PREFIX_PATH:+$CMAKE_PREFIX_PATH:}$VIRTUAL_ENV"
 COLCON_CURRENT_PREFIX="$_wayvla_root/install" . "$_wayvla_root/install/local_setup.sh"
+# Command-line tools that ament_python installs beside the node executables.
+for _wayvla_pkg in wayvla_telemetry wayvla_sim_bridge; do
+  case ":$PATH:" in *":$_wayvla_root/install/$_wayvla_pkg/lib/$_wayvla_pkg:"*) ;;
+    *) export PATH="$_wayvla_root/install/$_wayvla_pkg/lib/$_wayvla_pkg:$PATH" ;; esac
+done
+unset _wayvla_pkg
 export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 # A per-run domain so concurrent runs on one machine do not see each other.
