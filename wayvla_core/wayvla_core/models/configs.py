@@ -1,0 +1,129 @@
+"""Model configurations: ``tiny`` (unit tests), ``small`` (trainable on 2 CPU cores, the bundled default) and
+``pi05`` (PaliGemma 3B = SigLIP So400m/14 + Gemma-2B, with the pi0.5 Gemma-300M action expert)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from wayvla_core.models.gemma import GemmaConfig
+from wayvla_core.models.text import TEXT_VOCAB
+from wayvla_core.profiles import get_profile
+from wayvla_core.tokenizer import N_RESERVED
+
+OWN_VOCAB = TEXT_VOCAB + N_RESERVED  # byte-level instruction ids + specials, then the 338 waypoint ids
+
+
+@dataclass(frozen=True)
+class VisionConfig:
+    """SigLIP-style ViT: patch embedding, learned positions, pre-LN blocks, final LN; optional average pooling
+    of the patch grid (``pool`` x ``pool``) before the linear projector to the backbone width."""
+
+    image_size: int
+    patch_size: int
+    width: int
+    depth: int
+    num_heads: int
+    mlp_dim: int
+    pool: int = 1
+    norm_eps: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if self.image_size % self.patch_size:
+            raise ValueError(f"image_size {self.image_size} must be a multiple of patch_size {self.patch_size}")
+        if (self.image_size // self.patch_size) % self.pool:
+            raise ValueError(f"the {self.grid}x{self.grid} patch grid is not divisible by pool {self.pool}")
+        if self.width % self.num_heads:
+            raise ValueError(f"width {self.width} must be a multiple of num_heads {self.num_heads}")
+
+    @property
+    def grid(self) -> int:
+        return self.image_size // self.patch_size
+
+    @property
+    def num_tokens(self) -> int:
+        """Image tokens per camera after pooling."""
+        return (self.grid // self.pool) ** 2
+
+
+@dataclass(frozen=True)
+class WayvlaConfig:
+    name: str
+    profile: str
+    vision: VisionConfig
+    backbone: GemmaConfig
+    expert: GemmaConfig
+    image_size: int
+    cameras: tuple[str, ...] = ("external", "left_wrist")
+    max_text_len: int = 48
+    action_horizon: int = 32
+    num_denoise_steps: int = 10
+    conditioning: str = "ngm"  # "ngm" | "suffix" | "naive"
+
+    def __post_init__(self) -> None:
+        get_profile(self.profile)  # raises on an unknown profile
+        if self.image_size != self.vision.image_size:
+            raise ValueError(f"image_size {self.image_size} disagrees with vision.image_size {self.vision.image_size}")
+        if not self.cameras:
+            raise ValueError("a config needs at least one camera")
+        b, e = self.backbone, self.expert
+        if (e.depth, e.num_kv_heads, e.head_dim) != (b.depth, b.num_kv_heads, b.head_dim):
+            raise ValueError(
+                "the expert attends to the backbone's per-layer K/V, so depth, num_kv_heads and head_dim must match: "
+                f"backbone {(b.depth, b.num_kv_heads, b.head_dim)}, expert {(e.depth, e.num_kv_heads, e.head_dim)}"
+            )
+        if self.conditioning not in ("ngm", "suffix", "naive"):
+            raise ValueError(f"conditioning must be 'ngm', 'suffix' or 'naive', got {self.conditioning!r}")
+
+    @property
+    def num_image_tokens(self) -> int:
+        return self.vision.num_tokens * len(self.cameras)
+
+
+def _gemma(width, depth, mlp_dim, num_heads, num_kv_heads, head_dim, vocab_size) -> GemmaConfig:
+    return GemmaConfig(width, depth, mlp_dim, num_heads, num_kv_heads, head_dim, vocab_size)
+
+
+_VISION = {
+    "tiny": VisionConfig(image_size=28, patch_size=14, width=32, depth=1, num_heads=2, mlp_dim=64),
+    "small": VisionConfig(image_size=56, patch_size=14, width=128, depth=2, num_heads=2, mlp_dim=512),
+    "pi05": VisionConfig(image_size=224, patch_size=14, width=1152, depth=27, num_heads=16, mlp_dim=4304),
+}
+_BACKBONE = {
+    "tiny": _gemma(64, 2, 128, 2, 1, 32, OWN_VOCAB),
+    "small": _gemma(256, 4, 1024, 4, 1, 64, OWN_VOCAB),
+    "pi05": _gemma(2048, 18, 16384, 8, 1, 256, 257152),  # Gemma-2B
+}
+_EXPERT = {
+    "tiny": _gemma(32, 2, 64, 2, 1, 32, OWN_VOCAB),
+    "small": _gemma(128, 4, 512, 2, 1, 64, OWN_VOCAB),
+    "pi05": _gemma(1024, 18, 4096, 8, 1, 256, 257152),  # Gemma-300M
+}
+_TEXT_LEN = {"tiny": 16, "small": 32, "pi05": 200}
+
+
+def config_names() -> list[str]:
+    return sorted(_VISION)
+
+
+def get_config(name: str, profile: str = "dual_arm") -> WayvlaConfig:
+    """``tiny`` | ``small`` | ``pi05`` for a robot profile (``dual_arm`` | ``libero``)."""
+    if name not in _VISION:
+        raise ValueError(f"unknown model config {name!r}; known configs: {', '.join(config_names())}")
+    prof = get_profile(profile)
+    cameras = ("external", "left_wrist") if profile == "dual_arm" else tuple(prof.camera_names[:2])
+    v = _VISION[name]
+    return WayvlaConfig(
+        name=name,
+        profile=profile,
+        vision=v,
+        backbone=_BACKBONE[name],
+        expert=_EXPERT[name],
+        image_size=v.image_size,
+        cameras=cameras,
+        max_text_len=_TEXT_LEN[name],
+    )
+
+
+def with_cameras(cfg: WayvlaConfig, cameras: tuple[str, ...]) -> WayvlaConfig:
+    """The same config fed by other cameras (which cameras feed the model is configuration)."""
+    return replace(cfg, cameras=tuple(cameras))
