@@ -1,0 +1,200 @@
+"""The flow-matching action expert (pi0.5's, as openpi builds it) with three goal-conditioning modes.
+
+Shared attention: the expert has the backbone's depth and head layout but its own weights; at layer l its queries
+attend to the backbone's cached prefix K/V of layer l (images + instruction + state, computed once per segment) and
+to the suffix. The suffix is [s_i, q_i, g_i, d_i, x_t^1..x_t^D]: four conditioning tokens (suffix conditioning,
+the baseline) and D = 32 noisy action tokens. Every norm is AdaRMS on cond = φ(t) (+ the NGM residual).
+
+Flow matching, openpi's conventions: t = 1 is noise, x_t = t·ε + (1 - t)·a, the network predicts v ≈ ε - a,
+t ~ Beta(1.5, 1)·0.999 + 0.001; inference integrates dx/dt = v from t = 1 to 0 with Euler steps.
+All actions, states and goals here are in the normalized domain ([-1, 1] per dimension, NormStats).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch import Tensor
+
+from wayvla_core.models import masks
+from wayvla_core.models.gemma import AdaRMSNorm, Block, GemmaConfig, init_weights
+from wayvla_core.models.ngm import Goal, GoalModulation, check_mode, modulated_condition, perturb_goal
+
+KV = list[tuple[torch.Tensor, torch.Tensor]]  # per layer (k, v): [B, num_kv_heads, T_prefix, head_dim]
+N_COND_TOKENS = 4  # s_i, q_i, g_i, d_i
+
+
+def sample_time(batch: int, device: torch.device | str = "cpu", generator: torch.Generator | None = None) -> Tensor:
+    """t ~ Beta(1.5, 1)·0.999 + 0.001 (openpi): more weight on the noisy end. Beta(a, 1) = U^(1/a)."""
+    u = torch.rand(batch, generator=generator, device=device)
+    return u.pow(1.0 / 1.5) * 0.999 + 0.001
+
+
+def time_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> torch.Tensor:
+    """Sinusoidal embedding of t in [0, 1] (openpi's posemb_sincos): [B] -> [B, dim]."""
+    if dim % 2:
+        raise ValueError(f"time embedding width must be even, got {dim}")
+    frac = torch.linspace(0.0, 1.0, dim // 2, device=t.device, dtype=torch.float32)
+    period = min_period * (max_period / min_period) ** frac
+    x = t.float()[:, None] * (2 * math.pi / period)[None, :]
+    return torch.cat([torch.sin(x), torch.cos(x)], dim=-1)
+
+
+class ActionExpert(nn.Module):
+    """v_θ(x_t, t | prefix K/V, s_i, q_i, g_i, d_i) over a chunk of D actions."""
+
+    def __init__(
+        self,
+        cfg: GemmaConfig,
+        n_config: int,
+        n_gripper: int,
+        horizon: int = 32,
+        conditioning: str = "suffix",
+        sigma_c: float = 0.7,
+        p_null: float = 0.15,
+    ):
+        super().__init__()
+        self.cfg, self.mode = cfg, check_mode(conditioning)
+        self.n_config, self.n_gripper, self.horizon = n_config, n_gripper, horizon
+        self.action_dim = n_config + n_gripper
+        self.sigma_c, self.p_null = sigma_c, p_null
+        w = cfg.width
+        self.register_buffer("sigma_delta", torch.ones(n_config))  # σ_Δ of the data, set by the trainer
+        self.time_in = nn.Linear(w, w)
+        self.time_out = nn.Linear(w, w)
+        self.action_in = nn.Linear(self.action_dim, w)
+        self.state_in = nn.Linear(self.action_dim, w)
+        self.goal_in = nn.Linear(n_config, w)
+        self.grip_in = nn.Linear(n_gripper, w)
+        self.dur_embed = nn.Embedding(horizon + 1, w)
+        self.type_embed = nn.Parameter(torch.zeros(N_COND_TOKENS + 1, w))  # s, q, g, d, action
+        nn.init.normal_(self.type_embed, std=0.02)
+        self.blocks = nn.ModuleList([Block(cfg, cond_dim=w) for _ in range(cfg.depth)])
+        self.final_norm = AdaRMSNorm(w, w)
+        self.action_out = nn.Linear(w, self.action_dim)
+        if self.mode != "suffix":
+            self.ngm = GoalModulation(n_config, n_gripper, w)
+        if self.mode == "ngm":  # the null goal as the suffix route sees it (the deep route has its own)
+            self.null_q = nn.Parameter(torch.randn(w) * 0.02)
+            self.null_g = nn.Parameter(torch.randn(w) * 0.02)
+        init_weights(self)  # Normal(0.02) linears; AdaRMS modulation stays zero
+        if self.mode != "suffix":
+            self.ngm.zero_output()  # r = 0 at init (init_weights re-randomized it)
+
+    # --- goal ---------------------------------------------------------------------------------------------
+    def make_goal(
+        self, state: torch.Tensor, q: torch.Tensor, closed: torch.Tensor, generator: torch.Generator | None = None
+    ) -> Goal:
+        """Δ̂ = (q - s)/σ_Δ; in training, NGM perturbs it (noise σ_c, null with p) for both routes at once."""
+        delta = (q - state[:, : self.n_config]) / self.sigma_delta
+        if self.mode == "ngm" and self.training:
+            return perturb_goal(delta, closed, self.sigma_c, self.p_null, generator)
+        null = torch.zeros(delta.shape[0], dtype=torch.bool, device=delta.device)
+        return Goal(delta, closed.long(), null)
+
+    def cond_tokens(self, state: torch.Tensor, goal: Goal, duration: torch.Tensor) -> torch.Tensor:
+        """The four conditioning tokens [B, 4, w]; the suffix endpoint is s + σ_Δ·Δ̂, i.e. the perturbed goal."""
+        q_seen = state[:, : self.n_config] + self.sigma_delta * goal.delta
+        tq = self.goal_in(q_seen)
+        tg = self.grip_in(goal.closed.to(state.dtype) * 2 - 1)
+        if self.mode == "ngm":
+            tq = torch.where(goal.null[:, None], self.null_q.to(tq.dtype), tq)
+            tg = torch.where(goal.null[:, None], self.null_g.to(tg.dtype), tg)
+        td = self.dur_embed(duration.long().clamp(0, self.horizon))
+        return torch.stack([self.state_in(state), tq, tg, td], dim=1) + self.type_embed[:N_COND_TOKENS]
+
+    def condition(self, t: torch.Tensor, r: torch.Tensor | None) -> torch.Tensor:
+        """φ(t) (+ g(t)·r): the AdaRMS condition of every layer, [B, w]."""
+        phi = time_embedding(t, self.cfg.width).to(self.time_in.weight.dtype)
+        phi = F.silu(self.time_out(F.silu(self.time_in(phi))))
+        return modulated_condition(phi, r, t, self.mode)
+
+    # --- network ------------------------------------------------------------------------------------------
+    def velocity(
+        self,
+        prefix_kv: KV,
+        prefix_pad: torch.Tensor,
+        x_t: torch.Tensor,
+        t: torch.Tensor,
+        ctok: torch.Tensor,
+        r: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """One network evaluation: x_t [B, D, A], t [B] -> v [B, D, A]. The prefix K/V is only read."""
+        if len(prefix_kv) != len(self.blocks):
+            raise ValueError(f"prefix K/V has {len(prefix_kv)} layers; the expert has {len(self.blocks)}")
+        B, D, _ = x_t.shape
+        x = torch.cat([ctok, self.action_in(x_t) + self.type_embed[N_COND_TOKENS]], dim=1)  # [B, 4 + D, w]
+        n_suf = x.shape[1]
+        suf_pad = torch.zeros(B, n_suf, dtype=torch.bool, device=x.device)
+        ar = torch.cat([masks.prefix_ar(B, prefix_pad.shape[1], x.device), masks.suffix_ar(B, n_suf, x.device)], 1)
+        mask = masks.cached_mask(ar, torch.cat([prefix_pad.bool(), suf_pad], 1), n_suf)  # [B, n_suf, Tp + n_suf]
+        n_valid = (~prefix_pad.bool()).sum(1, keepdim=True)  # suffix positions follow the valid prefix tokens
+        positions = n_valid + torch.arange(n_suf, device=x.device)[None]
+        cond = self.condition(t, r)
+        for block, kv in zip(self.blocks, prefix_kv, strict=True):
+            x, _ = block(x, positions, mask, past_kv=kv, cond=cond)
+        y, _ = self.final_norm(x[:, N_COND_TOKENS:], cond)  # the final norm's gate has no residual to scale
+        return self.action_out(y)
+
+    def _routes(
+        self, state: torch.Tensor, q: torch.Tensor, closed: torch.Tensor, duration: torch.Tensor, generator=None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        goal = self.make_goal(state, q, closed, generator)
+        r = self.ngm(goal) if self.mode != "suffix" else None
+        return self.cond_tokens(state, goal, duration), r
+
+    def fm_loss(
+        self,
+        prefix_kv: KV,
+        prefix_pad: torch.Tensor,
+        actions: torch.Tensor,
+        valid: torch.Tensor,
+        state: torch.Tensor,
+        q: torch.Tensor,
+        closed: torch.Tensor,
+        duration: torch.Tensor,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Masked flow-matching loss: mean over valid (step, dim) entries of |v - (ε - a)|².
+
+        actions [B, D, A] normalized; valid [B, D] or [B, D, A] (True where the step is real data).
+        """
+        B = actions.shape[0]
+        ctok, r = self._routes(state, q, closed, duration, generator)
+        t = sample_time(B, actions.device, generator).to(actions.dtype)
+        eps = torch.randn(actions.shape, generator=generator, device=actions.device, dtype=actions.dtype)
+        x_t = t[:, None, None] * eps + (1 - t[:, None, None]) * actions
+        v = self.velocity(prefix_kv, prefix_pad, x_t, t, ctok, r)
+        m = valid.to(v.dtype)
+        m = m[..., None].expand_as(v) if m.dim() == 2 else m
+        return ((v - (eps - actions)) ** 2 * m).sum() / m.sum().clamp(min=1.0)
+
+    @torch.no_grad()
+    def sample(
+        self,
+        prefix_kv: KV,
+        prefix_pad: torch.Tensor,
+        state: torch.Tensor,
+        q: torch.Tensor,
+        closed: torch.Tensor,
+        duration: torch.Tensor,
+        noise: torch.Tensor | None = None,
+        steps: int = 10,
+    ) -> torch.Tensor:
+        """Euler integration from t = 1 (noise) to t = 0: [B, D, A] normalized actions. Reuses prefix_kv."""
+        if steps < 1:
+            raise ValueError(f"the number of denoising steps must be >= 1, got {steps}")
+        B = state.shape[0]
+        shape = (B, self.horizon, self.action_dim)
+        x = torch.randn(shape, device=state.device, dtype=state.dtype) if noise is None else noise.to(state)
+        if tuple(x.shape) != shape:
+            raise ValueError(f"noise must have shape {shape}, got {tuple(x.shape)}")
+        ctok, r = self._routes(state, q, closed, duration)  # the goal routes do not depend on t
+        dt = 1.0 / steps
+        for k in range(steps):
+            t = torch.full((B,), 1.0 - k * dt, device=x.device, dtype=x.dtype)
+            x = x - dt * self.velocity(prefix_kv, prefix_pad, x, t, ctok, r)
+        return x
