@@ -11,7 +11,11 @@ export VIRTUAL_ENV="$_wayvla_root/.venv"
 case ":$PATH:" in *":$VIRTUAL_ENV/bin:"*) ;; *) export PATH="$VIRTUAL_ENV/bin:$PATH" ;; esac
 export AMENT_PREFIX_PATH="${AMENT_PREFIX_PATH:+$AMENT_PREFIX_PATH:}$VIRTUAL_ENV"
 export CMAKE_PREFIX_PATH="${CMAKE_PREFIX_PATH:+$CMAKE_PREFIX_PATH:}$VIRTUAL_ENV"
+# colcon's local_setup.sh reads unset variables: source it with nounset off.
+case $- in *u*) _wayvla_nounset=1; set +u ;; *) _wayvla_nounset= ;; esac
 COLCON_CURRENT_PREFIX="$_wayvla_root/install" . "$_wayvla_root/install/local_setup.sh"
+[ -n "$_wayvla_nounset" ] && set -u
+unset _wayvla_nounset
 # Command-line tools that ament_python installs beside the node executables.
 for _wayvla_pkg in wayvla_telemetry wayvla_sim_bridge; do
   case ":$PATH:" in *":$_wayvla_root/install/$_wayvla_pkg/lib/$_wayvla_pkg:"*) ;;
