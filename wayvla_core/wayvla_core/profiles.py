@@ -99,8 +99,8 @@ class RobotProfile:
         lo, hi = (np.asarray(v, dtype=np.float64) for v in robot.position_limits())
         stroke = float(robot.GRIPPER_STROKE_M)
         k = self.n_gripper
-        # Gripper rates: the 2F-85 closes at 20..150 mm/s; acceleration/jerk are generous smoothing bounds.
-        g_vel = float(getattr(robot, "GRIPPER_VELOCITY_MPS", 0.15))
+        # Gripper rates: the description's 2F-85 speed (150 mm/s); acceleration/jerk are smoothing bounds of ours.
+        g_vel = float(getattr(getattr(robot, "GRIPPER", None), "speed", 0.15))
         g_acc = float(getattr(robot, "GRIPPER_ACCELERATION_MPS2", 1.5))
         g_jerk = float(getattr(robot, "GRIPPER_JERK_MPS3", 30.0))
         return Limits(
