@@ -162,10 +162,13 @@ class WaypointTokenizer:
         grip = [self.gripper_closed_id if c else self.gripper_open_id for c in g]
         return [self.WP_ID, *vals, *grip, self.DUR_ID, int(self.duration_ids[code])]
 
-    def encode_block(self, wp: Waypoint) -> list[int]:
+    def encode_block(self, wp: Waypoint, allow_33: bool = False) -> list[int]:
+        """``allow_33``: a duration of 33 is encoded as code 33, as arises for the first target of a training
+        window whose observation was shifted by -1 step (paper §4.1); otherwise durations must be 1..D."""
         d = int(wp.duration)
-        if not 1 <= d <= self.profile.max_duration:
-            raise ValueError(f"waypoint duration must be in 1..{self.profile.max_duration}, got {d}")
+        hi = STATE_CODE if allow_33 else self.profile.max_duration
+        if not 1 <= d <= hi:
+            raise ValueError(f"waypoint duration must be in 1..{hi}, got {d}")
         return self._block(wp.q, wp.gripper_closed, d)
 
     def end_block(self, last: Waypoint) -> list[int]:
@@ -173,15 +176,16 @@ class WaypointTokenizer:
         when the plan has no executable waypoint) so that its targets are deterministic and well-formed."""
         return self._block(last.q, last.gripper_closed, END_CODE)
 
-    def encode_plan(self, waypoints: Sequence[Waypoint], ends: bool, current: Waypoint | None = None) -> list[int]:
+    def encode_plan(self, waypoints: Sequence[Waypoint], ends: bool, current: Waypoint | None = None,
+                    allow_33_first: bool = False) -> list[int]:
         """Blocks of ``waypoints``, then, if ``ends``, a d = 0 block repeating the last waypoint's values.
 
         With no waypoints and ``ends``, the end block repeats ``current`` (e.g. the state at the window start),
-        which must then be given.
+        which must then be given. ``allow_33_first`` lets the first block carry code 33 (a -1 shifted window).
         """
         ids: list[int] = []
-        for wp in waypoints:
-            ids += self.encode_block(wp)
+        for k, wp in enumerate(waypoints):
+            ids += self.encode_block(wp, allow_33=allow_33_first and k == 0)
         if ends:
             last = waypoints[-1] if len(waypoints) else current
             if last is None:
