@@ -106,11 +106,15 @@ class Gripper:
     finger_mass: float = 0.05  # [APPROX] kg each (carved out of the total)
     palm_size: tuple[float, float, float] = (0.045, 0.065, 0.035)  # [APPROX] half-extents of the palm box, m
     palm_length: float = 0.07  # [APPROX] flange -> finger base, m (2F-85 body ~0.07 m + coupling)
-    finger_half: tuple[float, float, float] = (0.012, 0.006, 0.028)  # [APPROX] pad half-extents (x, y, z), m
-    tcp_offset: float = 0.125  # [APPROX] flange -> TCP (point between the pad centres), m
+    finger_half: tuple[float, float, float] = (0.012, 0.006, 0.030)  # [APPROX] pad half-extents (x, y, z), m
+    tcp_offset: float = 0.10  # [APPROX] flange -> TCP (point between the pad centres), m
     force: float = 80.0  # [APPROX] N on the width actuator; 2F-85 spans 20-235 N, 80 N holds our ~0.1 kg objects
     kp: float = 2000.0  # [APPROX] N/m on the width
-    kv: float = 60.0  # [APPROX] N s/m
+    # [APPROX] N s/m on the width actuator: damping sits in the finger joints instead, where the implicit
+    # integrator handles it (a stiff actuator kv on ~0.1 kg fingers chatters at the force limit)
+    kv: float = 0.0
+    finger_damping: float = 150.0  # [APPROX] N s/m per finger: free closing speed ~ force/damping, near the 2F-85's
+    finger_armature: float = 0.05  # [APPROX] kg, reflected inertia of the finger drive
     speed: float = 0.15  # [2F85] max closing speed 150 mm/s (used for command velocity limits)
     pad_friction: float = 1.5  # [APPROX] rubber-like pads
 
@@ -121,7 +125,7 @@ GRIPPER = Gripper()
 @dataclass(frozen=True)
 class ArmMount:
     """Base pose of one arm in the world (table-top centre, z up, x away from the robot) [APPROX].
-    The arms stand on 0.25 m pedestals at the back edge of the table, 0.56 m apart, facing +x: the AR5-5's
+    The arms stand on 0.25 m pedestals at the back edge of the table, 0.50 m apart, facing +x: the AR5-5's
     wrist (j6/j7 each only +-60 deg) needs the shoulder above the work surface to reach a top-down grasp."""
 
     side: str
@@ -133,8 +137,8 @@ class ArmMount:
 PEDESTAL_HEIGHT = 0.25  # [APPROX] m
 _HOME = (0.0, 0.35, 0.0, 1.75, 0.0, 1.0, 0.0)  # [APPROX] elbow up, tool pointing down in front of the arm
 MOUNTS: tuple[ArmMount, ...] = (
-    ArmMount("left", (-0.42, 0.28, PEDESTAL_HEIGHT), home=_HOME),
-    ArmMount("right", (-0.42, -0.28, PEDESTAL_HEIGHT), home=_HOME),
+    ArmMount("left", (-0.40, 0.25, PEDESTAL_HEIGHT), home=_HOME),
+    ArmMount("right", (-0.40, -0.25, PEDESTAL_HEIGHT), home=_HOME),
 )
 
 
