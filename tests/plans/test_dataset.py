@@ -1,0 +1,107 @@
+"""DemoDataset over synthetic bags: example keys and shapes, the on-disk cache, collate, shifts."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from plans_synthetic import frame_color
+
+import wayvla_core.data.dataset as dsmod
+from wayvla_core.data.dataset import DemoDataset, collate
+from wayvla_core.data.windows import valid_shifts
+from wayvla_core.profiles import get_profile
+
+P = get_profile("dual_arm")
+
+
+def test_planner_examples(demo_dir: Path):
+    ds = DemoDataset(demo_dir, kind="planner", image_size=(24, 32), vocab_size=1000, progress=False)
+    assert len(ds) == sum(len(f) for f in ds.frames) and ds.camera_names == ("external", "left_wrist", "right_wrist")
+    tok = ds.tokenizer
+    for idx in range(len(ds)):
+        ex = ds[idx]
+        assert ex["images"].shape == (3, 24, 32, 3) and ex["images"].dtype == np.uint8
+        assert ex["instruction"] == "pick up the pepper" and ex["state"].shape == (16,)
+        assert ex["state_ids"].shape == (19,) and ex["state_ids"][-1] == tok.duration_ids[33]
+        assert ex["target_ids"].shape == (7, 19) and ex["target_mask"].sum() == ex["n_waypoints"] + ex["ends"]
+        wps, ends = tok.decode_plan(ex["target_ids"][ex["target_mask"]].reshape(-1))
+        assert ends == ex["ends"] and len(wps) == ex["n_waypoints"]
+    # The observation image is the latest 10 Hz frame at or before the step (frame colour identifies it).
+    ex = ds[3]
+    k = int(np.floor((ex["step"] / 30 + 1e-3) * 10 + 1e-9))
+    np.testing.assert_allclose(ex["images"][0].reshape(-1, 3).mean(0), frame_color(k), atol=3)
+    last_of_first_episode = len(ds.frames[0]) - 1
+    assert ds[last_of_first_episode]["ends"] and ds[last_of_first_episode]["n_waypoints"] == 1
+
+
+def test_expert_examples_and_sigma(demo_dir: Path):
+    ds = DemoDataset(demo_dir, kind="expert", image_size=16, vocab_size=1000, progress=False)
+    ex = ds[1]
+    assert ex["actions"].shape == (32, 16) and ex["actions"].dtype == np.float32
+    assert ex["waypoint_q"].shape == (14,) and ex["waypoint_gripper"].shape == (2,)
+    np.testing.assert_allclose(ex["actions"][ex["duration"] - 1, :14], ex["waypoint_q"])
+    assert ds.sigma_delta.shape == (14,) and np.all(ds.sigma_delta >= 1e-3)
+    b = collate([ds[i] for i in range(4)])
+    assert b["kind"] == "expert" and b["images"].shape == (4, 3, 16, 16, 3) and b["images"].dtype == torch.uint8
+    assert b["duration"].dtype == torch.int64 and b["action_mask"].dtype == torch.bool
+    assert b["instruction"] == ["pick up the pepper"] * 4
+    loader = torch.utils.data.DataLoader(ds, batch_size=5, collate_fn=collate)
+    assert next(iter(loader))["actions"].shape == (5, 32, 16)
+    with pytest.raises(ValueError, match="one kind"):
+        collate([ds[0], DemoDataset(demo_dir, kind="planner", image_size=16, progress=False)[0]])
+
+
+def test_cache_is_reused_and_invalidated(demo_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    cache = tmp_path / "cache"
+    ds1 = DemoDataset(demo_dir, image_size=16, cache_dir=cache, progress=False)
+    assert all(e.built for e in ds1.episodes)
+    first = ds1[5]
+
+    def no_reading(*a, **k):
+        raise AssertionError("the cache should have made reading the bag unnecessary")
+
+    monkeypatch.setattr(dsmod, "load_episode", no_reading)
+    ds2 = DemoDataset(demo_dir, image_size=16, cache_dir=cache, progress=False)
+    assert not any(e.built for e in ds2.episodes)
+    again = ds2[5]
+    for key in ("images", "state", "state_ids", "target_ids"):
+        np.testing.assert_array_equal(first[key], again[key])
+    monkeypatch.undo()
+    # A changed bag (newer mtime) is re-read; its stale cache entry is replaced.
+    mcap = next((demo_dir / "pick_0000").glob("*.mcap"))
+    st = mcap.stat()
+    os.utime(mcap, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    ds3 = DemoDataset(demo_dir, image_size=16, cache_dir=cache, progress=False)
+    assert [e.built for e in ds3.episodes] == [True, False]
+    assert len(list(cache.glob("pick_0000-*"))) == 1
+
+
+def test_shift_augmentation_is_deterministic(demo_dir: Path):
+    ds = DemoDataset(demo_dir, image_size=8, shift_prob=1.0, seed=3, progress=False)
+    shifts = [ds[i]["shift"] for i in range(len(ds))]
+    assert {-1, 1} <= set(shifts)
+    for idx, sh in enumerate(shifts):  # with shift_prob 1 a window is unshifted only where no shift is valid
+        k, i = ds.index[idx]
+        assert sh != 0 or valid_shifts(ds.frames[k], i, ds.episodes[k].episode.n_steps) == [0]
+    assert shifts == [ds[i]["shift"] for i in range(len(ds))]
+    for idx in range(len(ds)):
+        k, i = ds.index[idx]
+        bounds = np.concatenate([[0], ds.frames[k]])
+        ex = ds[idx]
+        assert ex["step"] == bounds[i] + ex["shift"]
+        d0 = ds.tokenizer.decode_block(ex["target_ids"][0])
+        if d0 is not None:
+            assert d0.duration == min(bounds[i + 1] - bounds[i] - ex["shift"], 32)
+    ds.set_epoch(1)
+    assert [ds[i]["shift"] for i in range(len(ds))] != shifts or len(ds) < 4
+
+
+def test_bad_dataset_arguments(tmp_path: Path):
+    with pytest.raises(FileNotFoundError, match="no episode bags"):
+        DemoDataset(tmp_path)
+    with pytest.raises(ValueError, match="kind must be one of"):
+        DemoDataset(tmp_path, kind="both")

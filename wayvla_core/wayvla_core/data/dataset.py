@@ -1,0 +1,246 @@
+"""A torch Dataset of planner windows or expert segments over a directory of demonstration bags.
+
+Episodes are read once (``load_episode``), their JPEG frames decoded (cv2) and resized to ``image_size``, and the
+result cached under ``cache_dir`` (default ``<root>/.wayvla_cache``) per episode, keyed by the bag files' mtimes,
+the image size and the cameras: ``meta.json``, ``arrays.npz`` (state, actions, gripper, image indices) and one
+``images_<camera>.npy`` per camera, memory-mapped at training time. A second epoch, or a second dataset over the
+same directory, never re-reads or re-decodes a bag. Frame conventions: ``wayvla_core.data.windows``.
+
+Example dicts (numpy arrays; ``collate`` stacks them into torch tensors, strings into lists):
+
+    common:   kind ("planner" | "expert"), episode (str), step (int, observation step),
+              images (n_cam, H, W, 3) uint8 RGB in ``camera_names`` order, instruction (str),
+              state (action_dim,) float32 measured at ``step``, state_ids (block_len,) int64: the state block
+              (duration code 33) of the planner prefix
+    planner:  target_ids (M, block_len) int64: target blocks, the d = 0 end block included, rows past
+              ``target_mask`` are 0; target_mask (M,) bool; n_waypoints (int, executable targets);
+              ends (bool); shift (int, -1 / 0 / +1)
+    expert:   waypoint_q (n_config,) float32; waypoint_gripper (n_gripper,) float32 (1 = closed);
+              duration (int, d_i); actions (D, action_dim) float32 from s_i = step; action_mask (D,) bool
+              (False past the episode end); state is s_i
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+from tqdm import tqdm
+
+from wayvla_core.data.episode import Episode, find_episodes, load_episode
+from wayvla_core.data.windows import (
+    current_gripper,
+    episode_waypoint_frames,
+    expert_segment,
+    expert_segments,
+    planner_window,
+    sigma_delta,
+    valid_shifts,
+)
+from wayvla_core.profiles import RobotProfile, get_profile
+from wayvla_core.tokenizer import NormStats, WaypointTokenizer
+
+CACHE_VERSION = 1
+KINDS = ("planner", "expert")
+
+
+def _cache_key(bag: Path, hw: tuple[int, int], cameras: tuple[str, ...] | None) -> str:
+    files = sorted(p for p in bag.iterdir() if p.is_file())
+    stamp = ";".join(f"{p.name}:{p.stat().st_mtime_ns}:{p.stat().st_size}" for p in files)
+    raw = f"v{CACHE_VERSION}|{bag.resolve()}|{stamp}|{hw[0]}x{hw[1]}|{cameras}"
+    return hashlib.sha1(raw.encode()).hexdigest()[:16]
+
+
+def decode_resize(jpeg: bytes, hw: tuple[int, int]) -> np.ndarray:
+    bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError("an image in the bag is not a decodable JPEG/PNG")
+    if bgr.shape[:2] != hw:
+        bgr = cv2.resize(bgr, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(bgr[..., ::-1])
+
+
+class CachedEpisode:
+    """An episode's arrays plus memory-mapped decoded images, from the cache (building it when missing/stale)."""
+
+    def __init__(self, bag: Path, profile: RobotProfile, cache_dir: Path, hw: tuple[int, int],
+                 cameras: tuple[str, ...] | None):
+        self.bag = bag
+        self.dir = cache_dir / f"{bag.name}-{_cache_key(bag, hw, cameras)}"
+        self.built = False
+        if not (self.dir / "meta.json").exists():
+            self._build(profile, hw, cameras)
+            self.built = True
+        meta = json.loads((self.dir / "meta.json").read_text())
+        arr = np.load(self.dir / "arrays.npz")
+        self.camera_names = tuple(meta["camera_names"])
+        self.episode = Episode(
+            path=bag, task=meta["task"], seed=meta["seed"], instruction=meta["instruction"],
+            control_hz=meta["control_hz"], success=meta["success"], joint_names=tuple(meta["joint_names"]),
+            stamps=arr["stamps"], state=arr["state"], actions=arr["actions"], gripper_closed=arr["gripper_closed"],
+            camera_names=self.camera_names, image_index={c: arr[f"image_index_{c}"] for c in self.camera_names},
+        )
+        self.images = {c: np.load(self.dir / f"images_{c}.npy", mmap_mode="r") for c in self.camera_names}
+
+    def _build(self, profile: RobotProfile, hw: tuple[int, int], cameras: tuple[str, ...] | None) -> None:
+        ep = load_episode(self.bag, profile, cameras)
+        if not ep.camera_names:
+            raise ValueError(f"{self.bag}: the episode has no camera images")
+        tmp = self.dir.with_name(self.dir.name + f".tmp{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        for cam in ep.camera_names:
+            frames = np.stack([decode_resize(b, hw) for b in ep.jpeg[cam]])
+            np.save(tmp / f"images_{cam}.npy", frames)
+        np.savez(tmp / "arrays.npz", stamps=ep.stamps, state=ep.state, actions=ep.actions,
+                 gripper_closed=ep.gripper_closed, **{f"image_index_{c}": ep.image_index[c] for c in ep.camera_names})
+        meta = {"task": ep.task, "seed": ep.seed, "instruction": ep.instruction, "control_hz": ep.control_hz,
+                "success": ep.success, "joint_names": list(ep.joint_names), "camera_names": list(ep.camera_names),
+                "bag": str(self.bag.resolve()), "config": f"{hw}|{cameras}"}
+        (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
+        for old in self.dir.parent.glob(f"{self.bag.name}-*/meta.json"):  # stale versions (the bag changed)
+            if old.parent == tmp:
+                continue
+            m = json.loads(old.read_text())
+            if m.get("bag") == meta["bag"] and m.get("config") == meta["config"]:
+                shutil.rmtree(old.parent, ignore_errors=True)
+        os.replace(tmp, self.dir)
+
+    def images_at(self, step: int) -> np.ndarray:
+        """(n_cam, H, W, 3) uint8: the latest image per camera at or before ``step``."""
+        return np.stack([self.images[c][self.episode.image_index[c][step]] for c in self.camera_names])
+
+
+def norm_stats_from_episodes(episodes: list[Episode]) -> NormStats:
+    """Quantile statistics over the action vector (config + gripper widths) of commands and measured states."""
+    return NormStats.from_data(np.concatenate([np.concatenate([e.actions, e.state]) for e in episodes]))
+
+
+class DemoDataset(Dataset):
+    """Planner windows (``kind="planner"``) or expert segments (``kind="expert"``), one per waypoint boundary."""
+
+    def __init__(
+        self,
+        root: Path | str,
+        profile: RobotProfile | str = "dual_arm",
+        kind: str = "planner",
+        image_size: int | tuple[int, int] = 224,
+        cameras: tuple[str, ...] | None = None,
+        cache_dir: Path | str | None = None,
+        tokenizer: WaypointTokenizer | None = None,
+        vocab_size: int = 257152,
+        shift_prob: float = 0.0,
+        seed: int = 0,
+        eta: float | None = None,
+        progress: bool = True,
+    ):
+        if kind not in KINDS:
+            raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+        if not 0.0 <= shift_prob <= 1.0:
+            raise ValueError(f"shift_prob must be in [0, 1], got {shift_prob}")
+        self.root = Path(root)
+        self.profile = get_profile(profile) if isinstance(profile, str) else profile
+        self.kind = kind
+        self.hw = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else self.root / ".wayvla_cache"
+        self.shift_prob, self.seed, self.epoch = shift_prob, seed, 0
+        bags = find_episodes(self.root)
+        if not bags:
+            raise FileNotFoundError(f"no episode bags (directories with metadata.yaml) under {self.root}")
+        it = tqdm(bags, desc="episodes", disable=not progress or len(bags) < 2)
+        self.episodes = [CachedEpisode(b, self.profile, self.cache_dir, self.hw, cameras) for b in it]
+        cams = {e.camera_names for e in self.episodes}
+        if len(cams) != 1:
+            raise ValueError(f"episodes under {self.root} have different cameras: {sorted(cams)}")
+        self.camera_names = cams.pop()
+        self.frames = [episode_waypoint_frames(e.episode, self.profile, eta) for e in self.episodes]
+        self.index = [(k, i) for k, f in enumerate(self.frames) for i in range(len(f))]
+        self.tokenizer = tokenizer or WaypointTokenizer(
+            self.profile, norm_stats_from_episodes([e.episode for e in self.episodes]), vocab_size=vocab_size)
+        self._sigma: np.ndarray | None = None
+
+    @property
+    def stats(self) -> NormStats:
+        return self.tokenizer.stats
+
+    @property
+    def sigma_delta(self) -> np.ndarray:
+        """σ_Δ (n_config,) over every expert segment of the dataset, normalized units (windows.sigma_delta)."""
+        if self._sigma is None:
+            segs = [s for e, f in zip(self.episodes, self.frames, strict=True)
+                    for s in expert_segments(e.episode, self.profile, f)]
+            self._sigma = sigma_delta(segs, self.stats, self.profile.n_config)
+        return self._sigma
+
+    def set_epoch(self, epoch: int) -> None:
+        """Reseeds the ±1 shift choice (deterministic per (seed, epoch, index))."""
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _shift(self, idx: int, frames: np.ndarray, i: int, n_steps: int) -> int:
+        if self.shift_prob == 0.0:
+            return 0
+        rng = np.random.default_rng((self.seed, self.epoch, idx))
+        options = [s for s in valid_shifts(frames, i, n_steps) if s != 0]
+        if not options or rng.random() >= self.shift_prob:
+            return 0
+        return int(rng.choice(options))
+
+    def __getitem__(self, idx: int) -> dict:
+        k, i = self.index[idx]
+        ce, frames, p, tok = self.episodes[k], self.frames[k], self.profile, self.tokenizer
+        ep = ce.episode
+        if self.kind == "planner":
+            w = planner_window(ep, p, frames, i, self._shift(idx, frames, i, ep.n_steps))
+            blocks = np.zeros((p.max_blocks, p.block_len), dtype=np.int64)
+            ids = np.asarray(tok.encode_plan(w.targets, w.ends, allow_33_first=True), dtype=np.int64)
+            n_blocks = len(ids) // p.block_len
+            blocks[:n_blocks] = ids.reshape(n_blocks, p.block_len)
+            return {
+                "kind": "planner", "episode": ep.name, "step": w.step, "images": ce.images_at(w.step),
+                "instruction": ep.instruction, "state": w.state.astype(np.float32),
+                "state_ids": np.asarray(tok.state_block(w.state, w.gripper_closed), dtype=np.int64),
+                "target_ids": blocks, "target_mask": np.arange(p.max_blocks) < n_blocks,
+                "n_waypoints": len(w.targets), "ends": w.ends, "shift": w.shift,
+            }
+        s = expert_segment(ep, p, frames, i)
+        return {
+            "kind": "expert", "episode": ep.name, "step": s.step, "images": ce.images_at(s.step),
+            "instruction": ep.instruction, "state": s.start_state.astype(np.float32),
+            "state_ids": np.asarray(tok.state_block(s.start_state, current_gripper(ep, p, s.step)), dtype=np.int64),
+            "waypoint_q": s.waypoint.q.astype(np.float32),
+            "waypoint_gripper": s.waypoint.gripper_closed.astype(np.float32),
+            "duration": s.waypoint.duration, "actions": s.actions.astype(np.float32), "action_mask": s.action_mask,
+        }
+
+
+def collate(batch: list[dict]) -> dict:
+    """Stack a list of examples of one kind: arrays -> tensors (B, ...), numbers/bools -> (B,), strings -> lists."""
+    if not batch:
+        raise ValueError("collate got an empty batch")
+    kinds = {b["kind"] for b in batch}
+    if len(kinds) != 1:
+        raise ValueError(f"collate needs examples of one kind, got {sorted(kinds)}; use one loader per kind")
+    out: dict = {}
+    for key in batch[0]:
+        vals = [b[key] for b in batch]
+        if isinstance(vals[0], np.ndarray):
+            out[key] = torch.from_numpy(np.stack(vals))
+        elif isinstance(vals[0], bool | np.bool_):
+            out[key] = torch.tensor(vals, dtype=torch.bool)
+        elif isinstance(vals[0], int | np.integer):
+            out[key] = torch.tensor(vals, dtype=torch.int64)
+        elif isinstance(vals[0], str) and key != "kind":
+            out[key] = vals
+        else:
+            out[key] = vals[0] if key == "kind" else vals
+    return out
