@@ -10,6 +10,7 @@ from wayvla_core.models.gemma import Gemma, GemmaConfig
 from wayvla_core.models.masks import make_attn_mask, prefix_ar
 from wayvla_core.models.ngm import GoalModulation, check_mode, modulated_condition, phase_gate
 
+torch.set_num_threads(1)  # tiny models: threads only add overhead on the shared 2-core machine
 CFG = GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16, vocab_size=64)
 NC, NG, D = 3, 2, 8
 
