@@ -67,7 +67,8 @@ def _arm_xml(mount: robot.ArmMount) -> str:
             f'<body name="{s}_link{i + 1}" pos="{_f(j.xyz)}" quat="{_f(rpy_to_quat(j.rpy))}" gravcomp="1">',
             f'<inertial pos="{_f(link.com)}" mass="{link.mass}" fullinertia="{_f((ixx, iyy, izz, ixy, ixz, iyz))}"/>',
             f'<joint name="{s}_joint_{i + 1}" type="hinge" axis="{_f(j.axis)}" range="{_f((j.lower, j.upper))}" '
-            f'armature="{robot.ARMATURE[i]}" damping="{robot.JOINT_DAMPING[i]}" limited="true"/>',
+            f'armature="{robot.ARMATURE[i]}" damping="{robot.JOINT_DAMPING[i]}" limited="true" '
+            f'solreflimit="0.004 1"/>',  # stiff end stops (the default 0.02 s lets a fast joint overshoot ~0.1 rad)
         ]
         if np.linalg.norm(nxt) > 1e-6:  # capsule along the link to the next joint origin [APPROX shape]
             out.append(f'<geom name="{s}_link{i + 1}_geom" type="capsule" fromto="0 0 0 {_f(nxt)}" size="{r}" '

@@ -135,7 +135,7 @@ class Task:
         return self.resting(model, data, name) and not self.held(model, data, name)
 
 
-def _sample_apart(rng, boxes, n_tries: int = 200, min_dist: float = 0.09, taken=()) -> list[np.ndarray]:
+def _sample_apart(rng, boxes, n_tries: int = 20000, min_dist: float = 0.09, taken=()) -> list[np.ndarray]:
     """One xy per region box (xlo, xhi, ylo, yhi), at least ``min_dist`` from each other and from ``taken``."""
     for _ in range(n_tries):
         pts = [rng.uniform((b[0], b[2]), (b[1], b[3])) for b in boxes]

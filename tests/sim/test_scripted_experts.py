@@ -1,0 +1,61 @@
+"""The scripted experts solve a few evaluation seeds per task, physically (objects are carried in a grasp), with
+jerk-limited 30 Hz commands inside the robot's limits. (The 50-seed rate is bench/scripted_experts.py.)"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from wayvla_core.robots import dual_ar5_5 as robot
+from wayvla_sim_bridge.scripted import ScriptedExpert, run_episode
+from wayvla_sim_bridge.sim import TASKS, DualArmSim
+
+OBJECTS = {"pepper_banana": ("pepper", "banana"), "pepper_swap": ("red_pepper", "green_pepper"),
+           "shelf_placement": None}
+
+
+@pytest.fixture(scope="module")
+def sim() -> DualArmSim:
+    return DualArmSim(image_size=64, cameras=())
+
+
+@pytest.mark.parametrize("task", list(TASKS))
+def test_expert_solves_seeds_with_physical_grasps(sim, task):
+    for seed in TASKS[task]().eval_seeds[:2]:
+        cmds, held_high = [], set()
+
+        def on_step(i, cmd, cmds=cmds, held_high=held_high):
+            assert i == len(cmds) and cmd.shape == (16,)
+            cmds.append(cmd.copy())
+            t, m, d = sim.task, sim.model, sim.data
+            names = OBJECTS[task] or [f"{c}_block" for c in t.layout["active"]]
+            for n in names:
+                if t.held(m, d, n) and d.body(n).xpos[2] > 0.12:
+                    held_high.add(n)
+
+        ok, steps = run_episode(sim, task, seed, on_step=on_step)
+        assert ok, f"{task} seed {seed} failed after {steps} steps"
+        assert steps == len(cmds) <= sim.task.step_budget
+        assert len(held_high) == 2  # both objects were lifted while touching the pads: carried by friction
+        C = np.array(cmds)
+        lo, hi = robot.all_position_limits()
+        assert np.all(C >= lo) and np.all(C <= hi)
+        dq = np.diff(C[:, :14], axis=0) * 30.0  # rad/s between control steps
+        assert np.all(np.abs(dq) <= robot.velocity_limits() * 1.01)
+        # both arms move
+        assert np.ptp(C[:, :7], axis=0).max() > 0.2 and np.ptp(C[:, 7:14], axis=0).max() > 0.2
+
+
+def test_expert_next_command_api(sim):
+    sim.reset("pepper_banana", 1000)
+    ex = ScriptedExpert(sim, "pepper_banana")
+    first = ex.next_command(0)
+    np.testing.assert_allclose(first[:14], robot.home_configuration()[:14], atol=1e-3)
+    with pytest.raises(ValueError, match="consecutive"):
+        ex.next_command(5)
+    n = 1
+    while ex.next_command(n) is not None:
+        n += 1
+    assert 100 < n < sim.task.step_budget
+    with pytest.raises(ValueError, match="no scripted expert"):
+        ScriptedExpert(sim, "juggling")
