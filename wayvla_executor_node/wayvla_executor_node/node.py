@@ -1,58 +1,228 @@
 """Executor node: the 30 Hz control loop that turns waypoint plans into joint commands.
 
-Skeleton stage: parameters, topics and the 30 Hz state publisher are real; plans are
-counted but not executed until the executor issue wires in the expert.
+A thin ROS wrapper around `controller.Controller` (segment state machine, replanning, holds) and the
+policy's expert, which runs on a worker thread so the control timer never blocks. The timer has its
+own callback group under the multi-threaded executor; inputs arrive on another.
+
+Outputs: `/wayvla/joint_command` (sensor_msgs/JointState, all 16 names, one per tick), optionally the
+same stream as trajectory_msgs/JointTrajectory (one point per tick) for a ros2_control joint trajectory
+controller, `/wayvla/plan_request`, `/wayvla/executor_state` (every tick), `/wayvla/plan_rejected`.
+Service `~/enable` (std_srvs/SetBool) stops (smoothly) and resumes motion.
 """
 
 from __future__ import annotations
 
+import threading
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
+from builtin_interfaces.msg import Duration
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import String
+from std_srvs.srv import SetBool
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from wayvla_msgs.msg import ExecutorState, PlanRequest, WaypointPlan
+from wayvla_core.profiles import get_profile, profile_names
+from wayvla_core.types import Observation
+from wayvla_executor_node.controller import Controller, ControllerConfig, ExpertJob, ExpertResult
+from wayvla_executor_node.validation import PlanLimits
+from wayvla_msgs.msg import ExecutorState, PlanRejection, PlanRequest, WaypointPlan
+from wayvla_ros.convert import ConversionError, image_to_rgb, joint_positions, seconds_from_stamp
+from wayvla_ros.latency import MODES, LatencyInjection
 from wayvla_ros.params import Param, declare_params
-from wayvla_ros.qos import RELIABLE, SENSOR
+from wayvla_ros.policy_factory import make_policies
+from wayvla_ros.qos import LATCHED, RELIABLE, SENSOR
 from wayvla_ros.run import main_for
 
+CAMERAS = ("external", "left_wrist", "right_wrist")
+
+
+def _cameras_ok(v: list[str]) -> str | None:
+    bad = [c for c in v if c not in CAMERAS]
+    return f"unknown cameras {bad}; choose from {list(CAMERAS)} (or an empty list for a state-only expert)" \
+        if bad else None
+
+
 PARAMS = [
-    Param("checkpoint", "", "checkpoint directory (safetensors + config); empty = the bundled default"),
+    Param("checkpoint", "", "checkpoint directory; empty = the bundled default (else a random-init tiny model); "
+          "'tiny'; or python:MODULE:FUNCTION"),
+    Param("profile", "dual_arm", "robot profile", choices=tuple(profile_names())),
     Param("control_rate_hz", 30.0, "control loop rate", min=1.0, max=1000.0),
     Param("replan_mode", "wait", "receding-horizon replanning mode", choices=("wait", "overlap")),
+    Param("lookahead_ticks", 0, "start the next segment's expert this many ticks before the segment ends; 0 = off",
+          min=0, max=32),
     Param("stale_joint_state_s", 0.1, "joint states older than this make the executor hold", min=0.001, max=10.0),
     Param("planner_timeout_s", 5.0, "no plan this long after a request makes the executor hold",
           min=0.01, max=600.0),
+    Param("resync_threshold", 0.3, "measured state this far (rad) from the command: resynchronise and replan",
+          min=0.001, max=10.0),
+    Param("expert_delay_ms", 0.0, "latency added to every expert call (latency studies), ms", min=0.0, max=60000.0),
+    Param("expert_delay_jitter_ms", 0.0, "std of the sampled expert delay; 0 = fixed, ms", min=0.0, max=60000.0),
+    Param("expert_delay_mode", "add", "add: sleep the delay after the expert; pad: until expert + sleep = delay",
+          choices=MODES),
+    Param("cameras", ["external", "left_wrist"], "camera names fed to the expert, in order", check=_cameras_ok),
+    Param("command_topic", "/wayvla/joint_command", "sensor_msgs/JointState command stream"),
+    Param("trajectory_topic", "", "also publish trajectory_msgs/JointTrajectory (one point per tick) here; "
+          "empty = off (e.g. /position_joint_trajectory_controller/joint_trajectory)"),
+    Param("trajectory_include_grippers", False, "include the gripper joints in the JointTrajectory"),
+    Param("seed", 0, "seed of a random-init model and of the sampled delays", min=0),
+    Param("torch_threads", 1, "torch CPU threads for the expert", min=1, max=64),
 ]
 
 
 class ExecutorNode(Node):
-    def __init__(self) -> None:
-        super().__init__("executor")
-        self.params = declare_params(self, PARAMS)
-        self.plans_received = 0
-        self.latest_joint_state: JointState | None = None
-        self.create_subscription(JointState, "/joint_states", self._on_joint_state, SENSOR)
-        self.create_subscription(WaypointPlan, "/wayvla/plan", self._on_plan, RELIABLE)
-        self.command_pub = self.create_publisher(JointState, "/wayvla/joint_command", RELIABLE)
+    def __init__(self, policy: Any | None = None, name: str = "executor") -> None:
+        super().__init__(name)
+        self.params = p = declare_params(self, PARAMS)
+        self.profile = get_profile(p["profile"])
+        limits = self.profile.limits()
+        self.expert = policy if policy is not None else make_policies(
+            p["checkpoint"], ("executor",), p["profile"], p["seed"], p["torch_threads"])["executor"]
+        self.delay = LatencyInjection(p["expert_delay_ms"], p["expert_delay_jitter_ms"], p["expert_delay_mode"],
+                                      p["seed"] + 1)
+        self.dt = 1.0 / p["control_rate_hz"]
+        cfg = ControllerConfig(dt=self.dt, replan_mode=p["replan_mode"], lookahead_ticks=p["lookahead_ticks"],
+                               stale_joint_state_s=p["stale_joint_state_s"], planner_timeout_s=p["planner_timeout_s"],
+                               resync_threshold=p["resync_threshold"])
+        n = self.profile.n_config
+        plan_limits = PlanLimits(self.profile.config_names, self.profile.gripper_names, limits.position_lo[:n],
+                                 limits.position_hi[:n], self.profile.max_duration, self.profile.max_blocks)
+        self.ctl = Controller(cfg, limits, plan_limits, self._submit_expert)
+        self.prefix_for = None  # co-located mode: request_id -> the planner's prefix cache for that plan
+        self._lock = threading.Lock()
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="expert")
+        self._images: dict[str, Image] = {}
+        self.instruction = ""
+        self._last_reject_log = 0.0
+        inputs = MutuallyExclusiveCallbackGroup()
+        self.create_subscription(JointState, "/joint_states", self._on_joint_state, SENSOR, callback_group=inputs)
+        self.create_subscription(WaypointPlan, "/wayvla/plan", self._on_plan, RELIABLE, callback_group=inputs)
+        for cam in p["cameras"]:
+            self.create_subscription(Image, f"/camera/{cam}/image_raw",
+                                     lambda msg, cam=cam: self._images.__setitem__(cam, msg), SENSOR,
+                                     callback_group=inputs)
+        self.create_subscription(String, "/wayvla/instruction", self._on_instruction, LATCHED, callback_group=inputs)
+        self.command_pub = self.create_publisher(JointState, p["command_topic"], RELIABLE)
+        self.trajectory_pub = self.create_publisher(JointTrajectory, p["trajectory_topic"], RELIABLE) \
+            if p["trajectory_topic"] else None
         self.request_pub = self.create_publisher(PlanRequest, "/wayvla/plan_request", RELIABLE)
         self.state_pub = self.create_publisher(ExecutorState, "/wayvla/executor_state", RELIABLE)
-        self.timer = self.create_timer(1.0 / self.params["control_rate_hz"], self._tick,
-                                       callback_group=MutuallyExclusiveCallbackGroup())
-        self.get_logger().info(f"executor serving /wayvla/plan -> /wayvla/joint_command at "
-                               f"{self.params['control_rate_hz']:.0f} Hz (replan_mode={self.params['replan_mode']})")
+        self.reject_pub = self.create_publisher(PlanRejection, "/wayvla/plan_rejected", RELIABLE)
+        self.create_service(SetBool, "~/enable", self._on_enable)
+        self.timer = self.create_timer(self.dt, self._tick, callback_group=MutuallyExclusiveCallbackGroup())
+        self.get_logger().info(
+            f"executor serving /wayvla/plan -> {p['command_topic']} at {p['control_rate_hz']:.0f} Hz "
+            f"(replan_mode={p['replan_mode']}, lookahead_ticks={p['lookahead_ticks']}"
+            + (f", trajectory on {p['trajectory_topic']}" if self.trajectory_pub else "")
+            + (f", expert delay {p['expert_delay_ms']:.0f} ms ({p['expert_delay_mode']})" if self.delay.active else "")
+            + ")")
 
+    # ------------------------------------------------------------------ inputs
     def _on_joint_state(self, msg: JointState) -> None:
-        self.latest_joint_state = msg
+        try:
+            q = joint_positions(msg, self.profile.joint_names)
+        except ConversionError as e:
+            self.get_logger().warning(f"ignoring a joint state: {e}", throttle_duration_sec=5.0)
+            return
+        stamp = seconds_from_stamp(msg.header.stamp)
+        with self._lock:
+            self.ctl.on_joint_state(q, stamp if stamp > 0 else None)
+
+    def _on_instruction(self, msg: String) -> None:
+        self.instruction = msg.data
 
     def _on_plan(self, msg: WaypointPlan) -> None:
-        self.plans_received += 1
-        self.get_logger().info(f"plan {msg.request_id} received (#{self.plans_received}) with "
-                               f"{len(msg.waypoints)} waypoints; no expert is wired in yet")
+        with self._lock:
+            reason = self.ctl.on_plan(msg, int(msg.request_id))
+            rejected = self.ctl.status.plans_rejected
+        if reason is None:
+            return
+        out = PlanRejection(request_id=msg.request_id, reason=reason)
+        out.header.stamp = self.get_clock().now().to_msg()
+        self.reject_pub.publish(out)
+        now = time.monotonic()
+        if now - self._last_reject_log > 1.0:  # every rejection is counted and published; the log is rate-limited
+            self._last_reject_log = now
+            self.get_logger().warning(f"rejected plan {msg.request_id} (#{rejected}): {reason}")
 
+    def _on_enable(self, req: SetBool.Request, res: SetBool.Response) -> SetBool.Response:
+        with self._lock:
+            self.ctl.set_enabled(req.data)
+        res.success, res.message = True, "motion enabled" if req.data else "motion disabled: holding"
+        self.get_logger().info(res.message)
+        return res
+
+    # ------------------------------------------------------------------ expert (worker thread)
+    def _submit_expert(self, job: ExpertJob) -> Future:
+        images = dict(self._images)  # messages captured now; converted on the worker
+        return self._pool.submit(self._run_expert, job, images, self.instruction)
+
+    def _run_expert(self, job: ExpertJob, images: dict[str, Image], instruction: str) -> ExpertResult:
+        t0 = time.perf_counter()
+        missing = [c for c in self.params["cameras"] if c not in images]
+        if missing:
+            raise RuntimeError(f"no image yet from cameras {missing}")
+        obs = Observation(images={c: image_to_rgb(images[c]) for c in self.params["cameras"]}, state=job.state,
+                          instruction=instruction, stamp_s=time.time())
+        kwargs = {}
+        if job.index == 0 and not job.lookahead and callable(self.prefix_for):
+            prefix = self.prefix_for(job.request_id)  # co-located: the planner's prefix K/V of this plan
+            if prefix is not None:
+                kwargs["prefix"] = prefix
+        actions = np.asarray(self.expert.actions(obs, instruction, job.state, job.waypoint, **kwargs))
+        self.delay.sleep_after(time.perf_counter() - t0)
+        return ExpertResult(actions, 1000.0 * (time.perf_counter() - t0))
+
+    # ------------------------------------------------------------------ the control tick
     def _tick(self) -> None:
-        state = ExecutorState(phase=ExecutorState.PHASE_IDLE)
-        state.header.stamp = self.get_clock().now().to_msg()
-        self.state_pub.publish(state)
+        waiting = [c for c in self.params["cameras"] if c not in self._images]
+        with self._lock:
+            if waiting:  # the expert cannot run without its cameras: do not start
+                out = None
+            else:
+                out = self.ctl.tick()
+        now = self.get_clock().now().to_msg()
+        if out is None:
+            st = ExecutorState(phase=ExecutorState.PHASE_IDLE, hold_reason=f"waiting for cameras {waiting}")
+            st.header.stamp = now
+            self.state_pub.publish(st)
+            return
+        if out.command is not None:
+            cmd = JointState(name=list(self.profile.joint_names), position=out.command.tolist())
+            cmd.header.stamp = now
+            self.command_pub.publish(cmd)
+            if self.trajectory_pub is not None:
+                self.trajectory_pub.publish(self._trajectory(out.command))
+        if out.request_id is not None:
+            req = PlanRequest(request_id=out.request_id, instruction="")
+            req.header.stamp = now
+            self.request_pub.publish(req)
+        s = out.status
+        st = ExecutorState(phase=s.phase, hold_reason=s.hold_reason, request_id=s.request_id,
+                           waypoint_index=s.waypoint_index, segment_tick=s.segment_tick,
+                           expert_latency_ms=float(s.expert_latency_ms), lookahead=s.lookahead,
+                           plans_rejected=s.plans_rejected, holds=s.holds, commands_sent=s.commands_sent)
+        st.header.stamp = now
+        self.state_pub.publish(st)
+        for line in out.log:
+            self.get_logger().info(line)
+
+    def _trajectory(self, command: np.ndarray) -> JointTrajectory:
+        """One point, reached one tick from now: what a joint trajectory controller streams best."""
+        k = self.profile.n_config + (self.profile.n_gripper if self.params["trajectory_include_grippers"] else 0)
+        names = list(self.profile.joint_names[:k])
+        vel = self.ctl.smoother.state.velocity[:k] if self.ctl.smoother.state is not None else np.zeros(k)
+        ns = int(round(self.dt * 1e9))
+        point = JointTrajectoryPoint(positions=command[:k].tolist(), velocities=np.asarray(vel).tolist(),
+                                     time_from_start=Duration(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000))
+        return JointTrajectory(joint_names=names, points=[point])  # header.stamp 0 = start on receipt
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
 
 
 def main() -> None:

@@ -1,58 +1,173 @@
 """Planner node: keeps the latest observation and answers PlanRequests with WaypointPlans.
 
-Skeleton stage: subscriptions, publisher and parameters are real; decoding is filled
-in by the planner issue, so until then a request is logged and counted, not answered.
+Decoding runs on a worker thread so images and joint states keep arriving while a plan is decoded;
+requests that arrive meanwhile are coalesced to the newest (older ones get no answer). Each plan
+carries the request id, the observation stamp, the decoder, the serial backbone passes and the
+timings (request received, decode start, decode end); latency injection (`injected_delay_*`)
+replays a slower planner's latency for studies.
 """
 
 from __future__ import annotations
 
+import threading
+import time
+from typing import Any
+
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import String
 
+from wayvla_core.profiles import get_profile, profile_names
+from wayvla_core.types import Observation, Plan
 from wayvla_msgs.msg import PlanRequest, WaypointPlan
+from wayvla_ros.convert import ConversionError, image_to_rgb, joint_positions, seconds_from_stamp
+from wayvla_ros.latency import MODES, LatencyInjection
 from wayvla_ros.params import Param, declare_params
+from wayvla_ros.plan_msgs import plan_to_msg
+from wayvla_ros.policy_factory import make_policies
 from wayvla_ros.qos import LATCHED, RELIABLE, SENSOR
 from wayvla_ros.run import main_for
 
+CAMERAS = ("external", "left_wrist", "right_wrist")
+
+
+def _cameras_ok(v: list[str]) -> str | None:
+    bad = [c for c in v if c not in CAMERAS]
+    return f"unknown cameras {bad}; choose from {list(CAMERAS)}" if bad or not v else None
+
+
 PARAMS = [
-    Param("checkpoint", "", "checkpoint directory (safetensors + config); empty = the bundled default"),
+    Param("checkpoint", "", "checkpoint directory; empty = the bundled default (else a random-init tiny model); "
+          "'tiny'; or python:MODULE:FUNCTION"),
+    Param("profile", "dual_arm", "robot profile", choices=tuple(profile_names())),
     Param("decoder", "block_ar", "plan decoder", choices=("block_ar", "token_ar")),
-    Param("cameras", ["external", "left_wrist"], "camera names fed to the model, in order"),
+    Param("cameras", ["external", "left_wrist"], "camera names fed to the model, in order", check=_cameras_ok),
     Param("temperature", 0.0, "sampling temperature; 0 = greedy", min=0.0, max=10.0),
-    Param("injected_delay_ms", 0.0, "fixed latency added to every plan (latency studies)", min=0.0, max=60000.0),
+    Param("injected_delay_ms", 0.0, "latency added to every plan (latency studies), ms", min=0.0, max=60000.0),
+    Param("injected_delay_jitter_ms", 0.0, "std of the sampled injected delay; 0 = fixed, ms", min=0.0, max=60000.0),
+    Param("injected_delay_mode", "add", "add: sleep the delay after decoding; pad: sleep until decode + sleep = delay",
+          choices=MODES),
+    Param("seed", 0, "seed of a random-init model and of the sampled delays", min=0),
+    Param("torch_threads", 1, "torch CPU threads for decoding", min=1, max=64),
 ]
 
 
 class PlannerNode(Node):
-    def __init__(self) -> None:
-        super().__init__("planner")
-        self.params = declare_params(self, PARAMS)
-        self.requests_received = 0
-        self.latest_images: dict[str, Image] = {}
-        self.latest_joint_state: JointState | None = None
+    def __init__(self, policy: Any | None = None, name: str = "planner") -> None:
+        super().__init__(name)
+        self.params = p = declare_params(self, PARAMS)
+        self.profile = get_profile(p["profile"])
+        self.planner = policy if policy is not None else make_policies(
+            p["checkpoint"], ("planner",), p["profile"], p["seed"], p["torch_threads"])["planner"]
+        self.delay = LatencyInjection(p["injected_delay_ms"], p["injected_delay_jitter_ms"], p["injected_delay_mode"],
+                                      p["seed"])
+        self.on_plan_decoded = None  # co-located mode: called with (request_id, Plan) before publishing
+        self.requests_received = self.requests_coalesced = self.plans_sent = 0
+        self._lock = threading.Condition()
+        self._pending: tuple[PlanRequest, float] | None = None
+        self._images: dict[str, Image] = {}
+        self._joint_state: JointState | None = None
+        self._joint_state_recv = 0.0
         self.instruction = ""
-        for cam in ("external", "left_wrist", "right_wrist"):
+        self._stop = False
+        sensors = MutuallyExclusiveCallbackGroup()
+        for cam in CAMERAS:
             self.create_subscription(Image, f"/camera/{cam}/image_raw",
-                                     lambda msg, cam=cam: self.latest_images.__setitem__(cam, msg), SENSOR)
-        self.create_subscription(JointState, "/joint_states", self._on_joint_state, SENSOR)
+                                     lambda msg, cam=cam: self._images.__setitem__(cam, msg), SENSOR,
+                                     callback_group=sensors)
+        self.create_subscription(JointState, "/joint_states", self._on_joint_state, SENSOR, callback_group=sensors)
         self.create_subscription(String, "/wayvla/instruction", self._on_instruction, LATCHED)
         self.create_subscription(PlanRequest, "/wayvla/plan_request", self._on_request, RELIABLE)
         self.plan_pub = self.create_publisher(WaypointPlan, "/wayvla/plan", RELIABLE)
-        self.get_logger().info(f"planner serving /wayvla/plan_request -> /wayvla/plan "
-                               f"(decoder={self.params['decoder']}, cameras={self.params['cameras']})")
+        self._worker = threading.Thread(target=self._work, name="planner-decode", daemon=True)
+        self._worker.start()
+        self.get_logger().info(f"planner serving /wayvla/plan_request -> /wayvla/plan (decoder={p['decoder']}, "
+                               f"cameras={p['cameras']}, checkpoint={p['checkpoint'] or 'default'}"
+                               + (f", injected delay {p['injected_delay_ms']:.0f}+-"
+                                  f"{p['injected_delay_jitter_ms']:.0f} ms ({p['injected_delay_mode']})"
+                                  if self.delay.active else "") + ")")
 
+    # ------------------------------------------------------------------ callbacks (never block)
     def _on_joint_state(self, msg: JointState) -> None:
-        self.latest_joint_state = msg
+        self._joint_state, self._joint_state_recv = msg, time.time()
 
     def _on_instruction(self, msg: String) -> None:
         self.instruction = msg.data
         self.get_logger().info(f"instruction: {msg.data!r}")
 
     def _on_request(self, msg: PlanRequest) -> None:
-        self.requests_received += 1
-        self.get_logger().info(f"plan request {msg.request_id} received (#{self.requests_received}); "
-                               "no decoder is wired in yet")
+        now = time.time()
+        with self._lock:
+            self.requests_received += 1
+            if self._pending is not None:
+                self.requests_coalesced += 1  # an older request waiting behind the running decode is dropped
+            self._pending = (msg, now)
+            self._lock.notify()
+
+    # ------------------------------------------------------------------ worker
+    def _work(self) -> None:
+        while True:
+            with self._lock:
+                while self._pending is None and not self._stop:
+                    self._lock.wait(timeout=0.5)
+                if self._stop:
+                    return
+                (req, received), self._pending = self._pending, None
+            try:
+                self._answer(req, received)
+            except Exception as e:  # noqa: BLE001 - a failed decode is logged; the node keeps serving
+                self.get_logger().error(f"plan request {req.request_id}: decoding failed: {e!r}")
+
+    def observation(self, instruction: str) -> tuple[Observation | None, str]:
+        """The latest observation, or None and what is missing."""
+        js = self._joint_state
+        if js is None:
+            return None, "no /joint_states received yet"
+        try:
+            state = joint_positions(js, self.profile.joint_names)
+        except ConversionError as e:
+            return None, f"joint state unusable: {e}"
+        images = {}
+        for cam in self.params["cameras"]:
+            img = self._images.get(cam)
+            if img is None:
+                return None, f"no image from /camera/{cam}/image_raw yet"
+            try:
+                images[cam] = image_to_rgb(img)
+            except ConversionError as e:
+                return None, f"image from {cam} unusable: {e}"
+        stamp = seconds_from_stamp(js.header.stamp) or self._joint_state_recv
+        return Observation(images=images, state=state, instruction=instruction, stamp_s=stamp), ""
+
+    def _answer(self, req: PlanRequest, received: float) -> None:
+        instruction = req.instruction or self.instruction
+        obs, missing = self.observation(instruction)
+        start = time.time()
+        t0 = time.perf_counter()
+        if obs is None:
+            # Nothing to plan from: answer with an empty plan so the requester knows and asks again.
+            self.get_logger().warning(f"plan request {req.request_id}: {missing}; answering with an empty plan",
+                                      throttle_duration_sec=5.0)
+            plan, stamp = Plan(waypoints=[], ends=False, decoder=self.params["decoder"]), start
+        else:
+            plan, stamp = self.planner.plan(obs, instruction, decoder=self.params["decoder"]), obs.stamp_s
+        end = time.time()
+        injected = self.delay.sleep_after(time.perf_counter() - t0)
+        if callable(self.on_plan_decoded):
+            self.on_plan_decoded(int(req.request_id), plan)
+        msg = plan_to_msg(plan, req.request_id, self.profile.config_names, self.profile.gripper_names, stamp,
+                          received, start, end, injected)
+        self.plan_pub.publish(msg)
+        self.plans_sent += 1
+        self.get_logger().debug(f"plan {req.request_id}: {len(plan.waypoints)} waypoints, ends={plan.ends}, "
+                                f"{plan.backbone_passes} passes, {1000 * (end - start):.0f} ms (+{injected:.0f} ms)")
+
+    def close(self) -> None:
+        with self._lock:
+            self._stop = True
+            self._lock.notify()
+        self._worker.join(timeout=2.0)
 
 
 def main() -> None:

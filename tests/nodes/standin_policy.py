@@ -1,0 +1,54 @@
+"""A deterministic scripted policy with the wayvla_core.policy interface, plugged in through
+`checkpoint:=python:tests.nodes.standin_policy:make` (node tests that must not depend on a model)."""
+
+from __future__ import annotations
+
+import time
+import zlib
+
+import numpy as np
+
+from wayvla_core.profiles import get_profile
+from wayvla_core.types import Observation, Plan, Waypoint
+
+
+class ScriptedPlanner:
+    """K = 3 waypoints sweeping the joints back and forth around zero, d = 8; deterministic in the state."""
+
+    def __init__(self, profile: str) -> None:
+        self.profile = get_profile(profile)
+        self.calls = 0
+
+    def plan(self, observation: Observation, instruction: str | None = None, decoder: str = "block_ar") -> Plan:
+        self.calls += 1
+        t0 = time.perf_counter()
+        s = np.asarray(observation.state[: self.profile.n_config], dtype=np.float64)
+        phase = zlib.crc32((instruction or observation.instruction).encode()) % 7
+        direction = 1.0 if (np.round(s[0] * 10) + phase) % 6 < 3 else -1.0
+        wps = [Waypoint(q=np.clip(s + direction * 0.04 * (k + 1), -0.6, 0.6),
+                        gripper_closed=np.array([k == 2, False]), duration=8) for k in range(3)]
+        passes = 1 + len(wps) if decoder == "block_ar" else 1 + len(wps) * self.profile.value_slots_per_block
+        return Plan(waypoints=wps, ends=False, decoder=decoder, backbone_passes=passes,
+                    pass_times_s=[(time.perf_counter() - t0) / passes] * passes)
+
+
+class ScriptedExecutor:
+    """Linear interpolation from the state to the waypoint over d steps, then holding it (D = 32)."""
+
+    def __init__(self, profile: str) -> None:
+        self.profile = get_profile(profile)
+
+    def actions(self, observation: Observation, instruction: str | None, state: np.ndarray, waypoint: Waypoint,
+                noise: np.ndarray | None = None) -> np.ndarray:
+        goal = np.concatenate([waypoint.q, self.profile.gripper_widths(waypoint.gripper_closed)])
+        frac = np.minimum(np.arange(1, self.profile.max_duration + 1) / waypoint.duration, 1.0)[:, None]
+        return state + (goal - state) * frac
+
+
+def make(roles: tuple[str, ...], profile: str, seed: int) -> dict[str, object]:
+    out: dict[str, object] = {}
+    if "planner" in roles:
+        out["planner"] = ScriptedPlanner(profile)
+    if "executor" in roles:
+        out["executor"] = ScriptedExecutor(profile)
+    return out
