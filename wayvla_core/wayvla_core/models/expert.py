@@ -62,7 +62,8 @@ class ActionExpert(nn.Module):
         self.action_dim = n_config + n_gripper
         self.sigma_c, self.p_null = sigma_c, p_null
         w = cfg.width
-        self.register_buffer("sigma_delta", torch.ones(n_config))  # σ_Δ of the data, set by the trainer
+        # σ_Δ of the data (normalized units): set from the checkpoint's config.json, its one home
+        self.register_buffer("sigma_delta", torch.ones(n_config), persistent=False)
         self.time_in = nn.Linear(w, w)
         self.time_out = nn.Linear(w, w)
         self.action_in = nn.Linear(self.action_dim, w)
@@ -113,6 +114,15 @@ class ActionExpert(nn.Module):
         return modulated_condition(phi, r, t, self.mode)
 
     # --- network ------------------------------------------------------------------------------------------
+    def layout(self, prefix_pad: torch.Tensor, n_actions: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mask [B, S, P + S], positions [B, S]) of the suffix S = 4 + D over the prefix: the same every step."""
+        B, dev = prefix_pad.shape[0], prefix_pad.device
+        n_suf = N_COND_TOKENS + n_actions
+        ar = torch.cat([masks.prefix_ar(B, prefix_pad.shape[1], dev), masks.suffix_ar(B, n_suf, dev)], 1)
+        pad = torch.cat([prefix_pad.bool(), torch.zeros(B, n_suf, dtype=torch.bool, device=dev)], 1)
+        n_valid = (~prefix_pad.bool()).sum(1, keepdim=True)  # suffix positions follow the valid prefix tokens
+        return masks.cached_mask(ar, pad, n_suf), n_valid + torch.arange(n_suf, device=dev)[None]
+
     def velocity(
         self,
         prefix_kv: KV,
@@ -121,18 +131,13 @@ class ActionExpert(nn.Module):
         t: torch.Tensor,
         ctok: torch.Tensor,
         r: torch.Tensor | None,
+        layout: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """One network evaluation: x_t [B, D, A], t [B] -> v [B, D, A]. The prefix K/V is only read."""
         if len(prefix_kv) != len(self.blocks):
             raise ValueError(f"prefix K/V has {len(prefix_kv)} layers; the expert has {len(self.blocks)}")
-        B, D, _ = x_t.shape
+        mask, positions = layout if layout is not None else self.layout(prefix_pad, x_t.shape[1])
         x = torch.cat([ctok, self.action_in(x_t) + self.type_embed[N_COND_TOKENS]], dim=1)  # [B, 4 + D, w]
-        n_suf = x.shape[1]
-        suf_pad = torch.zeros(B, n_suf, dtype=torch.bool, device=x.device)
-        ar = torch.cat([masks.prefix_ar(B, prefix_pad.shape[1], x.device), masks.suffix_ar(B, n_suf, x.device)], 1)
-        mask = masks.cached_mask(ar, torch.cat([prefix_pad.bool(), suf_pad], 1), n_suf)  # [B, n_suf, Tp + n_suf]
-        n_valid = (~prefix_pad.bool()).sum(1, keepdim=True)  # suffix positions follow the valid prefix tokens
-        positions = n_valid + torch.arange(n_suf, device=x.device)[None]
         cond = self.condition(t, r)
         for block, kv in zip(self.blocks, prefix_kv, strict=True):
             x, _ = block(x, positions, mask, past_kv=kv, cond=cond)
@@ -193,8 +198,9 @@ class ActionExpert(nn.Module):
         if tuple(x.shape) != shape:
             raise ValueError(f"noise must have shape {shape}, got {tuple(x.shape)}")
         ctok, r = self._routes(state, q, closed, duration)  # the goal routes do not depend on t
+        layout = self.layout(prefix_pad, self.horizon)
         dt = 1.0 / steps
         for k in range(steps):
             t = torch.full((B,), 1.0 - k * dt, device=x.device, dtype=x.dtype)
-            x = x - dt * self.velocity(prefix_kv, prefix_pad, x, t, ctok, r)
+            x = x - dt * self.velocity(prefix_kv, prefix_pad, x, t, ctok, r, layout)
         return x

@@ -1,0 +1,185 @@
+"""The coupled model (paper §4, Fig. 2): planner backbone + action expert sharing the prefix K/V, and its joint loss.
+
+loss = CE(planner windows) + λ·FM(expert segments), λ = 1.7, both into the backbone. The expert reads the backbone's
+prefix K/V of the segment's own observation; with knowledge insulation that K/V is detached, so the expert's
+gradients stop at the backbone (the paper keeps the path, weighted by λ).
+
+The model knows nothing of ROS. It carries what turns robot units into its inputs: the action-vector NormStats
+(``normalizer``) and σ_Δ (a buffer of the expert), so a checkpoint of this one object is a complete policy.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from wayvla_core.models.configs import WayvlaConfig
+from wayvla_core.models.expert import ActionExpert
+from wayvla_core.models.planner import PlannerModel, PrefixCache, PrefixInputs
+from wayvla_core.models.vision import preprocess_image
+from wayvla_core.profiles import get_profile
+from wayvla_core.tokenizer import NormStats, WaypointTokenizer
+
+FM_WEIGHT = 1.7
+
+
+class Normalizer:
+    """NormStats of the action vector as torch ops (same formula: [q01, q99] -> [-1, 1], clipped)."""
+
+    def __init__(self, stats: NormStats):
+        self.stats = stats
+        self.lo = torch.as_tensor(stats.q01, dtype=torch.float32)
+        self.scale = torch.as_tensor(stats.scale, dtype=torch.float32)
+
+    def normalize(self, x: torch.Tensor, dims: slice = slice(None)) -> torch.Tensor:
+        lo, sc = self.lo[dims].to(x), self.scale[dims].to(x)
+        return ((x - lo) / sc - 1.0).clamp(-1.0, 1.0)
+
+    def unnormalize(self, y: torch.Tensor, dims: slice = slice(None)) -> torch.Tensor:
+        return (y + 1.0) * self.scale[dims].to(y) + self.lo[dims].to(y)
+
+
+def default_norm_stats(profile_name: str) -> NormStats:
+    """Before any data: the robot's position limits span [-1, 1] (libero, with no description: [-1, 1] itself)."""
+    p = get_profile(profile_name)
+    try:
+        lim = p.limits()
+        return NormStats(lim.position_lo, lim.position_hi)
+    except (ValueError, RuntimeError):
+        return NormStats(-np.ones(p.action_dim), np.ones(p.action_dim))
+
+
+class WayvlaModel(nn.Module):
+    def __init__(
+        self,
+        cfg: WayvlaConfig,
+        norm_stats: NormStats | None = None,
+        sigma_delta: np.ndarray | None = None,
+        text_tokenizer=None,
+        fm_weight: float = FM_WEIGHT,
+        knowledge_insulation: bool = False,
+    ):
+        super().__init__()
+        self.cfg = cfg
+        self.profile = p = get_profile(cfg.profile)
+        norm_stats = norm_stats if norm_stats is not None else default_norm_stats(cfg.profile)
+        if norm_stats.dim != p.action_dim:
+            raise ValueError(
+                f"normalization statistics have {norm_stats.dim} dims; profile {p.name!r} needs the action vector "
+                f"({p.action_dim}: {p.n_config} config + {p.n_gripper} grippers)"
+            )
+        self.normalizer = Normalizer(norm_stats)
+        tok = WaypointTokenizer(p, norm_stats, vocab_size=cfg.backbone.vocab_size)
+        self.planner = PlannerModel(cfg, tok, text_tokenizer)
+        self.expert = ActionExpert(cfg.expert, p.n_config, p.n_gripper, cfg.action_horizon, cfg.conditioning)
+        self.fm_weight, self.knowledge_insulation = fm_weight, knowledge_insulation
+        if sigma_delta is not None:
+            self.set_sigma_delta(sigma_delta)
+
+    @property
+    def norm_stats(self) -> NormStats:
+        return self.normalizer.stats
+
+    @property
+    def sigma_delta(self) -> np.ndarray:
+        return self.expert.sigma_delta.detach().cpu().numpy().astype(np.float64)
+
+    def set_sigma_delta(self, sigma: np.ndarray) -> None:
+        s = torch.as_tensor(np.asarray(sigma, dtype=np.float32).reshape(-1))
+        if s.shape[0] != self.profile.n_config or not torch.all(torch.isfinite(s) & (s > 0)):
+            raise ValueError(f"sigma_delta must be {self.profile.n_config} finite positive values, got {s.tolist()}")
+        self.expert.sigma_delta.copy_(s)
+
+    @property
+    def device(self) -> torch.device:
+        return self.expert.action_out.weight.device
+
+    # --- batches (collated DemoDataset dicts, robot units) -> model inputs ---------------------------------
+    def prefix_inputs(self, batch: dict) -> PrefixInputs:
+        """images [B, n_cam, H, W, 3] uint8 in the config's camera order, instruction list, state_ids [B, L]."""
+        dev, size = self.device, self.cfg.image_size
+        imgs = batch["images"]
+        if imgs.shape[1] != len(self.cfg.cameras):
+            raise ValueError(f"batch has {imgs.shape[1]} cameras; the model is fed by {list(self.cfg.cameras)}")
+        if tuple(imgs.shape[2:4]) == (size, size):
+            x = imgs.to(dev).permute(0, 1, 4, 2, 3).float().div(127.5).sub(1.0)
+        else:
+            x = torch.stack([torch.stack([preprocess_image(c.cpu().numpy(), size) for c in s]) for s in imgs]).to(dev)
+        text = [self.planner.text_tokenizer.encode(t) for t in batch["instruction"]]
+        return PrefixInputs(
+            images=x,
+            image_pad=torch.zeros(x.shape[:2], dtype=torch.bool, device=dev),
+            text_ids=torch.as_tensor(np.stack([t[0] for t in text]), device=dev).long(),
+            text_pad=torch.as_tensor(np.stack([t[1] for t in text]), device=dev).bool(),
+            state_ids=batch["state_ids"].to(dev).long(),
+        )
+
+    def planner_loss(self, batch: dict, decoder: str = "block_ar") -> torch.Tensor:
+        L = self.profile.block_len
+        ids, mask = batch["target_ids"].to(self.device), batch["target_mask"].to(self.device)
+        n_max = int(mask.sum(1).max())
+        ids = ids[:, :n_max].reshape(ids.shape[0], -1)
+        pad = (~mask[:, :n_max])[:, :, None].expand(-1, -1, L).reshape(ids.shape[0], -1)
+        return self.planner.loss(self.prefix_inputs(batch), ids, pad, decoder)
+
+    def expert_inputs(self, batch: dict) -> dict[str, torch.Tensor]:
+        """Robot units -> the expert's normalized state, goal, gripper command and duration."""
+        dev, n = self.device, self.profile.n_config
+        return {
+            "state": self.normalizer.normalize(batch["state"].to(dev).float()),
+            "q": self.normalizer.normalize(batch["waypoint_q"].to(dev).float(), slice(0, n)),
+            "closed": (batch["waypoint_gripper"].to(dev) > 0.5).long(),
+            "duration": batch["duration"].to(dev).long(),
+        }
+
+    def prefix(self, x: PrefixInputs) -> PrefixCache:
+        """The backbone's prefix K/V for the expert (detached under knowledge insulation)."""
+        cache = self.planner.prefill(x)
+        if self.knowledge_insulation:
+            cache.kv = [(k.detach(), v.detach()) for k, v in cache.kv]
+        return cache
+
+    def expert_loss(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
+        cache = self.prefix(self.prefix_inputs(batch))
+        e = self.expert_inputs(batch)
+        actions = self.normalizer.normalize(batch["actions"].to(self.device).float())
+        valid = batch["action_mask"].to(self.device)
+        return self.expert.fm_loss(cache.kv, cache.pad, actions, valid, e["state"], e["q"], e["closed"],
+                                   e["duration"], generator)
+
+    def forward(self, planner_batch: dict | None, expert_batch: dict | None, decoder: str = "block_ar") -> dict:
+        """The joint loss: {'loss', 'ce', 'fm'} (a missing batch contributes 0)."""
+        zero = torch.zeros((), device=self.device)
+        ce = self.planner_loss(planner_batch, decoder) if planner_batch is not None else zero
+        fm = self.expert_loss(expert_batch) if expert_batch is not None else zero
+        return {"loss": ce + self.fm_weight * fm, "ce": ce.detach(), "fm": fm.detach()}
+
+    # --- inference -----------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def sample_actions(
+        self,
+        cache: PrefixCache,
+        state: torch.Tensor,
+        q: torch.Tensor,
+        closed: torch.Tensor,
+        duration: torch.Tensor,
+        noise: torch.Tensor | None = None,
+        steps: int | None = None,
+    ) -> torch.Tensor:
+        """Robot-unit inputs ([B, A], [B, n], [B, n_g] bool, [B]) -> [B, D, A] robot-unit actions, reusing cache."""
+        n = self.profile.n_config
+        out = self.expert.sample(
+            cache.kv, cache.pad, self.normalizer.normalize(state.float()),
+            self.normalizer.normalize(q.float(), slice(0, n)), closed.long(), duration.long(), noise,
+            steps or self.cfg.num_denoise_steps,
+        )
+        return self.normalizer.unnormalize(out)
+
+
+def trainable_share(model: nn.Module) -> tuple[int, int]:
+    """(trainable, total) parameter counts."""
+    params: Sequence[nn.Parameter] = list(model.parameters())
+    return sum(p.numel() for p in params if p.requires_grad), sum(p.numel() for p in params)
