@@ -1,0 +1,103 @@
+"""`wayvla-sim-demos` writes one MCAP bag per episode that reads back with rosbags: the robot's topics and
+types, message counts that match the episode length and the declared rates, sim-time stamps, decodable
+JPEG frames, episode.json, and an Episode the training loader accepts. Bad arguments are refused."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_typestore
+
+from wayvla_core.robots import dual_ar5_5 as robot
+from wayvla_ros.convert import decode_jpeg
+from wayvla_sim_bridge import demos
+from wayvla_sim_bridge.sim import TASKS
+
+ROOT = Path(__file__).resolve().parents[2]
+CLI = ROOT / "install" / "wayvla_sim_bridge" / "lib" / "wayvla_sim_bridge" / "wayvla-sim-demos"
+CAMERAS = ("external", "left_wrist", "right_wrist")
+EXPECTED_TYPES = {
+    "/joint_states": "sensor_msgs/msg/JointState",
+    "/wayvla/joint_command": "sensor_msgs/msg/JointState",
+    "/wayvla/instruction": "std_msgs/msg/String",
+    **{f"/camera/{c}/image_raw/compressed": "sensor_msgs/msg/CompressedImage" for c in CAMERAS},
+}
+
+
+@pytest.fixture(scope="module")
+def episode(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("demos")
+    r = subprocess.run([str(CLI), "--task", "pepper_banana", "--episodes", "1", "--out", str(out),
+                        "--seed-start", "3", "--image-size", "48", "--camera-rate", "5"],
+                       env=dict(os.environ), capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "episodes succeeded" in r.stdout
+    return out / "pepper_banana_0003"
+
+
+def test_bag_topics_types_counts_and_stamps(episode: Path) -> None:
+    info = json.loads((episode / "episode.json").read_text())
+    assert set(info) == {"task", "seed", "success", "instruction", "control_hz", "steps"}
+    assert (info["task"], info["seed"], info["control_hz"]) == ("pepper_banana", 3, 30.0)
+    assert isinstance(info["success"], bool) and info["instruction"] and info["steps"] > 30
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    with Reader(episode) as reader:
+        assert [f.suffix for f in episode.iterdir() if f.suffix in (".mcap", ".db3")] == [".mcap"]
+        conns = {c.topic: c for c in reader.connections}
+        assert {t: c.msgtype for t, c in conns.items()} == EXPECTED_TYPES
+        duration = info["steps"] / 30.0  # simulated seconds the expert ran
+        counts = {t: c.msgcount for t, c in conns.items()}
+        assert counts["/wayvla/joint_command"] == info["steps"]
+        assert counts["/wayvla/instruction"] == 1
+        assert abs(counts["/joint_states"] - (100 * duration + 1)) <= 1
+        for c in CAMERAS:
+            assert abs(counts[f"/camera/{c}/image_raw/compressed"] - (5 * duration + 1)) <= 1
+        last: dict[str, float] = {}
+        for conn, t_ns, raw in reader.messages():
+            msg = ts.deserialize_cdr(raw, conn.msgtype)
+            if conn.topic == "/wayvla/instruction":
+                assert msg.data == info["instruction"]
+                continue
+            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            assert abs(stamp - t_ns * 1e-9) < 1e-6, "header stamp and bag time are the same sim time"
+            assert stamp >= last.get(conn.topic, -1.0) and stamp <= duration + 1e-6
+            last[conn.topic] = stamp
+            if conn.msgtype == "sensor_msgs/msg/JointState":
+                assert list(msg.name) == list(robot.ALL_JOINT_NAMES) and len(msg.position) == 16
+                assert np.all(np.isfinite(msg.position))
+                assert len(msg.velocity) == (16 if conn.topic == "/joint_states" else 0)
+            else:
+                rgb = decode_jpeg(msg.data)
+                assert rgb.shape == (48, 48, 3) and "jpeg" in msg.format
+
+
+def test_training_loader_reads_the_episode(episode: Path) -> None:
+    from wayvla_core.data.episode import load_episode
+
+    ep = load_episode(episode)
+    info = json.loads((episode / "episode.json").read_text())
+    assert ep.n_steps == info["steps"] and ep.instruction == info["instruction"] and ep.success == info["success"]
+    assert set(ep.camera_names) == set(CAMERAS)
+    lo, hi = robot.all_position_limits()
+    assert np.all(ep.actions >= lo - 1e-9) and np.all(ep.actions <= hi + 1e-9)
+    # The measured state follows the commands: grippers close at some point to grasp.
+    assert ep.gripper_closed.any()
+
+
+def test_cli_refuses_eval_seeds_existing_episodes_and_unknown_tasks(tmp_path: Path,
+                                                                    capsys: pytest.CaptureFixture) -> None:
+    first_eval = min(TASKS["pepper_swap"].eval_seeds)
+    assert demos.main(["--task", "pepper_swap", "--episodes", "3", "--out", str(tmp_path),
+                       "--seed-start", str(first_eval - 1)]) == 2
+    assert "evaluation seeds" in capsys.readouterr().err
+    (tmp_path / "pepper_swap_0000").mkdir()
+    assert demos.main(["--task", "pepper_swap", "--episodes", "1", "--out", str(tmp_path)]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert demos.main(["--task", "stack_cups", "--episodes", "1", "--out", str(tmp_path)]) == 2
+    assert "pepper_banana" in capsys.readouterr().err

@@ -1,0 +1,146 @@
+"""`wayvla-sim-demos`: record scripted demonstrations as rosbag2 (MCAP) episodes.
+
+    wayvla-sim-demos --task pepper_swap --episodes 50 --out data/demos [--seed-start 0]
+
+Runs the task's scripted expert on seeds seed_start, seed_start + 1, ... and writes one bag per
+episode (`<out>/<task>_<seed:04d>/`, CONVENTIONS.md): `/joint_states` at 100 Hz, JPEG
+`/camera/<cam>/image_raw/compressed` at 10 Hz, `/wayvla/instruction` once, `/wayvla/joint_command`
+at every 30 Hz control step, all stamped with simulated time, plus `episode.json`. These are the
+topics a real robot gives, so demonstrations recorded on hardware train the same way.
+Failed episodes are kept (episode.json says `success: false`) so the success rate stays visible.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from wayvla_sim_bridge.bagio import CAMERAS, EpisodeBagWriter, EpisodeInfo, episode_dir, write_episode_json
+from wayvla_sim_bridge.realtime import CONTROL_HZ, Schedule
+
+
+class RecordingSim:
+    """The simulator as the scripted expert sees it, sampling the bag's streams on the sim clock.
+
+    Physics is advanced one step at a time so joint states (100 Hz) and frames (10 Hz) are taken
+    at their own instants, between the 30 Hz control steps. Everything else is the wrapped sim's.
+    """
+
+    def __init__(self, sim: object, bag: EpisodeBagWriter, joint_hz: float, camera_hz: float,
+                 cameras: tuple[str, ...]) -> None:
+        self._sim, self._bag, self._cameras = sim, bag, cameras
+        self._joint_hz, self._camera_hz = joint_hz, camera_hz
+        self.instruction = ""
+        self._t0 = 0.0
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._sim, name)
+
+    def now(self) -> float:
+        return self._sim.time - self._t0
+
+    def reset(self, task: str, seed: int) -> str:
+        self.instruction = self._sim.reset(task, seed)
+        self._t0 = self._sim.time
+        self._joints = Schedule(1.0 / self._joint_hz)
+        self._frames = Schedule(1.0 / self._camera_hz)
+        self._bag.write_instruction(0.0, self.instruction)
+        self._sample()
+        return self.instruction
+
+    def step(self, n: int = 1) -> None:
+        for _ in range(n):
+            self._sim.step(1)
+            self._sample()
+
+    def _sample(self) -> None:
+        t = self.now()
+        if self._joints.due(t):
+            self._bag.write_joint_state(t, self._sim.joint_positions(), self._sim.joint_velocities())
+        if self._frames.due(t):
+            for cam in self._cameras:
+                self._bag.write_image(t, cam, self._sim.render(cam))
+
+    def record_command(self, step_index: int, command: np.ndarray) -> None:
+        self._bag.write_command(self.now(), command)
+
+
+def record_episode(sim: object, task: str, seed: int, out: Path, joint_hz: float = 100.0,
+                   camera_hz: float = 10.0, jpeg_quality: int = 90) -> EpisodeInfo:
+    """Run the scripted expert on (task, seed) and write `<out>/<task>_<seed:04d>/`; returns its metadata."""
+    from wayvla_sim_bridge.scripted import run_episode
+
+    path = episode_dir(out, task, seed)
+    cameras = tuple(c for c in CAMERAS if c in tuple(getattr(sim, "cameras", CAMERAS)))
+    with EpisodeBagWriter(path, sim.joint_names, jpeg_quality) as bag:
+        rec = RecordingSim(sim, bag, joint_hz, camera_hz, cameras)
+        success, steps = run_episode(rec, task, seed, on_step=rec.record_command)
+    info = EpisodeInfo(task=task, seed=seed, success=bool(success), instruction=rec.instruction,
+                       control_hz=CONTROL_HZ, steps=int(steps))
+    write_episode_json(path, info)
+    return info
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="wayvla-sim-demos", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--task", required=True, help="task name")
+    ap.add_argument("--episodes", type=int, required=True, help="number of episodes (consecutive seeds)")
+    ap.add_argument("--out", type=Path, required=True, help="output directory (one sub-directory per episode)")
+    ap.add_argument("--seed-start", type=int, default=0,
+                    help="first seed (default 0); seeds must avoid the task's evaluation seeds (refused if not)")
+    ap.add_argument("--image-size", type=int, default=224, help="camera image width and height, px")
+    ap.add_argument("--camera-rate", type=float, default=10.0, help="images per simulated second, per camera")
+    ap.add_argument("--joint-rate", type=float, default=100.0, help="joint states per simulated second")
+    ap.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality, 1..100")
+    ap.add_argument("--overwrite", action="store_true", help="replace episode directories that exist")
+    return ap.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = parse_args(argv)
+    from wayvla_sim_bridge.sim import TASKS, DualArmSim
+
+    def fail(msg: str) -> int:
+        print(f"wayvla-sim-demos: error: {msg}", file=sys.stderr)
+        return 2
+
+    if a.task not in TASKS:
+        return fail(f"unknown task {a.task!r}; choose one of {list(TASKS)}")
+    if a.episodes < 1 or a.seed_start < 0:
+        return fail("--episodes must be >= 1 and --seed-start >= 0")
+    if not (16 <= a.image_size <= 1024 and 0 < a.camera_rate <= 60 and 0 < a.joint_rate <= 600
+            and 1 <= a.jpeg_quality <= 100):
+        return fail("--image-size must lie in [16, 1024], --camera-rate in (0, 60], --joint-rate in (0, 600], "
+                    "--jpeg-quality in [1, 100]")
+    seeds = list(range(a.seed_start, a.seed_start + a.episodes))
+    eval_seeds = {int(s) for s in TASKS[a.task].eval_seeds}
+    clash = sorted(set(seeds) & eval_seeds)
+    if clash:
+        return fail(f"seeds {clash[:5]} are evaluation seeds of {a.task} ({min(eval_seeds)}..{max(eval_seeds)}); "
+                    "training on them would leak the benchmark. Pick --seed-start / --episodes outside that range")
+    existing = [episode_dir(a.out, a.task, s) for s in seeds if episode_dir(a.out, a.task, s).exists()]
+    if existing and not a.overwrite:
+        return fail(f"{len(existing)} episode directories exist already (first: {existing[0]}); "
+                    "pass --overwrite to replace them or pick another --out / --seed-start")
+    for path in existing:
+        shutil.rmtree(path)
+    a.out.mkdir(parents=True, exist_ok=True)
+    sim = DualArmSim(image_size=a.image_size)
+    n_ok = 0
+    bar = tqdm(seeds, desc=f"{a.task} demos", unit="episode")
+    for i, seed in enumerate(bar):
+        info = record_episode(sim, a.task, seed, a.out, a.joint_rate, a.camera_rate, a.jpeg_quality)
+        n_ok += info.success
+        bar.set_postfix(success=f"{n_ok}/{i + 1}", steps=info.steps)
+    print(f"{a.task}: {n_ok}/{len(seeds)} episodes succeeded; bags in {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
