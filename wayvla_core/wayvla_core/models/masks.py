@@ -54,5 +54,6 @@ def suffix_ar(batch: int, n: int, device: torch.device | str | None = None) -> t
 
 
 def cached_mask(ar_all: torch.Tensor, pad_all: torch.Tensor, n_new: int) -> torch.Tensor:
-    """The rows of the full mask for the last ``n_new`` tokens: [B, n_new, T_all], for a pass over a KV cache."""
-    return make_attn_mask(ar_all, pad_all)[:, -n_new:, :]
+    """The last ``n_new`` rows of ``make_attn_mask(ar_all, pad_all)``: [B, n_new, T_all], for a pass over a KV cache."""
+    c = torch.cumsum(ar_all.to(torch.int64), dim=1)
+    return (c[:, None, :] <= c[:, -n_new:, None]) & ~pad_all.bool()[:, None, :]

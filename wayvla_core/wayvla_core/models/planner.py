@@ -1,0 +1,376 @@
+"""The planner: a PaliGemma-style backbone that decodes waypoint plans with Token-AR or Block-AR (paper §4.1-4.2).
+
+Prefix (one bidirectional group, openpi's pi0.5 layout): image tokens of each camera, the instruction, and the
+discretized current state as a waypoint block with duration code 33. One prefill pass caches its K/V; the
+action expert attends to the same cache (``prefill``).
+
+Token-AR: the plan ``<wp> q.. g.. <dur> d`` is decoded one value token per pass (causal mask, inputs shifted by
+one token); structural tokens are appended to the next pass's input without a pass of their own. A 7-block plan
+takes 1 + 7 x value_slots passes (57 libero, 120 dual_arm).
+
+Block-AR: blocks are bidirectional inside and causal across (mask ``ar`` True on each block's first token);
+inputs are shifted by one block, so block k is predicted at the positions that hold block k-1. The first
+input block is the current-state block (the same ids as in the prefix, duration code 33) plus a learned query
+through a zero-initialized gate, so at init the model does not depend on the query. One pass per block, read
+out by three LM-head calls (configuration, gripper, duration slots): at most 1 + M = 8 passes.
+
+Both decoders are slot-constrained: every value slot's logits are masked to its token family
+(``WaypointTokenizer.slot_mask``), so every decoded plan parses. Decoding stops at d = 0 (that terminal block
+counts toward M) or after M blocks.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from wayvla_core.models import masks
+from wayvla_core.models.configs import OWN_VOCAB, WayvlaConfig
+from wayvla_core.models.gemma import KV, Gemma
+from wayvla_core.models.text import ByteTokenizer
+from wayvla_core.models.vision import VisionEncoder, preprocess_image
+from wayvla_core.profiles import get_profile
+from wayvla_core.tokenizer import END_CODE, WaypointTokenizer
+from wayvla_core.types import Observation, Plan
+
+DECODERS = ("block_ar", "token_ar")
+
+
+@dataclass
+class PrefixInputs:
+    """A batch of planner prefixes, ready for ``prefill``."""
+
+    images: torch.Tensor  # [B, n_cameras, 3, H, W] in [-1, 1]
+    image_pad: torch.Tensor  # [B, n_cameras] bool, True = camera absent
+    text_ids: torch.Tensor  # [B, max_text_len] int64
+    text_pad: torch.Tensor  # [B, max_text_len] bool
+    state_ids: torch.Tensor  # [B, block_len] int64: the current state as a duration-33 block
+
+    @property
+    def batch(self) -> int:
+        return self.text_ids.shape[0]
+
+
+@dataclass
+class PrefixCache:
+    """The prefilled prefix: per-layer K/V ([B, num_kv_heads, P, head_dim] each), its flags and next position."""
+
+    kv: list[KV]
+    pad: torch.Tensor  # [B, P] bool, True = padding
+    ar: torch.Tensor  # [B, P] bool (all False: the prefix is bidirectional)
+    next_pos: torch.Tensor  # [B] int64: RoPE position of the first token after the prefix
+    state_ids: torch.Tensor  # [B, block_len], for the Block-AR first input
+
+
+@dataclass
+class DecodeResult:
+    plans: list[Plan]
+    ids: list[list[int]]  # per sample: plan token ids up to and including the terminal block (if any)
+    passes: int  # serial backbone passes, prefill included
+    pass_times_s: list[float]  # wall time of every pass (prefill first), s
+    logits: list[torch.Tensor] = field(default_factory=list)  # per pass after prefill: raw logits of its slots
+    raw_ids: torch.Tensor | None = None  # [B, T] the lockstep batch sequence before per-sample truncation
+
+
+class PlannerModel(nn.Module):
+    def __init__(self, cfg: WayvlaConfig, tokenizer: WaypointTokenizer, text_tokenizer=None):
+        super().__init__()
+        if tokenizer.vocab_size != cfg.backbone.vocab_size:
+            raise ValueError(
+                f"waypoint tokenizer vocab_size {tokenizer.vocab_size} != backbone vocab_size {cfg.backbone.vocab_size}"
+            )
+        if tokenizer.profile.name != cfg.profile:
+            raise ValueError(f"tokenizer profile {tokenizer.profile.name!r} != config profile {cfg.profile!r}")
+        if text_tokenizer is None:
+            if cfg.backbone.vocab_size != OWN_VOCAB:
+                raise ValueError(
+                    f"config {cfg.name!r} uses a {cfg.backbone.vocab_size}-id vocabulary: pass its instruction "
+                    "tokenizer (e.g. PaliGemma's SentencePiece model, a local file) as text_tokenizer"
+                )
+            text_tokenizer = ByteTokenizer(cfg.max_text_len)
+        self.cfg = cfg
+        self.tok = tokenizer
+        self.text_tokenizer = text_tokenizer
+        self.profile = get_profile(cfg.profile)
+        self.L = self.profile.block_len
+        self.M = self.profile.max_blocks
+        W = cfg.backbone.width
+        self.vision = VisionEncoder(cfg.vision, W)
+        self.backbone = Gemma(cfg.backbone)
+        # Block-AR first-block query: added to the current-state block through a zero-initialized gate.
+        self.first_query = nn.Parameter(torch.randn(self.L, W))  # unit scale, like the sqrt(W)-scaled embeddings
+        self.first_query_gate = nn.Parameter(torch.zeros(W))
+        fam = tokenizer.slot_families()
+        self.families = fam
+        bias = torch.zeros(self.L, cfg.backbone.vocab_size)
+        bias.masked_fill_(~torch.from_numpy(tokenizer.family_masks()), float("-inf"))
+        self.register_buffer("slot_bias", bias, persistent=False)  # [L, V]: 0 where allowed, -inf elsewhere
+        self.value_pos = [i for i, f in enumerate(fam) if f in ("value", "gripper", "duration")]
+        self.readout = {f: [i for i, g in enumerate(fam) if g == f] for f in ("value", "gripper", "duration")}
+        self.register_buffer("value_slot", torch.tensor([f in ("value", "gripper", "duration") for f in fam]),
+                             persistent=False)
+
+    # --- inputs -------------------------------------------------------------------------------------------
+    def prepare(self, observations: Sequence[Observation]) -> PrefixInputs:
+        """Observations -> prefix tensors (images resized and normalized, instruction and state tokenized)."""
+        cams, size, p = self.cfg.cameras, self.cfg.image_size, self.profile
+        imgs, text, tpad, state = [], [], [], []
+        for o in observations:
+            missing = [c for c in cams if c not in o.images]
+            if missing:
+                raise ValueError(f"observation lacks camera(s) {missing}; this model is fed by {list(cams)}")
+            imgs.append(torch.stack([preprocess_image(o.images[c], size) for c in cams]))
+            ids, pad = self.text_tokenizer.encode(o.instruction)
+            text.append(torch.as_tensor(ids))
+            tpad.append(torch.as_tensor(pad))
+            s = np.asarray(o.state, dtype=np.float64).reshape(-1)
+            if s.shape[0] != p.action_dim:
+                raise ValueError(f"state has {s.shape[0]} entries; profile {p.name!r} needs {p.action_dim}")
+            closed = p.gripper_closed(s[p.n_config :])
+            state.append(torch.tensor(self.tok.state_block(s, closed)))
+        images = torch.stack(imgs)
+        return PrefixInputs(
+            images=images,
+            image_pad=torch.zeros(images.shape[:2], dtype=torch.bool),
+            text_ids=torch.stack(text).long(),
+            text_pad=torch.stack(tpad).bool(),
+            state_ids=torch.stack(state).long(),
+        )
+
+    def embed_prefix(self, x: PrefixInputs) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> (embeds [B, P, W], pad [B, P]). Image tokens unscaled, text and state ids x sqrt(width)."""
+        B, n_cam = x.images.shape[:2]
+        img = self.vision(x.images.flatten(0, 1)).reshape(B, -1, self.cfg.backbone.width)  # [B, n_cam*N, W]
+        img_pad = x.image_pad[:, :, None].expand(B, n_cam, self.cfg.vision.num_tokens).reshape(B, -1)
+        emb = torch.cat([img, self.backbone.embed(x.text_ids), self.backbone.embed(x.state_ids)], dim=1)
+        pad = torch.cat([img_pad, x.text_pad, torch.zeros_like(x.state_ids, dtype=torch.bool)], dim=1)
+        return emb, pad
+
+    def first_block_input(self, state_ids: torch.Tensor) -> torch.Tensor:
+        """The Block-AR input at block 0: the state block's embeddings + gate * learned query. [B, L, W]."""
+        return self.backbone.embed(state_ids) + self.first_query_gate * self.first_query
+
+    # --- prefill ------------------------------------------------------------------------------------------
+    def prefill(self, x: PrefixInputs) -> PrefixCache:
+        """One bidirectional pass over the prefix; returns its per-layer K/V (also what the expert attends to)."""
+        emb, pad = self.embed_prefix(x)
+        ar = torch.zeros_like(pad)
+        pos = torch.cumsum(~pad, dim=1) - 1
+        _, kv = self.backbone(emb, pos, masks.make_attn_mask(ar, pad))
+        return PrefixCache(kv=kv, pad=pad, ar=ar, next_pos=(~pad).sum(1), state_ids=x.state_ids)
+
+    prefix_kv = prefill  # the name the expert uses: the cached prefix K/V
+
+    # --- shared helpers -----------------------------------------------------------------------------------
+    def _masked(self, logits: torch.Tensor, slot: int | Sequence[int]) -> torch.Tensor:
+        return logits.float() + self.slot_bias[slot]
+
+    @staticmethod
+    def _select(masked: torch.Tensor, temperature: float, generator: torch.Generator | None) -> torch.Tensor:
+        if temperature <= 0.0:
+            return masked.argmax(-1)
+        probs = F.softmax(masked / temperature, dim=-1)
+        flat = torch.multinomial(probs.reshape(-1, probs.shape[-1]), 1, generator=generator)
+        return flat.reshape(probs.shape[:-1])
+
+    def _to_plans(self, ids: torch.Tensor, decoder: str, passes: int, times: list[float]) -> DecodeResult:
+        plans, out = [], []
+        for row in ids.tolist():
+            n = len(row) // self.L
+            for k in range(n):  # cut after the first terminal block
+                if row[k * self.L + self.L - 1] == int(self.tok.duration_ids[END_CODE]):
+                    n = k + 1
+                    break
+            row = row[: n * self.L]
+            wps, ends = self.tok.decode_plan(row)
+            plans.append(Plan(wps, ends, decoder=decoder, backbone_passes=passes, pass_times_s=list(times)))
+            out.append(row)
+        return DecodeResult(plans=plans, ids=out, passes=passes, pass_times_s=list(times))
+
+    def _check_decoder(self, decoder: str) -> None:
+        if decoder not in DECODERS:
+            raise ValueError(f"decoder must be one of {DECODERS}, got {decoder!r}")
+
+    # --- Token-AR -----------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def decode_token_ar(
+        self,
+        x: PrefixInputs,
+        temperature: float = 0.0,
+        generator: torch.Generator | None = None,
+        max_blocks: int | None = None,
+        keep_logits: bool = False,
+    ) -> DecodeResult:
+        M = self.M if max_blocks is None else max_blocks
+        times: list[float] = []
+        t0 = time.perf_counter()
+        cache = self.prefill(x)
+        times.append(time.perf_counter() - t0)
+        B = x.batch
+        dev = cache.pad.device
+        kv, ar_all, pad_all = cache.kv, cache.ar, cache.pad
+        pos = cache.next_pos.clone()
+        # seq: every plan token so far (decoded and structural); seq[:, fed:] is the next pass's input
+        seq = torch.full((B, 1), self.tok.WP_ID, dtype=torch.long, device=dev)
+        fed = 0
+        done = torch.zeros(B, dtype=torch.bool, device=dev)
+        logits_kept: list[torch.Tensor] = []
+        end_id = int(self.tok.duration_ids[END_CODE])
+        dur = torch.full((B, 1), self.tok.DUR_ID, dtype=torch.long, device=dev)
+        wp = torch.full((B, 1), self.tok.WP_ID, dtype=torch.long, device=dev)
+        for _ in range(M):
+            for j in range(1, self.L):
+                if self.families[j] == "dur":  # structural: joins the next pass's input, no pass of its own
+                    seq = torch.cat([seq, dur], 1)
+                    continue
+                t0 = time.perf_counter()
+                pending = seq[:, fed:]
+                n = pending.shape[1]
+                ar_all = torch.cat([ar_all, torch.ones(B, n, dtype=torch.bool, device=dev)], 1)
+                pad_all = torch.cat([pad_all, torch.zeros(B, n, dtype=torch.bool, device=dev)], 1)
+                p = pos[:, None] + torch.arange(n, device=dev)
+                h, kv = self.backbone(self.backbone.embed(pending), p, masks.cached_mask(ar_all, pad_all, n), kv)
+                pos, fed = pos + n, seq.shape[1]
+                logits = self.backbone.logits(h[:, -1])  # [B, V]
+                tok = self._select(self._masked(logits, j), temperature, generator)
+                seq = torch.cat([seq, tok[:, None]], 1)
+                times.append(time.perf_counter() - t0)
+                if keep_logits:
+                    logits_kept.append(logits)
+            done |= seq[:, -1] == end_id
+            if bool(done.all()):
+                break
+            seq = torch.cat([seq, wp], 1)
+        K = seq.shape[1] // self.L
+        res = self._to_plans(seq[:, : K * self.L], "token_ar", len(times), times)
+        res.logits, res.raw_ids = logits_kept, seq[:, : K * self.L]
+        return res
+
+    # --- Block-AR -----------------------------------------------------------------------------------------
+    def _block_readout(self, h: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Three LM-head calls on one block's hidden states [B, L, W] -> raw logits per family [B, n_slots, V]."""
+        return {f: self.backbone.logits(h[:, idx]) for f, idx in self.readout.items()}
+
+    @torch.no_grad()
+    def decode_block_ar(
+        self,
+        x: PrefixInputs,
+        temperature: float = 0.0,
+        generator: torch.Generator | None = None,
+        max_blocks: int | None = None,
+        keep_logits: bool = False,
+    ) -> DecodeResult:
+        M = self.M if max_blocks is None else max_blocks
+        L = self.L
+        times: list[float] = []
+        t0 = time.perf_counter()
+        cache = self.prefill(x)
+        times.append(time.perf_counter() - t0)
+        B = x.batch
+        dev = cache.pad.device
+        kv, ar_all, pad_all = cache.kv, cache.ar, cache.pad
+        pos = cache.next_pos.clone()
+        block_flags = masks.block_ar(B, 1, L, dev)
+        inp = self.first_block_input(cache.state_ids)
+        blocks: list[torch.Tensor] = []
+        done = torch.zeros(B, dtype=torch.bool, device=dev)
+        logits_kept: list[torch.Tensor] = []
+        skeleton = torch.full((B, L), self.tok.WP_ID, dtype=torch.long, device=dev)
+        skeleton[:, [i for i, f in enumerate(self.families) if f == "dur"]] = self.tok.DUR_ID
+        end_id = int(self.tok.duration_ids[END_CODE])
+        for _ in range(M):
+            t0 = time.perf_counter()
+            ar_all = torch.cat([ar_all, block_flags], 1)
+            pad_all = torch.cat([pad_all, torch.zeros(B, L, dtype=torch.bool, device=dev)], 1)
+            p = pos[:, None] + torch.arange(L, device=dev)
+            h, kv = self.backbone(inp, p, masks.cached_mask(ar_all, pad_all, L), kv)
+            pos = pos + L
+            ids = skeleton.clone()
+            raw = self._block_readout(h)
+            for f, idx in self.readout.items():
+                ids[:, idx] = self._select(self._masked(raw[f], idx), temperature, generator)
+            times.append(time.perf_counter() - t0)
+            if keep_logits:
+                logits_kept.append(torch.cat([raw[f] for f in self.readout], 1))
+            blocks.append(ids)
+            done |= ids[:, -1] == end_id
+            if bool(done.all()):
+                break
+            inp = self.backbone.embed(ids)
+        res = self._to_plans(torch.cat(blocks, 1), "block_ar", len(times), times)
+        res.logits, res.raw_ids = logits_kept, torch.cat(blocks, 1)
+        return res
+
+    def decode(self, x: PrefixInputs, decoder: str = "block_ar", **kw) -> DecodeResult:
+        self._check_decoder(decoder)
+        return (self.decode_block_ar if decoder == "block_ar" else self.decode_token_ar)(x, **kw)
+
+    # --- full-sequence (training / reference) forwards ----------------------------------------------------
+    def _full_forward(self, x: PrefixInputs, plan_emb: torch.Tensor, plan_ar: torch.Tensor, plan_pad: torch.Tensor):
+        pre, pre_pad = self.embed_prefix(x)
+        emb = torch.cat([pre, plan_emb], 1)
+        pad = torch.cat([pre_pad, plan_pad], 1)
+        ar = torch.cat([torch.zeros_like(pre_pad), plan_ar], 1)
+        pos = torch.cumsum(~pad, 1) - 1
+        h, _ = self.backbone(emb, pos, masks.make_attn_mask(ar, pad))
+        return h[:, pre.shape[1] :]  # hidden of the plan positions
+
+    def token_ar_hidden(self, x: PrefixInputs, plan_ids: torch.Tensor, plan_pad: torch.Tensor) -> torch.Tensor:
+        """Uncached Token-AR forward: hidden at plan position t predicts plan token t + 1. [B, T, W]."""
+        B, T = plan_ids.shape
+        return self._full_forward(x, self.backbone.embed(plan_ids), masks.token_ar(B, T, plan_ids.device), plan_pad)
+
+    def block_ar_hidden(self, x: PrefixInputs, plan_ids: torch.Tensor, plan_pad: torch.Tensor) -> torch.Tensor:
+        """Uncached Block-AR forward: hidden of input block k (= plan block k - 1, or the first query) predicts
+        plan block k at the same slot. plan_ids [B, K*L] -> [B, K*L, W]."""
+        B, T = plan_ids.shape
+        L = self.L
+        if T % L:
+            raise ValueError(f"Block-AR targets must be whole blocks of {L} ids, got length {T}")
+        first = self.first_block_input(x.state_ids)
+        emb = torch.cat([first, self.backbone.embed(plan_ids[:, : T - L])], 1)
+        in_pad = torch.cat([torch.zeros_like(plan_pad[:, :L]), plan_pad[:, : T - L]], 1)
+        return self._full_forward(x, emb, masks.block_ar(B, T // L, L, plan_ids.device), in_pad)
+
+    def loss(self, x: PrefixInputs, plan_ids: torch.Tensor, plan_pad: torch.Tensor, decoder: str) -> torch.Tensor:
+        """Cross-entropy over the value slots (config, gripper, duration) of the targets, logits masked to each
+        slot's family. Both decoders take the same targets: plan_ids [B, K*L] whole blocks, plan_pad True where
+        a sample has fewer blocks."""
+        self._check_decoder(decoder)
+        B, T = plan_ids.shape
+        L = self.L
+        slot = torch.arange(T, device=plan_ids.device) % L  # block position of every target
+        if decoder == "token_ar":
+            h = self.token_ar_hidden(x, plan_ids, plan_pad)[:, :-1]  # position t predicts t + 1
+            tgt, tslot, tpad = plan_ids[:, 1:], slot[1:], plan_pad[:, 1:]
+        else:
+            h = self.block_ar_hidden(x, plan_ids, plan_pad)
+            tgt, tslot, tpad = plan_ids, slot, plan_pad
+        keep = self.value_slot[tslot][None, :] & ~tpad  # [B, T']
+        logits = self.backbone.logits(h[keep]).float() + self.slot_bias[tslot.expand(B, -1)[keep]]
+        return F.cross_entropy(logits, tgt[keep])
+
+    # --- targets ------------------------------------------------------------------------------------------
+    def targets(self, plans: Sequence[Sequence[int]]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Plan id lists (whole blocks, <= M) -> (ids [B, K*L], pad [B, K*L]) padded to the longest plan."""
+        L = self.L
+        for i, p in enumerate(plans):
+            if len(p) == 0 or len(p) % L or len(p) // L > self.M:
+                raise ValueError(f"plan {i} has {len(p)} ids; it needs 1..{self.M} whole blocks of {L} ids")
+        T = max(len(p) for p in plans)
+        ids = torch.full((len(plans), T), self.tok.WP_ID, dtype=torch.long)
+        pad = torch.ones(len(plans), T, dtype=torch.bool)
+        for i, p in enumerate(plans):
+            ids[i, : len(p)] = torch.tensor(p)
+            pad[i, : len(p)] = False
+        return ids, pad
+
+
+def num_params(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
