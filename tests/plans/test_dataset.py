@@ -45,6 +45,8 @@ def test_expert_examples_and_sigma(demo_dir: Path):
     assert ex["waypoint_q"].shape == (14,) and ex["waypoint_gripper"].shape == (2,)
     np.testing.assert_allclose(ex["actions"][ex["duration"] - 1, :14], ex["waypoint_q"])
     assert ds.sigma_delta.shape == (14,) and np.all(ds.sigma_delta >= 1e-3)
+    assert ds.action_stats.dim == 16 and ds.stats.dim == 14
+    np.testing.assert_array_equal(ds.stats.q99, ds.action_stats.q99[:14])
     b = collate([ds[i] for i in range(4)])
     assert b["kind"] == "expert" and b["images"].shape == (4, 3, 16, 16, 3) and b["images"].dtype == torch.uint8
     assert b["duration"].dtype == torch.int64 and b["action_mask"].dtype == torch.bool

@@ -167,3 +167,25 @@ def test_sigma_delta_formula():
     assert sigma_delta(segs, stats)[3] == 1e-3
     with pytest.raises(ValueError, match="at least one"):
         sigma_delta([], stats)
+
+
+def test_loads_bags_written_by_the_sim_bridge_writer(tmp_path: Path):
+    """The sim bridge's EpisodeBagWriter (what wayvla-sim-demos records) reads back step for step."""
+    from wayvla_sim_bridge.bagio import EpisodeBagWriter, EpisodeInfo, write_episode_json
+
+    path = tmp_path / "pepper_swap_0007"
+    cmds = synthetic_commands(40, 7)
+    with EpisodeBagWriter(path, NAMES) as w:
+        w.write_instruction(0.0, "swap the peppers")
+        for k in range(40):
+            t = k / 30
+            w.write_joint_state(t, cmds[max(k - 1, 0)], np.zeros(16))
+            if k % 3 == 0:
+                w.write_image(t, "external", np.full((24, 32, 3), (k * 5) % 250, np.uint8))
+            w.write_command(t + 1e-4, cmds[k])
+    write_episode_json(path, EpisodeInfo("pepper_swap", 7, True, "swap the peppers", 30.0, 40))
+    ep = load_episode(path)
+    assert (ep.task, ep.seed, ep.instruction, ep.n_steps) == ("pepper_swap", 7, "swap the peppers", 40)
+    np.testing.assert_allclose(ep.actions, cmds)
+    np.testing.assert_allclose(ep.state[5], cmds[4])
+    assert ep.camera_names == ("external",) and ep.image_index["external"][7] == 2

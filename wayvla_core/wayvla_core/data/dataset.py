@@ -162,12 +162,15 @@ class DemoDataset(Dataset):
         self.camera_names = cams.pop()
         self.frames = [episode_waypoint_frames(e.episode, self.profile, eta) for e in self.episodes]
         self.index = [(k, i) for k, f in enumerate(self.frames) for i in range(len(f))]
-        self.tokenizer = tokenizer or WaypointTokenizer(
-            self.profile, norm_stats_from_episodes([e.episode for e in self.episodes]), vocab_size=vocab_size)
+        # Quantile stats over the whole action vector (the expert normalizes actions with them); the tokenizer
+        # bins only the configuration part. A given tokenizer keeps its own (checkpointed) statistics.
+        self.action_stats = norm_stats_from_episodes([e.episode for e in self.episodes])
+        self.tokenizer = tokenizer or WaypointTokenizer(self.profile, self.action_stats, vocab_size=vocab_size)
         self._sigma: np.ndarray | None = None
 
     @property
     def stats(self) -> NormStats:
+        """The tokenizer's configuration statistics (n_config,)."""
         return self.tokenizer.stats
 
     @property
