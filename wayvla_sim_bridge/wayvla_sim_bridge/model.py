@@ -86,7 +86,7 @@ def _arm_xml(mount: robot.ArmMount) -> str:
         f'<geom name="{s}_palm" type="box" size="{_f((px, py, (g.palm_length - 0.016) / 2))}" '
         f'pos="0 0 {0.016 + (g.palm_length - 0.016) / 2}" class="dark" {ROBOT}/>',
         f'<site name="{s}_tcp" pos="0 0 {g.tcp_offset}" size="0.006" rgba="1 0 1 0.5" group="3"/>',
-        f'<camera name="{s}_wrist" pos="-0.07 0 -0.01" xyaxes="{_f(_wrist_xyaxes(g))}" fovy="75"/>',
+        f'<camera name="{s}_wrist" pos="-0.1 0 0" xyaxes="{_f(_wrist_xyaxes(g))}" fovy="75"/>',
     ]
     for k, sign in (("a", 1), ("b", -1)):
         out += [
@@ -105,9 +105,9 @@ def _arm_xml(mount: robot.ArmMount) -> str:
 
 
 def _wrist_xyaxes(g: robot.Gripper) -> np.ndarray:
-    # in the gripper frame: camera behind the palm (-x), looking down the fingers at a point past the TCP,
-    # image "up" = +x of the gripper
-    return look_at_xyaxes((-0.07, 0.0, -0.01), (0.0, 0.0, g.tcp_offset + 0.2), up=(1.0, 0.0, 0.0))
+    # in the gripper frame: camera 10 cm off the tool axis (-x), looking along the fingers (tilted 13 deg towards
+    # them, so the fingertips and part of the palm show at the top of the image); image "up" = +x of the gripper
+    return look_at_xyaxes((-0.1, 0.0, 0.0), (-0.03, 0.0, 0.3), up=(1.0, 0.0, 0.0))
 
 
 def _actuators_xml() -> str:

@@ -62,12 +62,15 @@ def natural_yaw(side: str, pos) -> float:
 
 
 def pick_place(side: str, obj_pos, obj_yaw: float, sym: float, grasp_z: float, place_pos, place_yaw: float | None,
-               place_sym: float, release_z: float, carry_z: float = CARRY_Z, park=None) -> list[ArmKey]:
+               place_sym: float, release_z: float, carry_z: float = CARRY_Z, park=None,
+               grasp_ref_yaw: float | None = None) -> list[ArmKey]:
     """Keyframes of one pick-and-place. ``sym``: the object's grasp symmetry period about z (pi for a bar, pi/2 for
     a cube, small for a cylinder); grasp closes across the object's local x axis rotated by pi/2.
-    ``place_yaw`` None = any orientation (use the natural one). ``park``: (pos) to hold at before placing."""
+    ``place_yaw`` None = any orientation (use the natural one). ``park``: (pos) to hold at before placing.
+    ``grasp_ref_yaw``: preferred closing direction (default: the arm's natural one)."""
     obj_pos = np.asarray(obj_pos, float)
-    g_yaw = _wrap_near(obj_yaw + np.pi / 2, natural_yaw(side, obj_pos), sym)
+    ref = natural_yaw(side, obj_pos) if grasp_ref_yaw is None else grasp_ref_yaw
+    g_yaw = _wrap_near(obj_yaw + np.pi / 2, ref, sym)
     above = np.array([obj_pos[0], obj_pos[1], grasp_z + 0.12])
     grasp = np.array([obj_pos[0], obj_pos[1], grasp_z])
     lift = np.array([obj_pos[0], obj_pos[1], carry_z])
@@ -243,11 +246,12 @@ def _plan_shelf(sim, q0, g0) -> list[Key]:
     lc, rc = (a, b) if lay["cells"][a][1] > lay["cells"][b][1] else (b, a)
     plans = {}
     release = t.shelf_height + 0.022 + 0.032 + 0.013  # block bottom ~3 cm above the board
-    carry = 0.24
+    carry = 0.21
     for side, c in (("left", lc), ("right", rc)):
         p = t.body_pos(d, f"{c}_block")
+        # close along y (sideways) so the open pads do not reach towards the shelf in front of the blocks
         plans[side] = pick_place(side, p, t.body_yaw(d, f"{c}_block"), np.pi / 2, 0.035,
-                                 lay["cells"][c], None, np.pi / 2, release, carry_z=carry)
+                                 lay["cells"][c], None, np.pi / 2, release, carry_z=carry, grasp_ref_yaw=np.pi / 2)
     pl, pr = t.body_pos(d, f"{lc}_block"), t.body_pos(d, f"{rc}_block")
     if pl[1] > pr[1] - 0.02:  # no crossing: both arms work at once
         L = solve_arm("left", plans["left"] + home_keys("left"), q0)

@@ -240,7 +240,7 @@ class ShelfPlacement(Task):
     instruction: str = "put each block on the shelf compartment of the same color"
     step_budget: int = 900
     eval_seeds: tuple[int, ...] = tuple(range(3000, 3050))
-    cell_half: tuple[float, float] = (0.06, 0.06)  # compartment half-extents (x, y), m
+    cell_half: tuple[float, float] = (0.05, 0.06)  # compartment half-extents (x, y), m
     cell_pitch: float = 0.13
     shelf_height: float = 0.08  # board top, m
     block_colors: tuple[str, ...] = ("red", "green", "blue")
@@ -263,13 +263,13 @@ class ShelfPlacement(Task):
         return "\n".join([shelf, *blocks])
 
     def randomize(self, model, data, rng) -> None:
-        shelf = np.array([rng.uniform(-0.04, -0.01), rng.uniform(-0.015, 0.015)])
+        shelf = np.array([rng.uniform(-0.01, 0.02), rng.uniform(-0.015, 0.015)])
         self.place_mocap(model, data, "shelf", shelf)
         cell_colors = list(rng.permutation(self.block_colors))  # cell 0 = +y (left) .. cell 2 = -y (right)
         for i, c in enumerate(cell_colors):
             model.geom_rgba[model.geom(f"shelf_patch_{i}").id] = np.array(COLORS[c].split(), float)
         active = list(rng.choice(self.block_colors, size=2, replace=False))  # the third block is a distractor
-        pts = _sample_apart(rng, [(-0.26, -0.14, -0.15, 0.15)] * 3, min_dist=0.09)
+        pts = _sample_apart(rng, [(-0.23, -0.15, -0.15, 0.15)] * 3, min_dist=0.09)
         cells = {c: shelf + np.array([0.0, (1 - i) * self.cell_pitch]) for i, c in enumerate(cell_colors)}
         for c, p in zip(self.block_colors, pts, strict=True):
             self.place_free(model, data, f"{c}_block", p, 0.022, rng.uniform(-np.pi / 4, np.pi / 4))
