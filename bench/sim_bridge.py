@@ -129,8 +129,11 @@ def bench_node(seconds: float, image_size: int) -> None:
     for c in CAMERAS:
         print(f"node_camera_rate_{c}: {np.median(cam_hz[c]):.1f} Hz {spread(cam_hz[c])}")
     print(f"node_joint_state_rate: {np.median(js_hz):.1f} Hz {spread(js_hz)}")
-    print(f"node_real_time_factor_3cams_10hz_{image_size}px: {np.median(rtf):.3f} x {spread(rtf, '.3f')} "
-          f"(1 s windows over {seconds:.0f} s)")
+    sel = (wall >= t_start) & (wall < t_start + seconds)
+    overall = (stamp[sel][-1] - stamp[sel][0]) / (wall[sel][-1] - wall[sel][0])
+    print(f"node_real_time_factor_1s_windows: {np.median(rtf):.3f} x {spread(rtf, '.3f')}")
+    print(f"node_real_time_factor_3cams_10hz_{image_size}px: {overall:.3f} x (simulated / wall-clock seconds over "
+          f"{seconds:.0f} s, from /joint_states stamps at the subscriber)")
 
 
 def main() -> None:

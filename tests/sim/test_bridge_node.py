@@ -193,3 +193,46 @@ def test_sigint_exits_zero_within_two_seconds(bridge: tuple[Probe, NodeProcess])
     log = proc.log_path.read_text(errors="replace")  # stop() closed the log handle
     assert rc == 0 and seconds < 2.0, f"exit {rc} after {seconds:.2f} s\n{log}"
     assert "Traceback" not in log, log
+
+
+def test_sim_clock_real_time_factor_and_camera_subset(tmp_path: Path) -> None:
+    """publish_clock: /clock and header stamps are simulated time; real_time_factor 2 runs twice as fast;
+    `cameras` picks the published cameras and `camera_rate_hz` their rate."""
+    from rosgraph_msgs.msg import Clock
+
+    with ros_test_node("bridge_clock_probe") as (node, env):
+        proc = NodeProcess("wayvla_sim_bridge", "sim_bridge",
+                           ["--ros-args", "-p", "publish_clock:=true", "-p", "real_time_factor:=2.0",
+                            "-p", "cameras:=[external]", "-p", "camera_rate_hz:=5.0", "-p", "image_size:=32"],
+                           env, tmp_path / "bridge.log")
+        probe = Probe(node)
+        clocks: list[tuple[float, float]] = []
+        node.create_subscription(Clock, "/clock", lambda m: clocks.append(
+            (time.monotonic(), m.clock.sec + m.clock.nanosec * 1e-9)), SENSOR)
+        try:
+            assert spin_until(node, lambda: len(clocks) > 10 and probe.images["external"], timeout=60), proc.output()
+            t0 = time.monotonic()
+            probe.spin(2.0)
+            window = [(w, s) for w, s in clocks if w > t0]
+            rtf = (window[-1][1] - window[0][1]) / (window[-1][0] - window[0][0])
+            assert 1.5 < rtf < 2.3, f"real-time factor {rtf:.2f}, want 2"
+            js = probe.joint_states[-1][1]
+            assert abs(js.header.stamp.sec + js.header.stamp.nanosec * 1e-9 - clocks[-1][1]) < 0.5  # sim stamps
+            frames = [m for t, m in probe.images["external"] if t > t0]
+            assert 14 <= len(frames) <= 26, f"{len(frames)} frames in 2 s at 5 Hz x factor 2"
+            assert frames[-1].width == 32
+            assert not probe.images["left_wrist"] and not probe.images["right_wrist"]
+        finally:
+            proc.kill()
+
+
+@pytest.mark.parametrize(("arg", "says"), [("cameras:=[top]", "cameras"), ("task:=stack_cups", "task")])
+def test_bad_parameter_exits_2_naming_it(tmp_path: Path, arg: str, says: str) -> None:
+    with ros_test_node("bridge_param_probe") as (_, env):
+        proc = NodeProcess("wayvla_sim_bridge", "sim_bridge", ["--ros-args", "-p", arg], env, tmp_path / "b.log")
+        try:
+            rc = proc.proc.wait(timeout=60)
+        finally:
+            proc.kill()
+        log = proc.log_path.read_text(errors="replace")
+        assert rc == 2 and f"parameter '{says}'" in log, log

@@ -25,8 +25,8 @@ class ConversionError(ValueError):
 
 
 def stamp_from_seconds(t: float) -> Time:
-    sec = math.floor(t)
-    return Time(sec=int(sec), nanosec=min(int(round((t - sec) * 1e9)), 999_999_999))
+    sec, nanosec = divmod(int(round(t * 1e9)), 1_000_000_000)
+    return Time(sec=sec, nanosec=nanosec)
 
 
 def seconds_from_stamp(stamp: Time) -> float:

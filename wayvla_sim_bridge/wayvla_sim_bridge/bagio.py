@@ -10,7 +10,6 @@ Stamps are simulated time: in the headers and as the bag's receive timestamps.
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -104,9 +103,8 @@ class EpisodeBagWriter:
 
     # ---------------------------------------------------------------- message builders
     def _header(self, t: float, frame_id: str = ""):  # noqa: ANN202 - rosbags dataclass
-        sec = math.floor(t)
-        stamp = self.ts.types["builtin_interfaces/msg/Time"](sec=int(sec), nanosec=min(int(round((t - sec) * 1e9)),
-                                                                                       999_999_999))
+        sec, nanosec = divmod(_ns(t), 1_000_000_000)
+        stamp = self.ts.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
         return self.ts.types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
 
     def _write(self, topic: str, t: float, msg: object) -> None:
