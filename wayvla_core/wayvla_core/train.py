@@ -1,0 +1,378 @@
+"""`wayvla-train`: joint training of the planner and the action expert (paper §4.4).
+
+    wayvla-train --config small --data data/demos --out ckpt/small [--decoder block_ar|token_ar]
+                 [--conditioning suffix|naive|ngm] [--steps N] [--batch-planner 80 --batch-expert 80]
+                 [--knowledge-insulation] [--lora-rank 16] [--seed 0] [--resume]
+    torchrun --nproc_per_node 2 -m wayvla_core.train ...      (DDP; gloo on CPU, nccl on GPUs)
+
+Every step takes a batch of planner windows and one of expert segments (global sizes, split over ranks) and
+minimizes CE + λ·FM (λ = 1.7) with AdamW, linear warm-up then cosine decay, and gradient clipping. Held-out
+episodes give a validation loss every --val-every steps. The output directory is a checkpoint
+(model.safetensors + config.json, loadable by wayvla_core.policy) that is rewritten every --save-every steps,
+plus train_state.pt (optimizer, schedule, step, RNG) for --resume, train_log.jsonl and losses.png.
+LoRA (peft, rank 16 by default for the pi05 config) wraps every linear layer of the vision encoder, backbone and
+expert; the new NGM route and the Block-AR query are trained in full. Saved weights are LoRA-merged.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from tqdm import tqdm
+
+from wayvla_core.checkpoint import default_metadata, load_checkpoint, load_into, save_checkpoint
+from wayvla_core.models.configs import config_names, get_config
+from wayvla_core.models.ngm import MODES
+from wayvla_core.models.planner import DECODERS
+from wayvla_core.models.vla import FM_WEIGHT, WayvlaModel, trainable_share
+from wayvla_core.profiles import profile_names
+
+STATE = "train_state.pt"
+FULLY_TRAINED = ("expert.ngm.", "expert.null_", "planner.first_query")  # new parts: no pretrained weights to adapt
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="wayvla-train", description=__doc__.split("\n")[0])
+    ap.add_argument("--config", default="small", choices=config_names())
+    ap.add_argument("--profile", default="dual_arm", choices=profile_names())
+    ap.add_argument("--data", required=True, type=Path, help="directory of demonstration episode bags")
+    ap.add_argument("--out", required=True, type=Path, help="checkpoint directory to write")
+    ap.add_argument("--decoder", default="block_ar", choices=DECODERS)
+    ap.add_argument("--conditioning", default=None, choices=MODES, help="default: the config's (ngm)")
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--batch-planner", type=int, default=80, help="planner windows per step (global)")
+    ap.add_argument("--batch-expert", type=int, default=80, help="expert segments per step (global)")
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--min-lr-ratio", type=float, default=0.1, help="cosine decay ends at lr * this")
+    ap.add_argument("--warmup", type=int, default=None, help="warm-up steps (default: 5%% of --steps)")
+    ap.add_argument("--weight-decay", type=float, default=0.01)
+    ap.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip")
+    ap.add_argument("--fm-weight", type=float, default=FM_WEIGHT, help="λ of CE + λ·FM")
+    ap.add_argument("--knowledge-insulation", action="store_true", help="no expert gradients into the backbone")
+    ap.add_argument("--lora-rank", type=int, default=None, help="LoRA rank (default: 16 for pi05, 0 = full training)")
+    ap.add_argument("--val-episodes", type=int, default=None, help="held-out episodes (default: ~10%%, at least 1)")
+    ap.add_argument("--val-every", type=int, default=100)
+    ap.add_argument("--val-batches", type=int, default=4)
+    ap.add_argument("--save-every", type=int, default=200)
+    ap.add_argument("--init", type=Path, default=None, help="start from this checkpoint's weights")
+    ap.add_argument("--fp16", action="store_true", help="store the checkpoint weights as float16")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--resume", action="store_true", help="continue from --out/train_state.pt")
+    ap.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
+    ap.add_argument("--shift-prob", type=float, default=0.1, help="±1-step observation shift of planner windows")
+    a = ap.parse_args(argv)
+    for name in ("steps", "batch_planner", "batch_expert", "val_every", "save_every"):
+        if getattr(a, name) < 1:
+            ap.error(f"--{name.replace('_', '-')} must be >= 1")
+    if a.lora_rank is not None and a.lora_rank < 0:
+        ap.error("--lora-rank must be >= 0")
+    if not a.data.is_dir():
+        ap.error(f"--data {a.data} is not a directory of episode bags")
+    return a
+
+
+# --- distributed ----------------------------------------------------------------------------------------------
+def setup_distributed(device_arg: str) -> tuple[int, int, torch.device]:
+    """(rank, world, device). torchrun sets RANK / WORLD_SIZE / LOCAL_RANK; a plain run is rank 0 of 1."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank, local = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
+    if device_arg == "auto":
+        device = torch.device(f"cuda:{local}" if torch.cuda.is_available() else "cpu")
+    else:
+        device = torch.device(device_arg)
+        if device.type == "cuda" and device.index is None:
+            device = torch.device(f"cuda:{local}")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    if world > 1:
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return rank, world, device
+
+
+# --- LoRA ---------------------------------------------------------------------------------------------------
+def apply_lora(model: WayvlaModel, rank: int) -> nn.Module:
+    """LoRA on every linear layer (vision, backbone, expert) through peft, in place; new parts train in full."""
+    from peft import LoraConfig, inject_adapter_in_model
+
+    targets = [n for n, m in model.named_modules() if isinstance(m, nn.Linear) and not n.startswith(FULLY_TRAINED)]
+    inject_adapter_in_model(LoraConfig(r=rank, lora_alpha=rank, lora_dropout=0.0, target_modules=targets), model)
+    for n, p in model.named_parameters():
+        p.requires_grad = "lora_" in n or n.startswith(FULLY_TRAINED)
+    return model
+
+
+def merged_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
+    """The plain model's state dict: LoRA deltas merged into their base weights, peft's key names undone."""
+    from peft.tuners.lora import LoraLayer
+
+    deltas = {}
+    for name, mod in model.named_modules():
+        if isinstance(mod, LoraLayer) and mod.active_adapters:
+            deltas[f"{name}.weight"] = sum(mod.get_delta_weight(a) for a in mod.active_adapters)
+    out = {}
+    for k, v in model.state_dict().items():
+        if "lora_" in k:
+            continue
+        k2 = k.replace(".base_layer.", ".")
+        out[k2] = (v + deltas[k2].to(v.dtype)) if k2 in deltas else v
+    return out
+
+
+# --- data ----------------------------------------------------------------------------------------------------
+class Data:
+    """Planner and expert datasets over the training episodes, and their held-out counterparts."""
+
+    def __init__(self, args: argparse.Namespace, cfg, show: bool):
+        from torch.utils.data import Subset
+
+        from wayvla_core.data.dataset import DemoDataset, norm_stats_from_episodes
+        from wayvla_core.data.windows import expert_segments, sigma_delta
+        from wayvla_core.tokenizer import WaypointTokenizer
+
+        kw = dict(profile=args.profile, image_size=cfg.image_size, cameras=cfg.cameras,
+                  vocab_size=cfg.backbone.vocab_size, seed=args.seed, progress=show)
+        self.planner = DemoDataset(args.data, kind="planner", shift_prob=args.shift_prob, **kw)
+        if tuple(self.planner.camera_names) != tuple(cfg.cameras):
+            raise ValueError(f"episodes under {args.data} carry cameras {self.planner.camera_names}; "
+                             f"config {cfg.name!r} needs {cfg.cameras}")
+        eps = self.planner.episodes
+        n = len(eps)
+        n_val = args.val_episodes if args.val_episodes is not None else (max(1, round(0.1 * n)) if n >= 2 else 0)
+        if n_val >= n:
+            raise ValueError(f"--val-episodes {n_val} leaves no training episode (the data has {n})")
+        order = np.random.default_rng(args.seed).permutation(n)
+        self.val_eps = sorted(int(k) for k in order[:n_val])
+        train_eps = [k for k in range(n) if k not in self.val_eps]
+        p = self.planner.profile
+        self.norm_stats = norm_stats_from_episodes([eps[k].episode for k in train_eps])
+        tok = WaypointTokenizer(p, self.norm_stats, vocab_size=cfg.backbone.vocab_size)
+        self.planner.tokenizer = tok
+        self.expert = DemoDataset(args.data, kind="expert", tokenizer=tok, **{**kw, "progress": False})
+        segs = [s for k in train_eps for s in expert_segments(eps[k].episode, p, self.planner.frames[k])]
+        self.sigma_delta = sigma_delta(segs, self.norm_stats, p.n_config)
+
+        def split(ds, keep):
+            return Subset(ds, [i for i, (k, _) in enumerate(ds.index) if (k in self.val_eps) == keep])
+
+        self.train = {"planner": split(self.planner, False), "expert": split(self.expert, False)}
+        self.val = {"planner": split(self.planner, True), "expert": split(self.expert, True)}
+        self.episode_names = [e.episode.name for e in eps]
+
+
+def batch_indices(n: int, batch: int, step: int, seed: int, rank: int, world: int) -> list[int]:
+    """This rank's share of the global batch of ``step``: epochs of seeded permutations, so a resumed run
+    draws exactly the batches it would have drawn."""
+    per_rank = max(1, batch // world)
+    start = step * per_rank * world
+    out = []
+    while len(out) < per_rank:
+        epoch, off = divmod(start + rank * per_rank + len(out), n)
+        perm = np.random.default_rng((seed, epoch)).permutation(n)
+        take = min(per_rank - len(out), n - off)
+        out += perm[off : off + take].tolist()
+    return out
+
+
+def collate_subset(ds, idx: list[int]) -> dict:
+    from wayvla_core.data.dataset import collate
+
+    return collate([ds[i] for i in idx])
+
+
+# --- schedule ------------------------------------------------------------------------------------------------
+def lr_lambda(warmup: int, total: int, min_ratio: float):
+    def f(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / max(1, warmup)
+        prog = min(1.0, (step - warmup) / max(1, total - warmup))
+        return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * prog))
+
+    return f
+
+
+@torch.no_grad()
+def validate(model: WayvlaModel, data: Data, args: argparse.Namespace) -> dict[str, float] | None:
+    if len(data.val["planner"]) == 0 or len(data.val["expert"]) == 0:
+        return None
+    was = model.training
+    model.eval()
+    gen = torch.Generator(device=model.device).manual_seed(1234)  # the same t and ε at every validation
+    ce, fm = [], []
+    for kind, losses, bs in (("planner", ce, args.batch_planner), ("expert", fm, args.batch_expert)):
+        ds = data.val[kind]
+        for b in range(args.val_batches):
+            idx = list(range(b * bs, min(len(ds), (b + 1) * bs)))
+            if not idx:
+                break
+            batch = collate_subset(ds, idx)
+            losses.append(model.planner_loss(batch, args.decoder).item() if kind == "planner"
+                          else model.expert_loss(batch, gen).item())
+    model.train(was)
+    c, f = float(np.mean(ce)), float(np.mean(fm))
+    return {"val_ce": c, "val_fm": f, "val_loss": c + model.fm_weight * f}
+
+
+def plot_losses(log: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    s = [r["step"] for r in log if "ce" in r]
+    for i, key in enumerate(("ce", "fm")):
+        ax[i].plot(s, [r[key] for r in log if "ce" in r], label="train", lw=0.8)
+        v = [r for r in log if f"val_{key}" in r]
+        if v:
+            ax[i].plot([r["step"] for r in v], [r[f"val_{key}"] for r in v], "o-", label="validation")
+        ax[i].set_title({"ce": "planner cross-entropy", "fm": "flow-matching loss"}[key])
+        ax[i].set_xlabel("step")
+        ax[i].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# --- main ----------------------------------------------------------------------------------------------------
+def train(args: argparse.Namespace) -> Path:
+    rank, world, device = setup_distributed(args.device)
+    main_proc = rank == 0
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+    cfg = get_config(args.config, args.profile)
+    if args.conditioning:
+        cfg = replace(cfg, conditioning=args.conditioning)
+    data = Data(args, cfg, show=main_proc)
+    model = WayvlaModel(cfg, data.norm_stats, data.sigma_delta, fm_weight=args.fm_weight,
+                        knowledge_insulation=args.knowledge_insulation)
+    if args.init is not None:
+        init = load_checkpoint(args.init)
+        load_into(model, init.state_dict(), source=str(args.init))
+        model.set_sigma_delta(data.sigma_delta)
+    lora = args.lora_rank if args.lora_rank is not None else (16 if args.config == "pi05" else 0)
+    if lora:
+        apply_lora(model, lora)
+    model.to(device).train()
+    torch.manual_seed(args.seed + 1000 * rank)  # same initial weights everywhere, different t and ε per rank
+    n_train, n_total = trainable_share(model)
+    if main_proc:
+        print(f"wayvla-train: {args.config}/{args.profile}, {cfg.conditioning} conditioning, {args.decoder}, "
+              f"{f'LoRA rank {lora}' if lora else 'full training'}; trainable {n_train:,} of {n_total:,} "
+              f"parameters ({100 * n_train / n_total:.2f}%); {world} process(es) on {device}; "
+              f"{len(data.train['planner'])} planner windows / {len(data.train['expert'])} expert segments "
+              f"for training, {len(data.val_eps)} held-out episode(s)", flush=True)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=args.lr, betas=(0.9, 0.95), weight_decay=args.weight_decay)
+    warmup = args.warmup if args.warmup is not None else max(1, args.steps // 20)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(warmup, args.steps, args.min_lr_ratio))
+    start, log = 0, []
+    state_file = args.out / STATE
+    if args.resume:
+        if not state_file.is_file():
+            raise FileNotFoundError(f"--resume: {state_file} does not exist (no interrupted run in {args.out})")
+        st = torch.load(state_file, map_location=device, weights_only=False)
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["optimizer"])
+        sched.load_state_dict(st["scheduler"])
+        start, log = st["step"], st["log"]
+        torch.set_rng_state(st["rng"][rank] if rank < len(st["rng"]) else st["rng"][0])
+        if main_proc:
+            print(f"wayvla-train: resumed at step {start} from {state_file}", flush=True)
+    net = model
+    if world > 1:
+        net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
+                                                  find_unused_parameters=True)
+    meta = default_metadata(data=str(args.data.resolve()), data_seed=args.seed, config=args.config,
+                            decoder=args.decoder, conditioning=cfg.conditioning, lora_rank=lora,
+                            episodes=data.episode_names, val_episodes=[data.episode_names[k] for k in data.val_eps],
+                            world_size=world, trainable_params=n_train, total_params=n_total)
+
+    def save(step: int) -> None:
+        rng = [torch.get_rng_state()]
+        if world > 1:
+            rng = [None] * world
+            dist.all_gather_object(rng, torch.get_rng_state())
+        if not main_proc:
+            return
+        args.out.mkdir(parents=True, exist_ok=True)
+        last = next((r for r in reversed(log) if "ce" in r), {})
+        val = next((r for r in reversed(log) if "val_loss" in r), {})
+        save_checkpoint(args.out, model, fp16=args.fp16, state_dict=merged_state_dict(model) if lora else None,
+                        metadata={**meta, "step": step, "train": last, "validation": val})
+        tmp = args.out / (STATE + ".tmp")
+        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                    "step": step, "log": log, "rng": rng, "args": vars(args) | {"data": str(args.data),
+                                                                               "out": str(args.out)}}, tmp)
+        tmp.replace(state_file)
+        (args.out / "train_log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in log))
+        plot_losses(log, args.out / "losses.png")
+
+    bar = tqdm(range(start, args.steps), initial=start, total=args.steps, disable=not main_proc, desc="train")
+    t0 = time.perf_counter()
+    for step in bar:
+        data.planner.set_epoch(step)  # reseeds the ±1 observation shifts
+        bp = collate_subset(data.train["planner"], batch_indices(len(data.train["planner"]), args.batch_planner,
+                                                                 step, args.seed, rank, world))
+        be = collate_subset(data.train["expert"], batch_indices(len(data.train["expert"]), args.batch_expert,
+                                                                step, args.seed + 1, rank, world))
+        out = net(bp, be, args.decoder)
+        opt.zero_grad(set_to_none=True)
+        out["loss"].backward()
+        gnorm = torch.nn.utils.clip_grad_norm_(params, args.clip)
+        opt.step()
+        sched.step()
+        rec = {"step": step + 1, "loss": out["loss"].item(), "ce": out["ce"].item(), "fm": out["fm"].item(),
+               "lr": sched.get_last_lr()[0], "grad_norm": float(gnorm), "time_s": time.perf_counter() - t0}
+        if world > 1:  # report the mean over ranks
+            t = torch.tensor([rec["loss"], rec["ce"], rec["fm"]], device=device)
+            dist.all_reduce(t)
+            rec["loss"], rec["ce"], rec["fm"] = (t / world).tolist()
+        log.append(rec)
+        if (step + 1) % args.val_every == 0 or step + 1 == args.steps:
+            v = validate(model, data, args)
+            if v:
+                log.append({"step": step + 1, **v})
+                if main_proc:
+                    tqdm.write(f"step {step + 1}: val_ce {v['val_ce']:.4f} val_fm {v['val_fm']:.4f}")
+        bar.set_postfix(ce=f"{rec['ce']:.3f}", fm=f"{rec['fm']:.3f}", lr=f"{rec['lr']:.1e}")
+        if (step + 1) % args.save_every == 0 or step + 1 == args.steps:
+            save(step + 1)
+    if start >= args.steps and main_proc:
+        print(f"wayvla-train: {args.out} already holds step {start} of {args.steps}; nothing to do", flush=True)
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    if main_proc:
+        print(f"wayvla-train: wrote {args.out}", flush=True)
+    return args.out
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        train(args)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"wayvla-train: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"wayvla-train: interrupted; continue with --resume (last save in {args.out})", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
