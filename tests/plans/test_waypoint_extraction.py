@@ -121,3 +121,17 @@ def test_bad_input():
         extract_waypoints(np.zeros((5, 3)), np.zeros((4, 1), bool), 0.01)
     with pytest.raises(ValueError, match="non-finite"):
         extract_waypoints(np.full((5, 3), np.nan), None, 0.01)
+
+
+def test_fast_segment_errors_match_the_definition():
+    from wayvla_core.waypoints import segment_errors
+
+    rng = np.random.default_rng(5)
+    x = np.cumsum(rng.normal(scale=0.05, size=(80, 14)), axis=0)
+    err = segment_errors(x, 32)
+    for s in range(0, 79, 3):
+        for L in range(1, 33):
+            if s + L > 79:
+                assert np.isinf(err[L - 1, s])
+            else:
+                assert err[L - 1, s] == pytest.approx(max_segment_error(x[s : s + L + 1], [L]), abs=1e-7)

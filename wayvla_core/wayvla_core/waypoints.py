@@ -13,7 +13,7 @@ returns a set of minimal size such that
   frame ``t - 1`` (the last frame before the change) is a keyframe, so the gripper is constant over the frames
   ``s < t <= e`` of every segment and equals the waypoint's ``g``.
 
-Gaps of 1 have zero error, so a solution always exists. Cost: O(N·D²·n) vectorized per gap length, plus an
+Gaps of 1 have zero error, so a solution always exists. Cost: O(N·D²·n) in batched Gram matrices, plus an
 O(N·D) DP; a 634 x 14 episode takes a few milliseconds (``bench/waypoint_extraction.py``).
 """
 
@@ -48,20 +48,44 @@ def _check(config: np.ndarray, gripper_closed: np.ndarray | None, eta: float, ma
     return config, gripper_closed, int(max_duration)
 
 
-def segment_errors(config: np.ndarray, max_duration: int) -> np.ndarray:
-    """err[L - 1, s] = reconstruction error of segment (s, s + L) for L = 1..D (inf where s + L >= N)."""
+def segment_errors(config: np.ndarray, max_duration: int, chunk: int = 2048) -> np.ndarray:
+    """err[L - 1, s] = reconstruction error of segment (s, s + L) for L = 1..D (inf where s + L >= N).
+
+    With y_t = x_{s+t} - x_s and m = t / L, the squared error of frame t is
+    |y_t|^2 - 2 m y_t·y_L + m^2 |y_L|^2, so one Gram matrix Y Yᵀ (D x D) per start s gives every segment
+    starting at s: O(N·D²·n) in a batched matmul instead of a Python loop over segments and frames.
+    """
     N = config.shape[0]
-    D = min(max_duration, N - 1)
-    err = np.full((max_duration, N), np.inf)
-    err[0, : N - 1] = 0.0
-    for L in range(2, D + 1):
-        S = N - L  # segments (s, s + L) for s in 0..S-1
-        m = np.arange(1, L) / L  # (L-1,) interpolation fractions of the interior frames
-        a, b = config[:S], config[L:]  # (S, n) start and end points
-        idx = np.arange(S)[:, None] + np.arange(1, L)[None, :]  # (S, L-1) interior frame indices
-        diff = config[idx] - (a[:, None, :] + m[None, :, None] * (b - a)[:, None, :])  # (S, L-1, n)
-        err[L - 1, :S] = np.sqrt(np.einsum("slk,slk->sl", diff, diff).max(axis=1))
-    return err
+    D = int(max_duration)
+    pad = np.concatenate([config, np.repeat(config[-1:], D, axis=0)])  # (N + D, n)
+    win = np.lib.stride_tricks.sliding_window_view(pad, D + 1, axis=0)  # (N, n, D + 1) view
+    i = np.arange(D)[:, None]  # interior frame t = i + 1
+    j = np.arange(D)[None, :]  # segment length L = j + 1
+    m = (i + 1) / (j + 1)  # (D, D)
+    interior = i < j
+    err = np.empty((N, D))
+    for a in range(0, N, chunk):
+        w = win[a : a + chunk]
+        Y = np.swapaxes(w[:, :, 1:] - w[:, :, :1], 1, 2)  # (S, D, n): y_{t} for t = 1..D
+        G = Y @ np.swapaxes(Y, 1, 2)  # (S, D, D)
+        diag = np.einsum("sii->si", G)  # (S, D) |y_t|^2
+        e2 = diag[:, :, None] - 2.0 * m * G + m**2 * diag[:, None, :]  # (S, i, j)
+        e2 = np.where(interior, e2, 0.0).max(axis=1)  # (S, D) max over the interior frames
+        err[a : a + chunk] = np.sqrt(np.clip(e2, 0.0, None))
+    s = np.arange(N)[:, None]
+    err[s + j + 1 > N - 1] = np.inf  # segment end beyond the last frame
+    return err.T.copy()
+
+
+def _exact_errors(config: np.ndarray, s: np.ndarray, L: np.ndarray, max_duration: int) -> np.ndarray:
+    """Direct (cancellation-free) errors of segments (s_k, s_k + L_k), vectorized over k."""
+    t = np.arange(1, max_duration)[None, :]  # (1, D-1) interior offsets
+    inside = t < L[:, None]  # (K, D-1)
+    idx = np.minimum(s[:, None] + t, config.shape[0] - 1)
+    a, b = config[s], config[s + L]  # (K, n)
+    rec = a[:, None, :] + (t / L[:, None])[:, :, None] * (b - a)[:, None, :]
+    d = np.linalg.norm(config[idx] - rec, axis=2)  # (K, D-1)
+    return np.where(inside, d, 0.0).max(axis=1, initial=0.0)
 
 
 def forced_keyframes(gripper_closed: np.ndarray) -> np.ndarray:
@@ -80,6 +104,10 @@ def extract_waypoints(
     config, gripper_closed, D = _check(config, gripper_closed, eta, max_duration)
     N = config.shape[0]
     err = segment_errors(config, D)
+    # The Gram form loses ~1e-8 absolute to cancellation: re-decide comparisons that close to eta exactly.
+    Li, si = np.nonzero(np.isfinite(err) & (np.abs(err - eta) <= 1e-6))
+    if Li.size:
+        err[Li, si] = _exact_errors(config, si, Li + 1, D)
     forced = forced_keyframes(gripper_closed)
     # A segment (s, e) may not strictly contain a forced keyframe: s >= last forced frame before e.
     last_forced = np.full(N, 0)
@@ -87,24 +115,26 @@ def extract_waypoints(
         marks = np.zeros(N, dtype=np.int64)
         marks[forced] = forced
         last_forced = np.maximum.accumulate(np.concatenate([[0], marks[:-1]]))  # largest forced f < e
-    cost = np.full(N, np.iinfo(np.int64).max // 2, dtype=np.int64)
-    cost[0] = 0
-    back = np.zeros(N, dtype=np.int64)
-    Ls = np.arange(1, D + 1)
+    # feasible[e, L - 1]: segment (e - L, e) is within eta and crosses no forced keyframe.
+    e_idx = np.arange(N)[:, None]
+    start = e_idx - np.arange(1, D + 1)[None, :]  # (N, D)
+    feasible = (start >= last_forced[:, None]) & (start >= 0)
+    feasible &= err[np.arange(D)[None, :], np.clip(start, 0, None)] <= eta
+    starts = [np.flatnonzero(row) for row in feasible]  # L - 1 of the feasible segments, nearest start first
+    cost = [0] * N
+    back = [0] * N
     for e in range(1, N):
-        s = e - Ls  # candidate starts, nearest first
-        ok = (s >= max(last_forced[e], 0)) & (s >= 0)
-        s, L = s[ok], Ls[ok]
-        ok = err[L - 1, s] <= eta
-        s = s[ok]
-        c = cost[s]
-        k = int(np.argmin(c))  # ties: the nearest start (argmin takes the first = shortest gap)
-        cost[e], back[e] = c[k] + 1, s[k]
+        best, arg = N + 1, e - 1
+        for Lm1 in starts[e].tolist():
+            c = cost[e - Lm1 - 1]
+            if c < best:  # strict: ties keep the nearest start (shortest gap)
+                best, arg = c, e - Lm1 - 1
+        cost[e], back[e] = best + 1, arg
     wps = []
     e = N - 1
     while e > 0:
         wps.append(e)
-        e = int(back[e])
+        e = back[e]
     return np.asarray(wps[::-1], dtype=np.int64)
 
 
