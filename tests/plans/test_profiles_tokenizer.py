@@ -162,3 +162,14 @@ def test_slot_masks_select_exactly_each_family():
         assert wp is None or 1 <= wp.duration <= 32
     with pytest.raises(ValueError, match="position must be in 0..9"):
         tok.slot_mask(10)
+
+
+def test_tokenizer_checkpoint_dict_round_trip():
+    import json
+
+    p, tok, _, data = _tok(vocab=5000)
+    tok2 = WaypointTokenizer.from_dict(json.loads(json.dumps(tok.to_dict())))
+    wp = Waypoint(data[3], np.array([True, False]), 9)
+    assert tok2.profile is p and tok2.vocab_size == 5000 and tok2.encode_block(wp) == tok.encode_block(wp)
+    with pytest.raises(ValueError, match="lacks"):
+        WaypointTokenizer.from_dict({"profile": "dual_arm"})

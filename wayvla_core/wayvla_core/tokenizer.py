@@ -130,6 +130,22 @@ class WaypointTokenizer:
             ["wp"] + ["value"] * profile.n_config + ["gripper"] * profile.n_gripper + ["dur", "duration"]
         )
 
+    def to_dict(self) -> dict:
+        """What a checkpoint stores to rebuild this tokenizer exactly."""
+        return {"profile": self.profile.name, "vocab_size": self.vocab_size, "n_bins": self.n_bins,
+                "stats": self.stats.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: dict, profile: RobotProfile | None = None) -> WaypointTokenizer:
+        from wayvla_core.profiles import get_profile
+
+        try:
+            prof = profile or get_profile(d["profile"])
+            return cls(prof, NormStats.from_dict(d["stats"]), vocab_size=int(d["vocab_size"]),
+                       n_bins=int(d.get("n_bins", 300)))
+        except KeyError as e:
+            raise ValueError(f"tokenizer dict lacks {e}; expected keys profile, vocab_size, stats") from None
+
     # --- values -------------------------------------------------------------------------------------------
     def encode_values(self, q: np.ndarray) -> np.ndarray:
         """(..., n_config) configuration -> (...,) bin indices 0..299 (not yet offset by ``base``)."""
