@@ -168,7 +168,12 @@ class RecorderNode(Node):
         split_ns = self.params["split_duration_s"] * 1e9
         while True:
             item = self.queue.get()
-            if item is _STOP:
+            if item is _STOP:  # the storage is closed on the thread that opened it (sqlite3 requires it)
+                if self.write_error is None:
+                    try:
+                        self.bag.close()
+                    except Exception as e:  # noqa: BLE001
+                        self.write_error = e
                 return
             if self.write_error is not None:
                 continue  # keep draining so callbacks never block; the error is reported at close
@@ -197,11 +202,6 @@ class RecorderNode(Node):
             self.destroy_subscription(sub)
         self.queue.put(_STOP)
         self.writer_thread.join()
-        if self.write_error is None:
-            try:
-                self.bag.close()
-            except Exception as e:  # noqa: BLE001
-                self.write_error = e
         total = sum(self.received.values())
         msg = (f"closed {self.bag.path}: received {total}, wrote {self.bag.total_messages} messages on "
                f"{len(self.received)} topics in {len(self.bag.parts)} file(s)")

@@ -8,6 +8,7 @@ the ament index), so a bag carries the exact text any rosbags reader needs to de
 from __future__ import annotations
 
 import importlib
+import os
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -43,14 +44,17 @@ def import_msg_class(msgtype: str) -> type:
 
 
 def package_msg_dir(pkg: str) -> Path | None:
+    """share/<pkg>/msg through the ament index; without a ROS environment, our own packages' source tree."""
     try:
         from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
-    except ImportError:  # reading bags needs no ROS; our types are then looked up next to the workspace
+    except ImportError:
+        return _workspace_msg_dir(pkg)
+    if not os.environ.get("AMENT_PREFIX_PATH"):
         return _workspace_msg_dir(pkg)
     try:
         d = Path(get_package_share_directory(pkg)) / "msg"
     except PackageNotFoundError:
-        return _workspace_msg_dir(pkg)
+        return None
     return d if d.is_dir() else None
 
 
