@@ -27,7 +27,7 @@ def urdf_string() -> str:
                   f'<joint name="{s}_mount" type="fixed"><parent link="world"/><child link="{s}_base"/>'
                   f'<origin xyz="{_v(m.xyz)}" rpy="{_v(m.rpy)}"/></joint>']
         parent = f"{s}_base"
-        for i, (j, link) in enumerate(zip(robot.AR5_5_JOINTS, robot.AR5_5_LINKS, strict=True)):
+        for i, (j, link) in enumerate(zip(robot.AR5_5_JOINTS, robot.arm_links(s), strict=True)):
             child = f"{s}_link{i + 1}"
             ixx, iyy, izz, ixy, ixz, iyz = link.inertia
             parts += [

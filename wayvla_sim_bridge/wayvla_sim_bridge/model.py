@@ -4,9 +4,10 @@ Everything kinematic or dynamic comes from the description; this file only decid
 options. Generated as XML text (readable, diffable, loadable by any MuJoCo tool: ``write_scene_xml``).
 
 Simulation choices (why):
-- ``timestep = 1/600 s``: 30 Hz control is exactly 20 physics steps; with finger pads pressing ~0.1 kg objects at
-  up to 80 N, 1.7 ms keeps contact penetration and the position servos (kp up to 3000 N m/rad on 0.4 kg m^2
-  armature) stable under ``implicitfast``; 2 ms already worked, 1/600 gives margin and an integer step count.
+- ``timestep = 1/600 s``: 30 Hz control is exactly 20 physics steps. Stability with grasped objects: pads squeeze
+  ~0.1 kg objects at up to 80 N through soft contacts, and the servos are stiff (kp up to 3000 N m/rad);
+  measured with the scripted experts on 8 seeds per task: 2 ms solved 24/24, 4 ms failed 2 of 24, so
+  1/600 s keeps a ~1.2x margin under the 2 ms that works and gives an integer step count per control step.
 - ``cone="elliptic"``, ``impratio=10``, ``condim=4`` on pads and objects (torsional friction): objects held
   by friction alone do not slip or spin out of the pads (MuJoCo's recommended settings for grasping).
 - Lights ``castshadow="false"`` and ``<quality shadowsize="0" offsamples="0"/>``: shadows and multisampling
@@ -59,7 +60,7 @@ def _arm_xml(mount: robot.ArmMount) -> str:
     g = robot.GRIPPER
     out = [f'<body name="{s}_base" pos="{_f(mount.xyz)}" quat="{_f(rpy_to_quat(mount.rpy))}">',
            f'<geom name="{s}_base_geom" type="cylinder" size="0.07 0.04" pos="0 0 0.04" class="arm" {ROBOT}/>']
-    for i, (j, link) in enumerate(zip(robot.AR5_5_JOINTS, robot.AR5_5_LINKS, strict=True)):
+    for i, (j, link) in enumerate(zip(robot.AR5_5_JOINTS, robot.arm_links(s), strict=True)):
         nxt = robot.AR5_5_JOINTS[i + 1].xyz if i + 1 < robot.ARM_DOF else robot.FLANGE_XYZ
         ixx, iyy, izz, ixy, ixz, iyz = link.inertia
         r = robot.LINK_RADII[i]

@@ -5,9 +5,9 @@ Sources
 -------
 [URDF] RokaeRobot/rokae_ros2, ``rokae_description/urdf/AR5-5_07L-W4C4A2.urdf.xacro`` (commit 9eb10d6):
        joint origins (xyz, rpy), axes, position ranges, velocity and effort limits, link masses, inertias,
-       centres of mass, and the flange ("tcp") offset of 0.097 m. Both arms use this file's numbers (the
-       07R variant exists for the right-hand mount; we model both arms with the 07L kinematics, as the
-       joint tables of the two files are what a mirrored mount would need anyway).
+       centres of mass, and the flange ("tcp") offset of 0.097 m. The right arm's link inertials come from
+       ``AR5-5_07R-W4C4A2.urdf.xacro`` (same commit): its joint table is identical to 07L's, its inertials are
+       07L's mirrored in y (and slightly different on links 3-7).
 [2F85] Robotiq 2F-85 public spec sheet figures: stroke 85 mm, grip force 20-235 N, mass ~0.9 kg,
        ~0.16 m flange-to-fingertip. The linkage is NOT modelled: see ``Gripper``.
 [APPROX] Our own choice, stated where used. Swap in the vendor's numbers where you have them.
@@ -64,7 +64,7 @@ AR5_5_JOINTS: tuple[JointSpec, ...] = (
     JointSpec((0.0, 0.0, 0.0), (0, 0, 0), (0, 1, 0), -1.0472, 1.0472, 4.1887902047863905, 19.0, 10.0, 100.0),
     JointSpec((0.0, 0.0, 0.0), (0, 0, 0), (1, 0, 0), -1.0472, 1.0472, 4.1887902047863905, 19.0, 10.0, 100.0),
 )
-AR5_5_LINKS: tuple[LinkSpec, ...] = (  # [URDF] link1..link7 (the base link has no inertial in the URDF: fixed)
+AR5_5_LINKS: tuple[LinkSpec, ...] = (  # [URDF] 07L link1..link7 (the base link has no inertial: it is fixed)
     LinkSpec(2.683, (1e-06, -0.000621, 0.167909), (0.00493673, 0.00452344, 0.00432910, 0.0000016, 0.00000198, -2e-7)),
     LinkSpec(2.3, (-2e-05, -0.003081, 0.102986), (0.01151906, 0.00993335, 0.00435237, 0.00000246, -5.5e-7, 0.00082477)),
     LinkSpec(1.862, (0.007097, -0.000659, -0.016531), (0.00519681, 0.00470446, 0.00266752, 0.00001208, 0.00035761,
@@ -78,6 +78,28 @@ AR5_5_LINKS: tuple[LinkSpec, ...] = (  # [URDF] link1..link7 (the base link has 
     LinkSpec(0.33, (-0.00277, 0.000316, 0.054881), (0.00051942, 0.00079132, 0.00045886, -5.2e-7, 0.00003721,
                                                     0.00000265)),
 )
+AR5_5_07R_LINKS: tuple[LinkSpec, ...] = (  # [URDF] 07R link1..link7 (right-hand variant, used for the right arm)
+    LinkSpec(2.683, (-1e-06, 0.000621, 0.167909), (0.00493673, 0.00452344, 0.0043291, 0.0000016, -0.00000198, 2e-7)),
+    LinkSpec(2.3, (2e-05, 0.003081, 0.102986), (0.01151906, 0.00993335, 0.00435237, 0.00000246, 5.5e-7, -0.00082477)),
+    LinkSpec(1.862, (0.007089, 0.000655, -0.016514), (0.00519617, 0.00470378, 0.00266768, -0.0000127, 0.00035675,
+                                                      -0.00003329)),
+    LinkSpec(1.234, (-0.007832, 0.004209, 0.073402), (0.00389593, 0.00308688, 0.00188378, 0.00004675, -0.00016955,
+                                                      -0.00046659)),
+    LinkSpec(1.328, (0.000268, -0.001475, -0.084143), (0.00284294, 0.00221035, 0.0018512, -0.00001276, 0.00001949,
+                                                       -0.00002134)),
+    LinkSpec(0.93, (0.005172, -0.000614, 5.5e-05), (0.00072274, 0.00087867, 0.00092938, 0.00000186, -0.00000123,
+                                                    5.7e-7)),
+    LinkSpec(0.332, (-0.002716, 3.1e-05, 0.054983), (0.00052121, 0.00079394, 0.0004599, 2e-7, 0.00003808, 9.8e-7)),
+)
+
+
+def arm_links(side: str) -> tuple[LinkSpec, ...]:
+    """Link inertials of the ``side`` arm: 07L for the left, 07R for the right [URDF]."""
+    if side not in ARM_SIDES:
+        raise ValueError(f"side must be one of {ARM_SIDES}, got {side!r}")
+    return AR5_5_LINKS if side == "left" else AR5_5_07R_LINKS
+
+
 FLANGE_XYZ = (0.0, 0.0, 0.097)  # [URDF] "AR5-5_07L-W4C4A2_tcp" frame in link7: the tool flange
 
 # [APPROX] Collision/visual shapes: the URDF uses meshes we do not ship, so each link is a capsule along the
@@ -86,7 +108,7 @@ FLANGE_XYZ = (0.0, 0.0, 0.097)  # [URDF] "AR5-5_07L-W4C4A2_tcp" frame in link7: 
 LINK_RADII = (0.060, 0.055, 0.050, 0.045, 0.042, 0.040, 0.038)
 
 # [APPROX] Position-servo gains per joint (the real robot's joint controller is a black box). Torque saturates
-# at the URDF effort; kp chosen so a 1 deg error gives ~30% of that effort on the big joints; kv for roughly
+# at the URDF effort; kp chosen so a 1 deg error gives 40-50% of that effort on every joint; kv for roughly
 # critical damping with the armature below; gravity is compensated (as the robot's controller does).
 KP = (3000.0, 3000.0, 1500.0, 1500.0, 400.0, 400.0, 400.0)  # N m / rad
 KV = (120.0, 120.0, 60.0, 60.0, 12.0, 12.0, 12.0)  # N m s / rad
