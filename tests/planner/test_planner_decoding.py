@@ -13,6 +13,15 @@ from wayvla_core.tokenizer import NormStats, WaypointTokenizer
 from wayvla_core.types import Observation, Waypoint
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """The machine's 2 cores are shared by parallel jobs; more threads only contend."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def make_model(profile: str, seed: int = 0) -> PlannerModel:
     cfg = get_config("tiny", profile)
     p = get_profile(profile)
@@ -139,7 +148,6 @@ def test_bad_inputs_are_named():
 def test_teacher_forcing_learns_and_both_decoders_reproduce_plans(profile):
     """One model, both losses on the same targets: CE falls and both decoders reproduce the training plans,
     a max-length plan with exactly 1 + 7 x value_slots (Token-AR) and 8 (Block-AR) passes."""
-    torch.set_num_threads(2)
     m = make_model(profile, seed=1).train()
     rng = np.random.default_rng(2)
     plans = [random_plan(m, rng, 7, ends=False), random_plan(m, rng, 2, ends=True)]
