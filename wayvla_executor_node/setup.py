@@ -19,7 +19,8 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            'executor = wayvla_executor_node.node:main'
+            'executor = wayvla_executor_node.node:main',
+            'colocated = wayvla_executor_node.colocated:main',
         ],
     },
 )

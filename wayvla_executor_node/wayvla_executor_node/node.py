@@ -32,11 +32,11 @@ from wayvla_executor_node.controller import Controller, ControllerConfig, Expert
 from wayvla_executor_node.validation import PlanLimits
 from wayvla_msgs.msg import ExecutorState, PlanRejection, PlanRequest, WaypointPlan
 from wayvla_ros.convert import ConversionError, image_to_rgb, joint_positions, seconds_from_stamp
+from wayvla_ros.fast_exit import main_fast
 from wayvla_ros.latency import MODES, LatencyInjection
 from wayvla_ros.params import Param, declare_params
 from wayvla_ros.policy_factory import make_policies
 from wayvla_ros.qos import LATCHED, RELIABLE, SENSOR
-from wayvla_ros.run import main_for
 
 CAMERAS = ("external", "left_wrist", "right_wrist")
 
@@ -58,7 +58,7 @@ PARAMS = [
     Param("stale_joint_state_s", 0.1, "joint states older than this make the executor hold", min=0.001, max=10.0),
     Param("planner_timeout_s", 5.0, "no plan this long after a request makes the executor hold",
           min=0.01, max=600.0),
-    Param("resync_threshold", 0.3, "measured state this far (rad) from the command: resynchronise and replan",
+    Param("resync_threshold", 0.5, "measured state this far (rad) from the command: resynchronise and replan",
           min=0.001, max=10.0),
     Param("expert_delay_ms", 0.0, "latency added to every expert call (latency studies), ms", min=0.0, max=60000.0),
     Param("expert_delay_jitter_ms", 0.0, "std of the sampled expert delay; 0 = fixed, ms", min=0.0, max=60000.0),
@@ -92,7 +92,7 @@ class ExecutorNode(Node):
         plan_limits = PlanLimits(self.profile.config_names, self.profile.gripper_names, limits.position_lo[:n],
                                  limits.position_hi[:n], self.profile.max_duration, self.profile.max_blocks)
         self.ctl = Controller(cfg, limits, plan_limits, self._submit_expert)
-        self.prefix_for = None  # co-located mode: request_id -> the planner's prefix cache for that plan
+        self.prefix_for = None  # co-located mode: (request_id, state) -> the planner's prefix of that plan
         self._lock = threading.Lock()
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="expert")
         self._images: dict[str, Image] = {}
@@ -168,12 +168,12 @@ class ExecutorNode(Node):
             raise RuntimeError(f"no image yet from cameras {missing}")
         obs = Observation(images={c: image_to_rgb(images[c]) for c in self.params["cameras"]}, state=job.state,
                           instruction=instruction, stamp_s=time.time())
-        kwargs = {}
+        kwargs, state = {}, job.state
         if job.index == 0 and not job.lookahead and callable(self.prefix_for):
-            prefix = self.prefix_for(job.request_id)  # co-located: the planner's prefix K/V of this plan
+            prefix = self.prefix_for(job.request_id, job.state)  # co-located: the planner's prefix K/V
             if prefix is not None:
-                kwargs["prefix"] = prefix
-        actions = np.asarray(self.expert.actions(obs, instruction, job.state, job.waypoint, **kwargs))
+                kwargs["prefix"], state = prefix, prefix.state  # within tolerance of the measured state
+        actions = np.asarray(self.expert.actions(obs, instruction, state, job.waypoint, **kwargs))
         self.delay.sleep_after(time.perf_counter() - t0)
         return ExpertResult(actions, 1000.0 * (time.perf_counter() - t0))
 
@@ -226,4 +226,4 @@ class ExecutorNode(Node):
 
 
 def main() -> None:
-    main_for(ExecutorNode)
+    main_fast(ExecutorNode)

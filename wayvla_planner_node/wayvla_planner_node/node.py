@@ -22,12 +22,12 @@ from wayvla_core.profiles import get_profile, profile_names
 from wayvla_core.types import Observation, Plan
 from wayvla_msgs.msg import PlanRequest, WaypointPlan
 from wayvla_ros.convert import ConversionError, image_to_rgb, joint_positions, seconds_from_stamp
+from wayvla_ros.fast_exit import main_fast
 from wayvla_ros.latency import MODES, LatencyInjection
 from wayvla_ros.params import Param, declare_params
 from wayvla_ros.plan_msgs import plan_to_msg
 from wayvla_ros.policy_factory import make_policies
 from wayvla_ros.qos import LATCHED, RELIABLE, SENSOR
-from wayvla_ros.run import main_for
 
 CAMERAS = ("external", "left_wrist", "right_wrist")
 
@@ -62,7 +62,7 @@ class PlannerNode(Node):
             p["checkpoint"], ("planner",), p["profile"], p["seed"], p["torch_threads"])["planner"]
         self.delay = LatencyInjection(p["injected_delay_ms"], p["injected_delay_jitter_ms"], p["injected_delay_mode"],
                                       p["seed"])
-        self.on_plan_decoded = None  # co-located mode: called with (request_id, Plan) before publishing
+        self.on_plan_decoded = None  # co-located mode: called with (request_id, Plan, Observation | None)
         self.requests_received = self.requests_coalesced = self.plans_sent = 0
         self._lock = threading.Condition()
         self._pending: tuple[PlanRequest, float] | None = None
@@ -155,7 +155,7 @@ class PlannerNode(Node):
         end = time.time()
         injected = self.delay.sleep_after(time.perf_counter() - t0)
         if callable(self.on_plan_decoded):
-            self.on_plan_decoded(int(req.request_id), plan)
+            self.on_plan_decoded(int(req.request_id), plan, obs)
         msg = plan_to_msg(plan, req.request_id, self.profile.config_names, self.profile.gripper_names, stamp,
                           received, start, end, injected)
         self.plan_pub.publish(msg)
@@ -171,4 +171,4 @@ class PlannerNode(Node):
 
 
 def main() -> None:
-    main_for(PlannerNode)
+    main_fast(PlannerNode)
