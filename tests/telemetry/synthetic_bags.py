@@ -102,7 +102,7 @@ def write_episode(path: Path, reqs: list[Req], decoder: str = "block_ar", storag
                 state(t + j * T, "holding", rid)
             t += r.hold_ticks * T
     state(t, "idle", 0)
-    expected["duty"] = expected["moving_ns"] / (t - T0)
+    expected["duty"] = expected["moving_ns"] / (t - T0) if t > T0 else None
     expected["end_markers"] = sum(r.ends_plan for r in reqs)
     expected["rejected"] = rejected_count
     expected["holds"] = holds

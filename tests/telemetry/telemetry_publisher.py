@@ -26,6 +26,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=2.0)
     ap.add_argument("--wait-subscribers", type=int, default=1)
+    ap.add_argument("--wait-sensor-subscribers", type=int, default=None,
+                    help="matched subscriptions to wait for on the two sensor topics (default: --wait-subscribers)")
     ap.add_argument("--count-file", required=True)
     ap.add_argument("--image-size", type=int, default=224)
     a = ap.parse_args()
@@ -50,8 +52,11 @@ def main() -> None:
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     deadline = time.monotonic() + 60
+    sensor_n = a.wait_subscribers if a.wait_sensor_subscribers is None else a.wait_sensor_subscribers
+    need = {t: sensor_n if t in ("/joint_states", "/camera/external/image_raw") else a.wait_subscribers
+            for t in streams}
     while rclpy.ok() and time.monotonic() < deadline and any(
-            p.get_subscription_count() < a.wait_subscribers for p, _, _ in streams.values()):
+            p.get_subscription_count() < need[t] for t, (p, _, _) in streams.items()):
         ex.spin_once(timeout_sec=0.05)
     time.sleep(0.5)  # let the subscriptions finish matching on the subscriber side too
     counts = dict.fromkeys(streams, 0)
