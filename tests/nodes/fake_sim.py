@@ -1,10 +1,13 @@
 """Test-only robot: integrates /wayvla/joint_command into /joint_states (100 Hz) and publishes small camera
 images (10 Hz) and the instruction (latched). `~/publish` (SetBool) stops/starts the joint states.
 
-Run: python tests/nodes/fake_sim.py  (a real process, so node tests talk to it over DDS).
+Run: python tests/nodes/fake_sim.py [--static]  (a real process, so node tests talk to it over DDS);
+--static keeps the robot where it is (commands are received, not followed).
 """
 
 from __future__ import annotations
+
+import sys
 
 import numpy as np
 from rclpy.node import Node
@@ -23,6 +26,7 @@ PROFILE = get_profile("dual_arm")
 class FakeSim(Node):
     def __init__(self) -> None:
         super().__init__("fake_sim")
+        self.follow = "--static" not in sys.argv
         self.q = np.concatenate([np.zeros(PROFILE.n_config), np.full(PROFILE.n_gripper, 0.085)])
         self.target = self.q.copy()
         self.publishing = True
@@ -45,7 +49,8 @@ class FakeSim(Node):
         return res
 
     def _step(self) -> None:
-        self.q += 0.6 * (self.target - self.q)  # a stiff position servo
+        if self.follow:
+            self.q += 0.6 * (self.target - self.q)  # a stiff position servo
         if self.publishing:
             self.js_pub.publish(joint_state_msg(PROFILE.joint_names, self.q,
                                                 stamp=self.get_clock().now().nanoseconds * 1e-9))

@@ -192,12 +192,21 @@ def test_no_command_before_the_first_joint_state() -> None:
     assert rig.phases == ["idle"] * 5 and rig.commands == [] and rig.requests == []
 
 
-def test_a_large_jump_of_the_measured_state_resynchronises_without_a_command_jump() -> None:
+def test_a_large_jump_of_the_measured_state_brings_the_command_there_within_limits_then_replans() -> None:
     rig = Rig("overlap", d=8, k=5)
     rig.step(40)
+    n_req = len(rig.requests)
     rig.q = HOME.copy()
-    rig.q[:14] = 1.0  # e.g. a sim reset moved the robot
+    rig.q[:14] = 0.6  # e.g. a sim reset moved the robot
+    robot = rig.q.copy()
     rig.step(2)
-    assert np.allclose(rig.commands[-1][:14], 1.0, atol=0.05)
+    assert rig.statuses[-1][3] == "tracking_error"
+    for _ in range(60):
+        rig.q = robot.copy()  # the robot stays where it is while the command comes to it
+        rig.step(1)
+        if rig.phases[-1] != "holding":
+            break
+    assert np.allclose(rig.commands[-1][:14], 0.6, atol=0.1)
     rig.step(30)
-    check_limits(rig.commands[-30:])
+    assert "moving" in rig.phases[-20:] and len(rig.requests) > n_req
+    check_limits(rig.commands)

@@ -10,7 +10,9 @@ Execution semantics (paper §4.1, DESIGN.md "Execution semantics"):
 - look-ahead (optional): the next segment's expert starts `lookahead_ticks` before the current segment
   ends, from the state the current segment is commanded to reach (its last action);
 - safety: stale joint states, a disabled executor, a silent planner, NaN actions or a failed expert make
-  it hold (ruckig braking to zero velocity) and it recovers when the inputs return.
+  it hold (ruckig braking to zero velocity) and it recovers when the inputs return; a measured state far
+  from the command (the robot is blocked, or was moved by a reset) makes it bring the command to the
+  robot within the limits and replan from there. No command ever steps beyond the velocity limit.
 
 The caller (the ROS node, or a test) drives it: `on_joint_state`, `on_plan`, `set_enabled`, and `tick`
 once per control period; the expert runs behind `submit`, a function returning a Future.
@@ -134,6 +136,7 @@ class Controller:
         self.segment: _Segment | None = None
         self.fault = ""  # nan_action / expert_error / planner_timeout: cleared by the next accepted plan
         self.holding = False
+        self.tracking = False  # the measured state is far from the command: converging before replanning
         self.last_command: np.ndarray | None = None
         self.unsafe_commands = 0
         self._log: list[str] = []
@@ -180,6 +183,12 @@ class Controller:
         if not self.smoother.ready:
             self.smoother.reset(self.measured)
         reason = self._hold_reason(now)
+        if not reason and self._far_from_command():
+            # The robot is not where it was commanded (blocked, or moved by a reset): stop executing and
+            # bring the command to it within the limits, then replan from there.
+            self.tracking = True
+            reason = "tracking_error"
+            self._log.append("measured state far from the command: holding, then replanning from the measured state")
         if reason:
             if not self.holding:
                 self.holding = True
@@ -190,20 +199,18 @@ class Controller:
                 request = self._request(now)  # keep asking: a restarted planner answers the newest
             st.phase, st.hold_reason = HOLDING, reason
             st.segment_tick = 0
+            if reason == "tracking_error":
+                command = self.smoother.step(self.measured)
+                if np.max(np.abs(self.measured - self.smoother.state.position)) < 0.2 * self.cfg.resync_threshold:
+                    self.tracking = False
+                return self._out(command, request)
             return self._out(self.smoother.hold(), request)
         if self.holding:  # inputs are back
             self.holding = False
             st.hold_reason = ""
             self._log.append("resuming")
-            if self.smoother.at_rest or self._far_from_command():
-                self._resync()
             if not self.sent_ids and self.incoming is None:
                 request = self._request(now)
-        elif self._far_from_command():  # the robot was moved (a sim reset): restart from where it is
-            self._log.append("measured state far from the command: resynchronising and replanning")
-            self._drop_execution()
-            self._resync()
-            request = self._request(now)
         elif self.plan is None and self.incoming is None and not self.sent_ids:
             request = self._request(now)  # start-up: first request
 
@@ -259,6 +266,8 @@ class Controller:
             return "stale_joint_states"
         if now - self.stamp_changed_s > stale:
             return "stopped_sim"  # messages arrive but their time does not advance
+        if self.tracking:
+            return "tracking_error"
         if self.fault:
             return self.fault
         if self.sent_ids and now - max(self.sent_ids.values()) > self.cfg.planner_timeout_s:
@@ -269,12 +278,6 @@ class Controller:
     def _far_from_command(self) -> bool:
         s = self.smoother.state
         return s is not None and bool(np.max(np.abs(self.measured - s.position)) > self.cfg.resync_threshold)
-
-    def _resync(self) -> None:
-        # The robot is where it is measured: the next command continues from there (the step from the
-        # previous command is not a commanded motion, so the rate check starts afresh).
-        self.smoother.reset(self.measured)
-        self.last_command = None
 
     def _request(self, now: float) -> int:
         rid = self.next_request_id

@@ -1,0 +1,96 @@
+"""Helpers for the node integration tests: processes, topic recorders, the command-limits check."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from tests.nodes.fakes import LIMITS
+from tests.ros_helpers import ROOT, NodeProcess, spin_until
+from wayvla_msgs.msg import ExecutorState, PlanRejection, PlanRequest, WaypointPlan
+from wayvla_ros.qos import RELIABLE, SENSOR
+
+STANDIN = "checkpoint:=python:tests.nodes.standin_policy:make"
+DT = 1 / 30
+
+
+def child_env(env: dict[str, str]) -> dict[str, str]:
+    return dict(env, PYTHONPATH=f"{ROOT}{os.pathsep}{env.get('PYTHONPATH', '')}")
+
+
+class ScriptProcess(NodeProcess):
+    """A python script (e.g. the fake sim) as a process, with NodeProcess's stop/kill/output."""
+
+    def __init__(self, script: Path, args: list[str], env: dict[str, str], log: Path) -> None:
+        self.log_path = log
+        self._log = open(log, "wb")
+        self.proc = subprocess.Popen([sys.executable, str(script), *args], env=env, stdin=subprocess.DEVNULL,
+                                     stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def node(package: str, exe: str, params: list[str], env: dict[str, str], log: Path) -> NodeProcess:
+    args = ["--ros-args", *[x for p in params for x in ("-p", p)]] if params else []
+    return NodeProcess(package, exe, args, child_env(env), log)
+
+
+def fake_sim(env: dict[str, str], log: Path, static: bool = False) -> ScriptProcess:
+    return ScriptProcess(ROOT / "tests" / "nodes" / "fake_sim.py", ["--static"] if static else [], child_env(env), log)
+
+
+class Recorder:
+    """Everything the executor and planner say, with receive times; checks every command against the limits."""
+
+    def __init__(self, n: Node) -> None:
+        self.node = n
+        self.states: list[tuple[float, ExecutorState]] = []
+        self.commands: list[tuple[float, np.ndarray]] = []
+        self.requests: list[tuple[float, PlanRequest]] = []
+        self.plans: list[tuple[float, WaypointPlan]] = []
+        self.rejections: list[PlanRejection] = []
+        self.joint_states: list[tuple[float, np.ndarray]] = []
+        self.violations: list[str] = []
+        def stamped(box: list):
+            return lambda m: box.append((time.monotonic(), m))
+
+        n.create_subscription(ExecutorState, "/wayvla/executor_state", stamped(self.states), RELIABLE)
+        n.create_subscription(JointState, "/wayvla/joint_command", self._on_command, RELIABLE)
+        n.create_subscription(PlanRequest, "/wayvla/plan_request", stamped(self.requests), RELIABLE)
+        n.create_subscription(WaypointPlan, "/wayvla/plan", stamped(self.plans), RELIABLE)
+        n.create_subscription(PlanRejection, "/wayvla/plan_rejected", self.rejections.append, RELIABLE)
+        n.create_subscription(JointState, "/joint_states",
+                              lambda m: self.joint_states.append((time.monotonic(), np.asarray(m.position))), SENSOR)
+
+    def _on_command(self, msg: JointState) -> None:
+        q = np.asarray(msg.position, dtype=np.float64)
+        if q.shape != (16,) or not np.all(np.isfinite(q)):
+            self.violations.append(f"malformed command {q}")
+        elif np.any(q < LIMITS.position_lo - 1e-9) or np.any(q > LIMITS.position_hi + 1e-9):
+            self.violations.append(f"command beyond position limits {q}")
+        elif self.commands and np.any(np.abs(q - self.commands[-1][1]) > LIMITS.velocity * DT * 1.01 + 1e-9):
+            self.violations.append(f"command step beyond the velocity limit {np.abs(q - self.commands[-1][1]).max()}")
+        self.commands.append((time.monotonic(), q))
+
+    def spin(self, seconds: float) -> None:
+        spin_until(self.node, lambda: False, timeout=seconds)
+
+    def wait_for(self, predicate, timeout: float) -> bool:
+        return spin_until(self.node, predicate, timeout=timeout)
+
+    def phases(self, since: float = 0.0) -> list[str]:
+        return [m.phase for t, m in self.states if t >= since]
+
+
+def stop_all(procs: list[NodeProcess]) -> None:
+    for p in reversed(procs):
+        try:
+            p.stop(signal.SIGINT, timeout=5.0)
+        finally:
+            p.kill()

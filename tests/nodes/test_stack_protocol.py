@@ -1,0 +1,69 @@
+"""The real stack over DDS: sim bridge + planner + executor with a random-init tiny model.
+
+Plans flow on request, commands stream at 30 Hz and move the robot, the phases follow the replanning
+protocol of each mode, and no command is ever beyond the limits.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.nodes.stack import Recorder, node, stop_all
+from tests.ros_helpers import ros_test_node
+
+SIM = ["image_size:=64", "camera_rate_hz:=10.0"]
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("mode", ["wait", "overlap"])
+def test_plans_flow_commands_stream_and_phases_follow_the_protocol(tmp_path: Path, mode: str) -> None:
+    with ros_test_node() as (n, env):
+        rec = Recorder(n)
+        procs = [node("wayvla_sim_bridge", "sim_bridge", SIM, env, tmp_path / "sim.log"),
+                 node("wayvla_planner_node", "planner", ["checkpoint:=tiny"], env, tmp_path / "planner.log"),
+                 node("wayvla_executor_node", "executor", ["checkpoint:=tiny", f"replan_mode:={mode}"], env,
+                      tmp_path / "executor.log")]
+        try:
+            logs = lambda: "\n".join(p.output()[-3000:] for p in procs)  # noqa: E731
+            assert rec.wait_for(lambda: "moving" in rec.phases(), timeout=90), logs()
+            t0 = rec.states[-1][0]
+            rec.spin(8.0)
+        finally:
+            stop_all(procs)
+    assert not rec.violations, rec.violations[:3]
+    window = [(t, m) for t, m in rec.states if t >= t0]
+    # 30 Hz: ExecutorState and commands each tick
+    rate = (len(window) - 1) / (window[-1][0] - window[0][0])
+    cmd_times = np.array([t for t, _ in rec.commands if t >= t0])
+    assert 27.0 < rate < 33.0 and 27.0 < (len(cmd_times) - 1) / (cmd_times[-1] - cmd_times[0]) < 33.0
+    # plans answer requests: every plan carries an id that was requested, decoded by block_ar in <= 8 passes
+    asked = {m.request_id for _, m in rec.requests}
+    answered = [m for t, m in rec.plans if t >= t0]
+    assert len(answered) >= 3 and all(m.request_id in asked for m in answered)
+    assert all(m.decoder == "block_ar" and 1 <= m.backbone_passes <= 8 for m in answered)
+    # the robot moves
+    js = np.array([q for t, q in rec.joint_states if t >= t0])
+    assert np.ptp(js[:, :14], axis=0).max() > 0.05
+    # protocol, from ExecutorState: a plan's first segment is waypoint 0; a new request follows it
+    moving = [(m.request_id, m.waypoint_index) for _, m in window if m.phase == "moving"]
+    first_seen: dict[int, int] = {}
+    for rid, wi in moving:
+        first_seen.setdefault(rid, wi)
+    assert all(wi == 0 for wi in first_seen.values()), first_seen
+    phases = [m.phase for _, m in window]
+    assert set(phases) <= {"moving", "waiting_plan", "waiting_expert", "holding"}
+    if mode == "wait":
+        # only the first segment of each plan runs, and between two plans the executor waits for the plan
+        assert {wi for _, wi in moving} == {0}
+        switches = [i for i in range(1, len(window)) if window[i][1].phase == "moving"
+                    and window[i - 1][1].phase == "moving" and window[i][1].request_id != window[i - 1][1].request_id]
+        assert not switches, "wait mode went from one plan to the next without waiting"
+        assert "waiting_plan" in phases
+    else:
+        # later segments of a plan run while the planner works on the next one
+        assert any(wi > 0 for _, wi in moving)
+    duty = phases.count("moving") / len(phases)
+    assert duty > 0.2, duty
