@@ -133,8 +133,8 @@ def scene_xml(objects_xml: str = "", image_size: int = 224) -> str:
     """Full MJCF text: table, two arms with grippers, three cameras, plus task ``objects_xml`` (worldbody items)."""
     off = max(640, int(image_size))
     tx, ty, tz = TABLE_HALF
-    ext_pos = (0.65, 0.0, 0.95)
-    ext_xy = look_at_xyaxes(ext_pos, (-0.12, 0.0, 0.0))
+    ext_pos = (0.38, 0.0, 0.72)
+    ext_xy = look_at_xyaxes(ext_pos, (-0.2, 0.0, 0.02))
     legs = "\n".join(
         f'<geom type="box" size="0.03 0.03 0.365" pos="{TABLE_CENTER_X + sx * (tx - 0.05)} {sy * (ty - 0.05)} -0.405" '
         f'rgba="0.35 0.25 0.18 1" {STATIC}/>' for sx in (-1, 1) for sy in (-1, 1))
@@ -197,3 +197,22 @@ def write_scene_xml(path: str, objects_xml: str = "", image_size: int = 224) -> 
     """Write the MJCF for inspection (``python -m mujoco.viewer --mjcf=PATH`` on a desktop)."""
     with open(path, "w") as f:
         f.write(scene_xml(objects_xml, image_size))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m wayvla_sim_bridge.model TASK OUT.xml``: write a task's full MJCF for a MuJoCo viewer."""
+    import argparse
+
+    from wayvla_sim_bridge.tasks import TASKS, make_task
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("task", choices=list(TASKS))
+    ap.add_argument("out", help="output .xml path")
+    a = ap.parse_args(argv)
+    write_scene_xml(a.out, make_task(a.task).objects_xml())
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
