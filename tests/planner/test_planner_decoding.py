@@ -179,3 +179,24 @@ def test_teacher_forcing_learns_and_both_decoders_reproduce_plans(profile):
         short = m.decode(m.prepare(obs[1:]), dec)
         assert short.plans[0].ends and len(short.plans[0].waypoints) == 2
         assert short.passes == 1 + 3 * (p.value_slots_per_block if dec == "token_ar" else 1)
+
+
+@pytest.mark.parametrize("profile", ["dual_arm", "libero"])
+def test_fixed_horizon_decoding_takes_the_max_pass_counts(profile):
+    m = make_model(profile, seed=4)
+    x = m.prepare([make_obs(m, 8, "lift")])
+    want = {"dual_arm": (120, 8), "libero": (57, 8)}[profile]
+    for dec, n in zip(("token_ar", "block_ar"), want, strict=True):
+        r = m.decode(x, dec, allow_end=False)
+        assert r.passes == n and len(r.plans[0].waypoints) == 7 and not r.plans[0].ends
+        assert r.prefix is not None and r.prefix.kv[0][0].shape[2] == r.prefix.pad.shape[1]
+
+
+def test_a_sample_decodes_the_same_alone_and_in_a_padded_batch():
+    m = make_model("dual_arm", seed=5)
+    a, b = make_obs(m, 9, "go"), make_obs(m, 10, "put the pepper in the box")
+    for dec in ("token_ar", "block_ar"):
+        alone = m.decode(m.prepare([a]), dec, max_blocks=2, keep_logits=True)
+        both = m.decode(m.prepare([a, b]), dec, max_blocks=2, keep_logits=True)
+        assert both.ids[0] == alone.ids[0]
+        assert torch.allclose(torch.stack(both.logits)[:, 0], torch.stack(alone.logits)[:, 0], atol=1e-4)

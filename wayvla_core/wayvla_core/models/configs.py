@@ -98,7 +98,7 @@ _EXPERT = {
     "small": _gemma(128, 4, 512, 2, 1, 64, OWN_VOCAB),
     "pi05": _gemma(1024, 18, 4096, 8, 1, 256, 257152),  # Gemma-300M
 }
-_TEXT_LEN = {"tiny": 16, "small": 32, "pi05": 200}
+_TEXT_LEN = {"tiny": 16, "small": 72, "pi05": 200}  # bytes for ours (the sim tasks say ~65), tokens for pi05
 
 
 def config_names() -> list[str]:

@@ -76,6 +76,7 @@ class DecodeResult:
     pass_times_s: list[float]  # wall time of every pass (prefill first), s
     logits: list[torch.Tensor] = field(default_factory=list)  # per pass after prefill: raw logits of its slots
     raw_ids: torch.Tensor | None = None  # [B, T] the lockstep batch sequence before per-sample truncation
+    prefix: PrefixCache | None = None  # the prefill this decode made (the expert can attend to it)
 
 
 class PlannerModel(nn.Module):
@@ -144,12 +145,18 @@ class PlannerModel(nn.Module):
         )
 
     def embed_prefix(self, x: PrefixInputs) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> (embeds [B, P, W], pad [B, P]). Image tokens unscaled, text and state ids x sqrt(width)."""
+        """-> (embeds [B, P, W], pad [B, P]). Image tokens unscaled, text and state ids x sqrt(width).
+
+        Text columns that are padding in every sample are dropped: padding is never attended to and takes no
+        RoPE position, so the result is exact and the prefill costs what the instruction's length costs.
+        """
         B, n_cam = x.images.shape[:2]
+        used = ~x.text_pad.all(0)
+        text_ids, text_pad = x.text_ids[:, used], x.text_pad[:, used]
         img = self.vision(x.images.flatten(0, 1)).reshape(B, -1, self.cfg.backbone.width)  # [B, n_cam*N, W]
         img_pad = x.image_pad[:, :, None].expand(B, n_cam, self.cfg.vision.num_tokens).reshape(B, -1)
-        emb = torch.cat([img, self.backbone.embed(x.text_ids), self.backbone.embed(x.state_ids)], dim=1)
-        pad = torch.cat([img_pad, x.text_pad, torch.zeros_like(x.state_ids, dtype=torch.bool)], dim=1)
+        emb = torch.cat([img, self.backbone.embed(text_ids), self.backbone.embed(x.state_ids)], dim=1)
+        pad = torch.cat([img_pad, text_pad, torch.zeros_like(x.state_ids, dtype=torch.bool)], dim=1)
         return emb, pad
 
     def first_block_input(self, state_ids: torch.Tensor) -> torch.Tensor:
@@ -168,8 +175,19 @@ class PlannerModel(nn.Module):
     prefix_kv = prefill  # the name the expert uses: the cached prefix K/V
 
     # --- shared helpers -----------------------------------------------------------------------------------
-    def _masked(self, logits: torch.Tensor, slot: int | Sequence[int]) -> torch.Tensor:
-        return logits.float() + self.slot_bias[slot]
+    def _max_blocks(self, max_blocks: int | None) -> int:
+        if max_blocks is None:
+            return self.M
+        if not 1 <= max_blocks <= self.M:
+            raise ValueError(f"max_blocks must be in 1..{self.M} (profile {self.profile.name!r}), got {max_blocks}")
+        return max_blocks
+
+    def _slot_bias(self, allow_end: bool) -> torch.Tensor:
+        if allow_end:
+            return self.slot_bias
+        bias = self.slot_bias.clone()
+        bias[:, int(self.tok.duration_ids[END_CODE])] = float("-inf")
+        return bias
 
     @staticmethod
     def _select(masked: torch.Tensor, temperature: float, generator: torch.Generator | None) -> torch.Tensor:
@@ -206,8 +224,12 @@ class PlannerModel(nn.Module):
         generator: torch.Generator | None = None,
         max_blocks: int | None = None,
         keep_logits: bool = False,
+        allow_end: bool = True,
     ) -> DecodeResult:
-        M = self.M if max_blocks is None else max_blocks
+        """One prefill, then one pass per value token. ``allow_end=False`` masks the d = 0 code (fixed-horizon
+        plans of ``max_blocks`` blocks, e.g. for cost measurements)."""
+        M = self._max_blocks(max_blocks)
+        bias = self._slot_bias(allow_end)
         times: list[float] = []
         t0 = time.perf_counter()
         cache = self.prefill(x)
@@ -238,7 +260,7 @@ class PlannerModel(nn.Module):
                 h, kv = self.backbone(self.backbone.embed(pending), p, masks.cached_mask(ar_all, pad_all, n), kv)
                 pos, fed = pos + n, seq.shape[1]
                 logits = self.backbone.logits(h[:, -1])  # [B, V]
-                tok = self._select(self._masked(logits, j), temperature, generator)
+                tok = self._select(logits.float() + bias[j], temperature, generator)
                 seq = torch.cat([seq, tok[:, None]], 1)
                 times.append(time.perf_counter() - t0)
                 if keep_logits:
@@ -249,7 +271,7 @@ class PlannerModel(nn.Module):
             seq = torch.cat([seq, wp], 1)
         K = seq.shape[1] // self.L
         res = self._to_plans(seq[:, : K * self.L], "token_ar", len(times), times)
-        res.logits, res.raw_ids = logits_kept, seq[:, : K * self.L]
+        res.logits, res.raw_ids, res.prefix = logits_kept, seq[:, : K * self.L], cache
         return res
 
     # --- Block-AR -----------------------------------------------------------------------------------------
@@ -265,8 +287,11 @@ class PlannerModel(nn.Module):
         generator: torch.Generator | None = None,
         max_blocks: int | None = None,
         keep_logits: bool = False,
+        allow_end: bool = True,
     ) -> DecodeResult:
-        M = self.M if max_blocks is None else max_blocks
+        """One prefill, then one pass per block (see ``decode_token_ar`` for the options)."""
+        M = self._max_blocks(max_blocks)
+        bias = self._slot_bias(allow_end)
         L = self.L
         times: list[float] = []
         t0 = time.perf_counter()
@@ -294,7 +319,7 @@ class PlannerModel(nn.Module):
             ids = skeleton.clone()
             raw = self._block_readout(h)
             for f, idx in self.readout.items():
-                ids[:, idx] = self._select(self._masked(raw[f], idx), temperature, generator)
+                ids[:, idx] = self._select(raw[f].float() + bias[idx], temperature, generator)
             times.append(time.perf_counter() - t0)
             if keep_logits:
                 logits_kept.append(torch.cat([raw[f] for f in self.readout], 1))
@@ -304,7 +329,7 @@ class PlannerModel(nn.Module):
                 break
             inp = self.backbone.embed(ids)
         res = self._to_plans(torch.cat(blocks, 1), "block_ar", len(times), times)
-        res.logits, res.raw_ids = logits_kept, torch.cat(blocks, 1)
+        res.logits, res.raw_ids, res.prefix = logits_kept, torch.cat(blocks, 1), cache
         return res
 
     def decode(self, x: PrefixInputs, decoder: str = "block_ar", **kw) -> DecodeResult:
