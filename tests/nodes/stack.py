@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
 from tests.nodes.fakes import LIMITS
@@ -19,6 +20,7 @@ from wayvla_msgs.msg import ExecutorState, PlanRejection, PlanRequest, WaypointP
 from wayvla_ros.qos import RELIABLE, SENSOR
 
 STANDIN = "checkpoint:=python:tests.nodes.standin_policy:make"
+DEEP = QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 DT = 1 / 30
 
 
@@ -64,7 +66,7 @@ class Recorder:
         n.create_subscription(JointState, "/wayvla/joint_command", self._on_command, RELIABLE)
         n.create_subscription(PlanRequest, "/wayvla/plan_request", stamped(self.requests), RELIABLE)
         n.create_subscription(WaypointPlan, "/wayvla/plan", stamped(self.plans), RELIABLE)
-        n.create_subscription(PlanRejection, "/wayvla/plan_rejected", self.rejections.append, RELIABLE)
+        n.create_subscription(PlanRejection, "/wayvla/plan_rejected", self.rejections.append, DEEP)
         n.create_subscription(JointState, "/joint_states",
                               lambda m: self.joint_states.append((time.monotonic(), np.asarray(m.position))), SENSOR)
 

@@ -21,6 +21,7 @@ import numpy as np
 from builtin_interfaces.msg import Duration
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import String
 from std_srvs.srv import SetBool
@@ -39,6 +40,9 @@ from wayvla_ros.policy_factory import make_policies
 from wayvla_ros.qos import LATCHED, RELIABLE, SENSOR
 
 CAMERAS = ("external", "left_wrist", "right_wrist")
+# Plans are rare, but every one must be validated and counted even when many arrive at once.
+PLAN_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
+                      durability=DurabilityPolicy.VOLATILE)
 
 
 def _cameras_ok(v: list[str]) -> str | None:
@@ -99,8 +103,10 @@ class ExecutorNode(Node):
         self.instruction = ""
         self._last_reject_log = 0.0
         inputs = MutuallyExclusiveCallbackGroup()
-        self.create_subscription(JointState, "/joint_states", self._on_joint_state, SENSOR, callback_group=inputs)
-        self.create_subscription(WaypointPlan, "/wayvla/plan", self._on_plan, RELIABLE, callback_group=inputs)
+        # Joint states have a group of their own: a flood of plans (or images) must not delay them.
+        self.create_subscription(JointState, "/joint_states", self._on_joint_state, SENSOR,
+                                 callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_subscription(WaypointPlan, "/wayvla/plan", self._on_plan, PLAN_QOS, callback_group=inputs)
         for cam in p["cameras"]:
             self.create_subscription(Image, f"/camera/{cam}/image_raw",
                                      lambda msg, cam=cam: self._images.__setitem__(cam, msg), SENSOR,
@@ -111,7 +117,7 @@ class ExecutorNode(Node):
             if p["trajectory_topic"] else None
         self.request_pub = self.create_publisher(PlanRequest, "/wayvla/plan_request", RELIABLE)
         self.state_pub = self.create_publisher(ExecutorState, "/wayvla/executor_state", RELIABLE)
-        self.reject_pub = self.create_publisher(PlanRejection, "/wayvla/plan_rejected", RELIABLE)
+        self.reject_pub = self.create_publisher(PlanRejection, "/wayvla/plan_rejected", PLAN_QOS)
         self.create_service(SetBool, "~/enable", self._on_enable)
         self.timer = self.create_timer(self.dt, self._tick, callback_group=MutuallyExclusiveCallbackGroup())
         self.get_logger().info(
