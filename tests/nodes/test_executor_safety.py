@@ -1,0 +1,91 @@
+"""Safety over DDS: a killed planner, stopped joint states and the enable service make the executor hold
+smoothly and recover; no command is ever beyond the limits."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from std_srvs.srv import SetBool
+
+from tests.nodes.stack import DT, STANDIN, Recorder, fake_sim, node, stop_all
+from tests.ros_helpers import ros_test_node
+
+TIMEOUT_S = 1.0
+STALE_S = 0.1
+SLACK_S = 0.03  # DDS delivery of the joint state and of the ExecutorState on a loaded 2-core machine
+
+
+def _call(rec: Recorder, name: str, value: bool) -> None:
+    cli = rec.node.create_client(SetBool, name)
+    assert cli.wait_for_service(timeout_sec=20), f"{name} not available"
+    fut = cli.call_async(SetBool.Request(data=value))
+    assert rec.wait_for(fut.done, timeout=10) and fut.result().success
+
+
+def _first(rec: Recorder, since: float, pred) -> tuple[float, object] | None:
+    return next(((t, m) for t, m in rec.states if t >= since and pred(m)), None)
+
+
+@pytest.mark.integration
+def test_killed_planner_stopped_joint_states_and_disable_hold_and_recover(tmp_path: Path) -> None:
+    with ros_test_node() as (n, env):
+        rec = Recorder(n)
+        planner = node("wayvla_planner_node", "planner", [STANDIN], env, tmp_path / "planner.log")
+        sim = fake_sim(env, tmp_path / "sim.log")
+        executor = node("wayvla_executor_node", "executor",
+                        [STANDIN, "replan_mode:=wait", f"planner_timeout_s:={TIMEOUT_S}",
+                         f"stale_joint_state_s:={STALE_S}"], env, tmp_path / "executor.log")
+        procs = [sim, planner, executor]
+        try:
+            assert rec.wait_for(lambda: "moving" in rec.phases(), timeout=60), executor.output()
+            rec.spin(2.0)
+            # --- kill the planner mid-episode (SIGKILL: no goodbye on the graph)
+            planner.kill()
+            t_kill = rec.states[-1][0]
+            rec.wait_for(lambda: _first(rec, t_kill, lambda m: m.hold_reason == "planner_timeout"), timeout=10)
+            hold = _first(rec, t_kill, lambda m: m.hold_reason == "planner_timeout")
+            assert hold is not None, executor.output()[-2000:]
+            # the hold starts within 2 ticks of the planner timeout of the last request
+            last_req = max(t for t, _ in rec.requests if t <= hold[0])
+            assert hold[0] - last_req <= TIMEOUT_S + 2 * DT + SLACK_S, hold[0] - last_req
+            # between the kill and the hold, nothing but the segment already running was executed
+            moving_ids = {m.request_id for t, m in rec.states if t_kill <= t <= hold[0] and m.phase == "moving"}
+            assert len(moving_ids) <= 1
+            rec.spin(1.0)
+            c = np.array([q for t, q in rec.commands if t >= hold[0] + 0.5])
+            assert np.ptp(c, axis=0).max() < 1e-9  # held still
+            # --- a new planner: the executor resumes (it keeps asking while it holds)
+            planner2 = node("wayvla_planner_node", "planner", [STANDIN], env, tmp_path / "planner2.log")
+            procs.append(planner2)
+            t_new = rec.states[-1][0]
+            assert rec.wait_for(lambda: "moving" in rec.phases(t_new), timeout=60), executor.output()[-2000:]
+            rec.spin(1.0)
+            # --- stop the joint states
+            _call(rec, "/fake_sim/publish", False)
+            t_stop = rec.joint_states[-1][0]
+            rec.spin(1.5)
+            last_js = max(t for t, _ in rec.joint_states)
+            hold = _first(rec, t_stop, lambda m: m.phase == "holding" and m.hold_reason == "stale_joint_states")
+            assert hold is not None
+            assert hold[0] - last_js <= STALE_S + 2 * DT + SLACK_S, hold[0] - last_js
+            c = np.array([q for t, q in rec.commands if t >= hold[0] + 0.5])
+            assert len(c) > 10 and np.ptp(c, axis=0).max() < 1e-9
+            _call(rec, "/fake_sim/publish", True)
+            t_back = rec.states[-1][0]
+            assert rec.wait_for(lambda: "moving" in rec.phases(t_back), timeout=20)
+            # --- ~/enable false: hold; true: resume
+            _call(rec, "/executor/enable", False)
+            t_off = rec.states[-1][0]
+            rec.spin(1.0)
+            assert _first(rec, t_off, lambda m: m.hold_reason == "disabled") is not None
+            assert rec.phases()[-1] == "holding"
+            _call(rec, "/executor/enable", True)
+            t_on = rec.states[-1][0]
+            assert rec.wait_for(lambda: "moving" in rec.phases(t_on), timeout=20)
+            assert executor.proc.poll() is None
+        finally:
+            stop_all(procs)
+    assert not rec.violations, rec.violations[:3]
+    assert rec.states[-1][1].holds >= 3
