@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from rosbags.rosbag2 import Reader
 
-from tests.ros_helpers import NodeProcess, node_names, ros_test_node, spin_until
+from tests.ros_helpers import ROOT, NodeProcess, node_names, ros_test_node, spin_until
 from wayvla_telemetry.typestore import Types
 
 HERE = Path(__file__).resolve().parent
@@ -47,12 +47,27 @@ def _seq(topic: str, m) -> int:
             "/wayvla/executor_state": lambda: int(m.segment_tick)}[topic]()
 
 
-def _record(tmp: Path, stop_signal: int, stop_while_publishing: bool, extra: list[str] = ()) -> tuple[dict, dict, str]:
+class RecordScript(NodeProcess):
+    """bringup_scripts/record.sh OUTDIR as a process (it execs the recorder through ros2_run.sh)."""
+
+    def __init__(self, outdir: Path, env: dict, log: Path) -> None:
+        self.log_path = log
+        self._log = open(log, "wb")
+        self.proc = subprocess.Popen([str(ROOT / "bringup_scripts" / "record.sh"), str(outdir)], env=env,
+                                     stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
+                                     start_new_session=True)
+
+
+def _record(tmp: Path, stop_signal: int, stop_while_publishing: bool, extra: list[str] = (),
+            record_sh: bool = False) -> tuple[dict, dict, str]:
     bag = tmp / "bag"
     with ros_test_node() as (node, env):
-        rec = NodeProcess("wayvla_telemetry", "recorder", ["--ros-args", "-p", f"output:={bag}", "-p",
-                                                           "exclude:=['/rosout', '/parameter_events']", *extra],
-                          env, tmp / "recorder.log")
+        if record_sh:
+            rec = RecordScript(tmp / "bags", env, tmp / "recorder.log")
+        else:
+            rec = NodeProcess("wayvla_telemetry", "recorder", ["--ros-args", "-p", f"output:={bag}", "-p",
+                                                               "exclude:=['/rosout', '/parameter_events']", *extra],
+                              env, tmp / "recorder.log")
         pub = None
         try:
             assert spin_until(node, lambda: "recorder" in node_names(node), timeout=60), rec.output()
@@ -74,6 +89,9 @@ def _record(tmp: Path, stop_signal: int, stop_while_publishing: bool, extra: lis
     log = rec.log_path.read_text(errors="replace")
     assert rc == 0 and "WRITE ERROR" not in log, log
     counts = json.loads((tmp / "counts.json").read_text())
+    if record_sh:  # one timestamped bag directory under the output directory
+        (bag,) = (tmp / "bags").iterdir()
+        assert re.fullmatch(r"\d{8}-\d{6}(-\d+)?", bag.name), bag.name
     return _read(bag), counts, log
 
 
@@ -93,12 +111,13 @@ def test_every_published_message_is_in_the_bag(tmp_path: Path) -> None:
 
 
 @pytest.mark.integration
-def test_sigterm_while_writing_leaves_a_complete_bag(tmp_path: Path) -> None:
-    msgs, counts, log = _record(tmp_path, signal.SIGTERM, stop_while_publishing=True)
+def test_record_sh_sigterm_while_writing_leaves_a_complete_bag(tmp_path: Path) -> None:
+    msgs, counts, log = _record(tmp_path, signal.SIGTERM, stop_while_publishing=True, record_sh=True)
     m = re.search(r"received (\d+), wrote (\d+) messages", log)
     assert m, log
     received, wrote = int(m.group(1)), int(m.group(2))
     assert received == wrote == sum(len(v) for v in msgs.values()) > 0
+    assert "/rosout" in msgs  # record.sh records the whole graph
     for topic, n in counts.items():  # the bag holds an unbroken prefix of each stream, stopped mid-way
         got = [_seq(topic, x) for x in msgs.get(topic, [])]
         assert got == list(range(len(got))), topic

@@ -16,12 +16,14 @@ from __future__ import annotations
 import json
 import queue
 import re
+import signal
 import sys
 import threading
 import time
 from datetime import datetime
 from pathlib import Path
 
+import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -51,7 +53,7 @@ PARAMS = [
     Param("split_size_mb", 0.0, "start a new storage file after this many MB of messages; 0 = never", min=0.0),
     Param("split_duration_s", 0.0, "start a new storage file after this many seconds; 0 = never", min=0.0),
     Param("scan_period_s", 0.5, "how often the graph is re-scanned for new topics, s", min=0.02, max=60.0),
-    Param("queue_depth", 200, "history depth of each subscription (messages held while the executor is busy)",
+    Param("queue_depth", 1000, "history depth of each subscription (messages held while the executor is busy)",
           min=1, max=100000),
 ]
 
@@ -103,11 +105,37 @@ class RecorderNode(Node):
         self._closed = False
         self.writer_thread = threading.Thread(target=self._write_loop, name="bag-writer", daemon=True)
         self.writer_thread.start()
+        self._last_rx: dict[str, float] = {}  # topic -> monotonic time of its last message
+        self._stop_ns: int | None = None  # receive time of the stop signal
+        self._drained: set[str] = set()  # topics that delivered a message received after the stop signal
+        # A stop signal records what reached the subscriptions before it, then shuts down (see _on_signal).
+        signal.signal(signal.SIGINT, self._on_signal)
+        signal.signal(signal.SIGTERM, self._on_signal)
         self._scan_group = MutuallyExclusiveCallbackGroup()
         self.scan()
         self.timer = self.create_timer(p["scan_period_s"], self.scan, callback_group=self._scan_group)
         self.get_logger().info(f"recording {'all topics' if not self.wanted else sorted(self.wanted)} to {out} "
                                f"({p['storage']})")
+
+    def _on_signal(self, *_) -> None:
+        """Keep taking messages received before the signal (the subscriptions' queues may hold some) until
+        every topic has delivered one received after it or been quiet for 0.15 s (at most 2 s), then shut
+        down. A second signal shuts down at once."""
+        if self._stop_ns is not None:
+            rclpy.try_shutdown()
+            return
+        self._stop_ns = time.time_ns()
+
+        def drain() -> None:
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline:
+                now = time.monotonic()
+                if all(t in self._drained or now - last > 0.15 for t, last in list(self._last_rx.items())):
+                    break
+                time.sleep(0.01)
+            rclpy.try_shutdown()
+
+        threading.Thread(target=drain, name="drain", daemon=True).start()
 
     # discovery ----------------------------------------------------------------------------------------
     def _selected(self, topic: str) -> bool:
@@ -150,8 +178,13 @@ class RecorderNode(Node):
         qos = subscription_qos(profiles, self.params["queue_depth"])
 
         def on_message(data: bytes, info: dict, _topic: str = topic) -> None:
+            rx = info.get("received_timestamp") or time.time_ns()
+            self._last_rx[_topic] = time.monotonic()
+            if self._stop_ns is not None and rx > self._stop_ns:
+                self._drained.add(_topic)
+                return
             self.received[_topic] += 1
-            self.queue.put((_topic, info.get("received_timestamp") or time.time_ns(), data))
+            self.queue.put((_topic, rx, data))
 
         self.subs[topic] = self.create_subscription(cls, topic, on_message, qos, raw=True)
         kind = "best effort" if qos.reliability == ReliabilityPolicy.BEST_EFFORT else "reliable"
@@ -217,4 +250,4 @@ class RecorderNode(Node):
 
 
 def main() -> None:
-    main_for(RecorderNode)
+    main_for(RecorderNode, num_threads=2)  # callbacks only enqueue; more threads only add contention
