@@ -1,0 +1,62 @@
+"""Co-located mode (planner + executor nodes in one process, one model) gives the same plans as the
+separate planner process for the same observation, and reuses the planner's prefix for first segments."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.nodes.stack import Recorder, fake_sim, node, stop_all
+from tests.nodes.test_executor_safety import _call
+from tests.ros_helpers import node_names, ros_test_node
+from wayvla_msgs.msg import PlanRequest, WaypointPlan
+from wayvla_ros.qos import RELIABLE
+
+
+def _ask(rec: Recorder, pub, rid: int) -> WaypointPlan:
+    for _ in range(30):  # the node may still be loading its model
+        pub.publish(PlanRequest(request_id=rid))
+        if rec.wait_for(lambda: any(m.request_id == rid for _, m in rec.plans), timeout=2.0):
+            return next(m for _, m in rec.plans if m.request_id == rid)
+    raise AssertionError(f"no plan for request {rid}")
+
+
+@pytest.mark.integration
+def test_colocated_plans_equal_separate_process_plans(tmp_path: Path) -> None:
+    params = ["checkpoint:=tiny", "seed:=0"]
+    with ros_test_node() as (n, env):
+        rec = Recorder(n)
+        pub = n.create_publisher(PlanRequest, "/wayvla/plan_request", RELIABLE)
+        sim = fake_sim(env, tmp_path / "sim.log", static=True)  # the observation stays the same
+        procs = [sim]
+        try:
+            planner = node("wayvla_planner_node", "planner", params, env, tmp_path / "planner.log")
+            procs.append(planner)
+            assert rec.wait_for(lambda: len(rec.joint_states) > 10, timeout=30)
+            rec.spin(0.5)  # the planner has images and joint states
+            separate = _ask(rec, pub, 1000)
+            planner.stop()
+            colo = node("wayvla_executor_node", "colocated", params, env, tmp_path / "colocated.log")
+            procs.append(colo)
+            assert rec.wait_for(lambda: {"planner", "executor"} <= node_names(n), timeout=60), colo.output()
+            _call(rec, "/executor/enable", False)  # no requests of its own while we compare
+            rec.spin(0.5)
+            together = _ask(rec, pub, 2000)
+            # the co-located executor runs plans too, reusing the planner's prefix for their first segment
+            _call(rec, "/executor/enable", True)
+            t_on = rec.states[-1][0] if rec.states else 0.0
+            assert rec.wait_for(lambda: rec.phases(t_on).count("moving") > 20, timeout=60), colo.output()[-2000:]
+        finally:
+            stop_all(procs)
+    assert len(separate.waypoints) == len(together.waypoints) > 0
+    assert separate.ends_plan == together.ends_plan and separate.backbone_passes == together.backbone_passes
+    for a, b in zip(separate.waypoints, together.waypoints, strict=True):
+        assert np.allclose(a.q, b.q, atol=1e-6) and list(a.gripper_closed) == list(b.gripper_closed)
+        assert a.duration == b.duration
+    log = colo.log_path.read_text(errors="replace")
+    m = re.search(r"prefix K/V reused for (\d+) first segments, recomputed for (\d+)", log)
+    assert m and int(m.group(1)) > 0, log[-2000:]
+    assert not rec.violations, rec.violations[:3]
