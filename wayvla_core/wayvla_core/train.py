@@ -245,6 +245,19 @@ def plot_losses(log: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def check_in_sync(model: nn.Module, world: int) -> None:
+    """DDP keeps replicas identical; verify it (a silent divergence would make rank 0's checkpoint a lie)."""
+    with torch.no_grad():
+        s = torch.stack([p.double().sum() for p in model.parameters()]).sum().reshape(1)
+    sums = [torch.zeros_like(s) for _ in range(world)]
+    dist.all_gather(sums, s)
+    vals = [float(x) for x in sums]
+    if max(vals) - min(vals) > 1e-6 * (1 + abs(vals[0])):
+        raise RuntimeError(f"DDP replicas diverged: parameter checksums {vals}")
+    if dist.get_rank() == 0:
+        print(f"wayvla-train: {world} replicas in sync (parameter checksum {vals[0]:.6f})", flush=True)
+
+
 # --- main ----------------------------------------------------------------------------------------------------
 def train(args: argparse.Namespace) -> Path:
     rank, world, device = setup_distributed(args.device)
@@ -256,7 +269,11 @@ def train(args: argparse.Namespace) -> Path:
     cfg = get_config(args.config, args.profile)
     if args.conditioning:
         cfg = replace(cfg, conditioning=args.conditioning)
+    if world > 1 and not main_proc:
+        dist.barrier()  # rank 0 builds the episode cache first; concurrent builds of one cache entry collide
     data = Data(args, cfg, show=main_proc)
+    if world > 1 and main_proc:
+        dist.barrier()
     model = WayvlaModel(cfg, data.norm_stats, data.sigma_delta, fm_weight=args.fm_weight,
                         knowledge_insulation=args.knowledge_insulation)
     if args.init is not None:
@@ -295,7 +312,7 @@ def train(args: argparse.Namespace) -> Path:
     net = model
     if world > 1:
         net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
-                                                  find_unused_parameters=True)
+                                                  find_unused_parameters=args.decoder == "token_ar")
     meta = default_metadata(data=str(args.data.resolve()), data_seed=args.seed, config=args.config,
                             decoder=args.decoder, conditioning=cfg.conditioning, lora_rank=lora,
                             episodes=data.episode_names, val_episodes=[data.episode_names[k] for k in data.val_eps],
@@ -354,7 +371,7 @@ def train(args: argparse.Namespace) -> Path:
     if start >= args.steps and main_proc:
         print(f"wayvla-train: {args.out} already holds step {start} of {args.steps}; nothing to do", flush=True)
     if world > 1:
-        dist.barrier()
+        check_in_sync(model, world)
         dist.destroy_process_group()
     if main_proc:
         print(f"wayvla-train: wrote {args.out}", flush=True)

@@ -1,0 +1,121 @@
+"""wayvla-train: a short run on synthetic demonstrations lowers its losses, resumes exactly, runs LoRA and DDP."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from wayvla_core import train as train_mod
+from wayvla_core.checkpoint import load_checkpoint
+from wayvla_core.policy import Executor, Planner, random_init
+from wayvla_core.types import Observation
+
+FAST = ["--config", "tiny", "--batch-planner", "6", "--batch-expert", "6", "--threads", "1", "--val-every", "10"]
+
+
+def run(demo_root: Path, out: Path, *extra: str) -> int:
+    return train_mod.main([*FAST, "--data", str(demo_root), "--out", str(out), *extra])
+
+
+def test_short_run_lowers_losses_and_writes_a_usable_checkpoint(demo_root: Path, tmp_path: Path, capsys):
+    out = tmp_path / "ck"
+    assert run(demo_root, out, "--steps", "40", "--lr", "3e-3", "--warmup", "4", "--save-every", "20") == 0
+    log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    tr = [r for r in log if "ce" in r]
+    assert len(tr) == 40 and [r["step"] for r in tr] == list(range(1, 41))
+    for key in ("ce", "fm"):
+        first, last = np.mean([r[key] for r in tr[:5]]), np.mean([r[key] for r in tr[-5:]])
+        assert last < 0.85 * first, f"{key} did not fall: {first:.3f} -> {last:.3f}"
+    val = [r for r in log if "val_loss" in r]
+    # held-out episodes of random synthetic motions: validation is measured, not expected to generalize
+    assert [r["step"] for r in val] == [10, 20, 30, 40] and all(np.isfinite(r["val_loss"]) for r in val)
+    lrs = [r["lr"] for r in tr]
+    assert max(lrs) == pytest.approx(3e-3, rel=0.05) and lrs[-1] < 0.2 * max(lrs)  # warm-up, then cosine decay
+    assert (out / "losses.png").stat().st_size > 1000
+    cfg = json.loads((out / "config.json").read_text())
+    meta = cfg["metadata"]
+    assert meta["step"] == 40 and meta["data_seed"] == 0 and "command" in meta and "git_revision" in meta
+    assert len(meta["val_episodes"]) == 1 and len(meta["episodes"]) == 3
+    assert "1 held-out episode" in capsys.readouterr().out
+    planner = Planner.from_checkpoint(out)
+    assert np.all(planner.model.sigma_delta > 0) and not np.allclose(planner.model.sigma_delta, 1.0)
+    obs = Observation({c: np.zeros((48, 64, 3), np.uint8) for c in ("external", "left_wrist")},
+                      planner.model.norm_stats.q01 * 0.5 + planner.model.norm_stats.q99 * 0.5, "pick up the pepper")
+    plan = planner.plan(obs)
+    if plan.waypoints:
+        assert Executor.sharing(planner).actions(obs, None, obs.state, plan.waypoints[0]).shape == (32, 16)
+
+
+def test_interrupted_run_resumes_to_the_same_weights(demo_root: Path, tmp_path: Path, monkeypatch):
+    args = ["--steps", "12", "--save-every", "6", "--conditioning", "ngm", "--lr", "1e-3"]
+    assert run(demo_root, tmp_path / "straight", *args) == 0
+    real, calls = train_mod.collate_subset, {"n": 0}
+
+    def interrupt(ds, idx):  # Ctrl-C during step 9 (two batches per step)
+        calls["n"] += 1
+        if calls["n"] == 17:
+            raise KeyboardInterrupt
+        return real(ds, idx)
+
+    monkeypatch.setattr(train_mod, "collate_subset", interrupt)
+    assert run(demo_root, tmp_path / "resumed", *args) == 130
+    assert json.loads((tmp_path / "resumed" / "config.json").read_text())["metadata"]["step"] == 6
+    monkeypatch.setattr(train_mod, "collate_subset", real)
+    assert run(demo_root, tmp_path / "resumed", *args, "--resume") == 0
+    a = load_checkpoint(tmp_path / "straight").state_dict()
+    b = load_checkpoint(tmp_path / "resumed").state_dict()
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+    assert run(demo_root, tmp_path / "fresh", *args, "--resume") == 2  # nothing to resume: a clear error
+
+
+def test_lora_trains_a_small_share_and_saves_merged_weights(demo_root: Path, tmp_path: Path, capsys):
+    m = random_init("tiny", "dual_arm", conditioning="ngm")
+    train_mod.apply_lora(m, 4)
+    n_train = sum(p.numel() for p in m.parameters() if p.requires_grad)
+    assert 0 < n_train < 0.5 * sum(p.numel() for p in m.parameters())
+    assert all(p.requires_grad for p in m.expert.ngm.parameters())  # the new route trains in full
+    with torch.no_grad():
+        for n, p in m.named_parameters():
+            if "lora_B" in n:
+                p.normal_(std=0.05)
+    plain = random_init("tiny", "dual_arm", conditioning="ngm", seed=5)
+    plain.load_state_dict(train_mod.merged_state_dict(m))
+    x = m.planner.prepare([Observation({c: np.full((28, 28, 3), 90, np.uint8) for c in ("external", "left_wrist")},
+                                       np.zeros(16), "open the drawer")])
+    with torch.no_grad():
+        assert torch.allclose(m.planner.prefill(x).kv[-1][0], plain.planner.prefill(x).kv[-1][0], atol=1e-5)
+    out = tmp_path / "lora"
+    assert run(demo_root, out, "--steps", "3", "--lora-rank", "4") == 0
+    assert "LoRA rank 4; trainable" in capsys.readouterr().out
+    load_checkpoint(out)  # merged weights load into the plain model
+
+
+def test_ddp_with_two_cpu_processes(demo_root: Path, tmp_path: Path):
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "wayvla_core.train", *FAST, "--data", str(demo_root), "--out", str(out), "--steps", "3",
+           "--batch-planner", "4", "--batch-expert", "4"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)  # its own process group: a hang takes the workers down too
+    try:
+        stdout, stderr = proc.communicate(timeout=180)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate()
+        pytest.fail(f"torchrun did not finish in 180 s:\n{stdout[-2000:]}\n{stderr[-3000:]}")
+    res = subprocess.CompletedProcess(cmd, proc.returncode, stdout, stderr)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
+    assert "2 process(es)" in res.stdout and "2 replicas in sync" in res.stdout
+    state = torch.load(out / "train_state.pt", weights_only=False)
+    assert state["step"] == 3 and len(state["rng"]) == 2
+    assert json.loads((out / "config.json").read_text())["metadata"]["world_size"] == 2
+    load_checkpoint(out)
