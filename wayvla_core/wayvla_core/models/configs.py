@@ -90,7 +90,7 @@ _VISION = {
 }
 _BACKBONE = {
     "tiny": _gemma(64, 2, 128, 2, 1, 32, OWN_VOCAB),
-    "small": _gemma(256, 4, 1024, 4, 1, 64, OWN_VOCAB),
+    "small": _gemma(256, 4, 512, 4, 1, 64, OWN_VOCAB),  # GeGLU 2x: the prefill + block passes fit ~1 period
     "pi05": _gemma(2048, 18, 16384, 8, 1, 256, 257152),  # Gemma-2B
 }
 _EXPERT = {
