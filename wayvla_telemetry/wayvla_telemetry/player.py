@@ -33,13 +33,10 @@ def publisher_qos(offered: list) -> QoSProfile:
 
 
 def _sleep_until(deadline: float) -> None:
-    """Sleep most of the way, then spin the last half millisecond: sub-ms release without burning a core."""
-    while True:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            return
-        if left > 0.0015:
-            time.sleep(left - 0.001)
+    """Plain sleeps (no busy wait): a process that sleeps is woken promptly by the scheduler even when the
+    cores are busy, while a spinning one is not."""
+    while (left := deadline - time.monotonic()) > 0:
+        time.sleep(left)
 
 
 class Player:
