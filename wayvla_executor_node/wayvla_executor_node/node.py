@@ -12,6 +12,7 @@ Service `~/enable` (std_srvs/SetBool) stops (smoothly) and resumes motion.
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -98,6 +99,10 @@ class ExecutorNode(Node):
         self.ctl = Controller(cfg, limits, plan_limits, self._submit_expert)
         self.prefix_for = None  # co-located mode: (request_id, state) -> the planner's prefix of that plan
         self._lock = threading.Lock()
+        # GIL hand-off: with the expert computing on its worker, the control thread gets the GIL within
+        # 1 ms instead of CPython's default 5 ms switch interval. (SCHED_FIFO for the control threads was
+        # tried and made jitter far worse: an RT thread waiting for the GIL held by the normal-priority worker.)
+        sys.setswitchinterval(0.001)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="expert")
         self._images: dict[str, Image] = {}
         self.instruction = ""
@@ -185,13 +190,13 @@ class ExecutorNode(Node):
 
     # ------------------------------------------------------------------ the control tick
     def _tick(self) -> None:
+        now = self.get_clock().now().to_msg()  # the tick's time (ExecutorState stamp): taken before any work
         waiting = [c for c in self.params["cameras"] if c not in self._images]
         with self._lock:
             if waiting:  # the expert cannot run without its cameras: do not start
                 out = None
             else:
                 out = self.ctl.tick()
-        now = self.get_clock().now().to_msg()
         if out is None:
             st = ExecutorState(phase=ExecutorState.PHASE_IDLE, hold_reason=f"waiting for cameras {waiting}")
             st.header.stamp = now

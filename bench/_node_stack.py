@@ -1,0 +1,102 @@
+"""Shared by bench/control_loop.py and bench/duty_cycle.py: start nodes as processes on a private
+domain and record what the executor says (run inside `. bringup_scripts/env.sh`)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import domain_coordinator
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from wayvla_msgs.msg import ExecutorState, PlanRequest, WaypointPlan
+from wayvla_ros.convert import seconds_from_stamp
+
+ROOT = Path(__file__).resolve().parents[1]
+ROS2_RUN = ROOT / "bringup_scripts" / "ros2_run.sh"
+DEEP = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+
+
+@contextlib.contextmanager
+def domain() -> Iterator[tuple[Node, dict[str, str]]]:
+    with domain_coordinator.domain_id() as dom:
+        ctx = Context()
+        rclpy.init(context=ctx, domain_id=dom)
+        node = rclpy.create_node("bench", context=ctx)
+        env = dict(os.environ, ROS_DOMAIN_ID=str(dom), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+        try:
+            yield node, env
+        finally:
+            node.destroy_node()
+            rclpy.shutdown(context=ctx)
+
+
+class Proc:
+    def __init__(self, package: str, exe: str, params: dict[str, object], env: dict[str, str], log: Path) -> None:
+        args = ["--ros-args"] + [x for k, v in params.items() for x in ("-p", f"{k}:={v}")] if params else []
+        self.log = open(log, "wb")
+        self.proc = subprocess.Popen([str(ROS2_RUN), package, exe, *args], env=env, stdin=subprocess.DEVNULL,
+                                     stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+        self.log.close()
+
+
+class Listener:
+    """ExecutorState (with its tick stamps), requests and plans."""
+
+    def __init__(self, node: Node) -> None:
+        self.node = node
+        self.states: list[tuple[float, ExecutorState]] = []  # (tick stamp s, msg)
+        self.requests: dict[int, float] = {}  # request id -> sent stamp s
+        self.plans: dict[int, WaypointPlan] = {}
+        self.subs = [
+            node.create_subscription(ExecutorState, "/wayvla/executor_state",
+                                     lambda m: self.states.append((seconds_from_stamp(m.header.stamp), m)), DEEP),
+            node.create_subscription(PlanRequest, "/wayvla/plan_request",
+                                     self._on_request, DEEP),
+            node.create_subscription(WaypointPlan, "/wayvla/plan", lambda m: self.plans.__setitem__(m.request_id, m),
+                                     DEEP),
+        ]
+        self.exe = SingleThreadedExecutor(context=node.context)
+        self.exe.add_node(node)
+
+    def _on_request(self, m: PlanRequest) -> None:
+        self.requests[m.request_id] = seconds_from_stamp(m.header.stamp)
+
+    def moving(self) -> bool:
+        return any(m.phase == "moving" for _, m in self.states)
+
+    def spin(self, seconds: float, until=None) -> bool:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if until is not None and until():
+                return True
+            self.exe.spin_once(timeout_sec=0.05)
+        return until() if until is not None else True
+
+    def reset(self) -> None:
+        self.states.clear()
+        self.requests.clear()
+        self.plans.clear()
+
+    def close(self) -> None:
+        for s in self.subs:
+            self.node.destroy_subscription(s)
+        self.exe.remove_node(self.node)
