@@ -3,7 +3,8 @@
 For each robot profile, one randomly initialized planner of the chosen config decodes max-length plans (M = 7
 blocks; the d = 0 code is masked so that both decoders do the full, worst-case work) from the same observation,
 Token-AR and Block-AR interleaved in alternating order. Prints passes, plan latency (median and IQR), the
-prefill and per-pass times, and the Token-AR / Block-AR latency ratio, the dual_arm ratio last.
+prefill and per-pass times, where Block-AR's time goes, with ``--threads 1`` also the plans' thread CPU time
+(less sensitive to other jobs on a shared machine), and the Token-AR / Block-AR latency ratio, dual_arm last.
 
     python bench/planning_cost.py [--config small] [--repeats 15] [--threads 2]
 """
@@ -48,16 +49,18 @@ def run(config: str, profile: str, repeats: int, warmup: int) -> float:
     x = model.prepare([obs])
     decoders = ("token_ar", "block_ar")
     lat: dict[str, list[float]] = {d: [] for d in decoders}
+    cpu: dict[str, list[float]] = {d: [] for d in decoders}  # this thread's CPU time: robust to a busy machine
     prefill: dict[str, list[float]] = {d: [] for d in decoders}
     per_pass: dict[str, list[float]] = {d: [] for d in decoders}
     passes: dict[str, int] = {}
     for r in range(warmup + repeats):
         for d in decoders if r % 2 == 0 else decoders[::-1]:  # interleaved, alternating order
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             res = model.decode(x, d, allow_end=False)
-            dt = time.perf_counter() - t0
+            dt, dc = time.perf_counter() - t0, time.thread_time() - c0
             if r >= warmup:
                 lat[d].append(dt)
+                cpu[d].append(dc)
                 prefill[d].append(res.pass_times_s[0])
                 per_pass[d].extend(res.pass_times_s[1:])
                 passes[d] = res.passes
@@ -75,6 +78,11 @@ def run(config: str, profile: str, repeats: int, warmup: int) -> float:
     blocks = float(np.median(per_pass["block_ar"])) * (passes["block_ar"] - 1)
     print(f"block_ar_share_prefill_{tag}: {100 * np.median(prefill['block_ar']) / b:.0f} %")
     print(f"block_ar_share_block_passes_{tag}: {100 * blocks / b:.0f} %")
+    if torch.get_num_threads() == 1:  # with one thread, thread CPU time is the compute the plan took
+        for d in decoders:
+            print(f"plan_cpu_time_{d}_{tag}: {np.median(cpu[d]) * 1e3:.1f} ms (IQR {iqr(cpu[d]) * 1e3:.1f} ms)")
+        cr = np.median(cpu["token_ar"]) / np.median(cpu["block_ar"])
+        print(f"cpu_time_ratio_token_ar_over_block_ar_{tag}: {cr:.1f} x")
     ratio = float(np.median(lat["token_ar"])) / b
     print(f"latency_ratio_token_ar_over_block_ar_{tag}: {ratio:.1f} x")
     return ratio

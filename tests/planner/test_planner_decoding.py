@@ -78,6 +78,8 @@ def test_block_ar_cached_equals_uncached(profile):
     cached = torch.stack(r.logits, 1)
     assert cached.shape == full.shape and torch.allclose(cached, full, atol=1e-4), (cached - full).abs().max()
     assert r.passes == 1 + K
+    chosen = (full + m.slot_bias[vp]).argmax(-1)  # slot-masked argmax of the full-vocabulary logits
+    assert torch.equal(chosen, seq.reshape(2, K, m.L)[:, :, vp])
 
 
 def test_block_causal_visibility():

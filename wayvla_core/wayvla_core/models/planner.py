@@ -114,6 +114,8 @@ class PlannerModel(nn.Module):
         self.register_buffer("slot_bias", bias, persistent=False)  # [L, V]: 0 where allowed, -inf elsewhere
         self.value_pos = [i for i, f in enumerate(fam) if f in ("value", "gripper", "duration")]
         self.readout = {f: [i for i, g in enumerate(fam) if g == f] for f in ("value", "gripper", "duration")}
+        for f in self.readout:  # the vocabulary ids of each family: the rows of the tied head a slot may use
+            self.register_buffer(f"head_{f}", torch.from_numpy(tokenizer.family_ids(f)).long(), persistent=False)
         self.register_buffer("value_slot", torch.tensor([f in ("value", "gripper", "duration") for f in fam]),
                              persistent=False)
 
@@ -182,12 +184,17 @@ class PlannerModel(nn.Module):
             raise ValueError(f"max_blocks must be in 1..{self.M} (profile {self.profile.name!r}), got {max_blocks}")
         return max_blocks
 
-    def _slot_bias(self, allow_end: bool) -> torch.Tensor:
-        if allow_end:
-            return self.slot_bias
-        bias = self.slot_bias.clone()
-        bias[:, int(self.tok.duration_ids[END_CODE])] = float("-inf")
-        return bias
+    def _pick(
+        self, h: torch.Tensor, family: str, allow_end: bool, temperature: float, generator: torch.Generator | None
+    ) -> torch.Tensor:
+        """Slot-constrained LM-head call: logits over ``family``'s ids only (the tied head's rows of that family,
+        the same choice as masking the full-vocabulary logits to the slot mask, without computing the rest).
+        h [..., W] -> chosen vocabulary ids [...]."""
+        ids = getattr(self, f"head_{family}")
+        logits = (h @ self.backbone.embed_tokens.weight[ids].T).float()
+        if family == "duration" and not allow_end:
+            logits[..., END_CODE] = float("-inf")  # duration family ids are codes 0..33 in order
+        return ids[self._select(logits, temperature, generator)]
 
     @staticmethod
     def _select(masked: torch.Tensor, temperature: float, generator: torch.Generator | None) -> torch.Tensor:
@@ -229,7 +236,6 @@ class PlannerModel(nn.Module):
         """One prefill, then one pass per value token. ``allow_end=False`` masks the d = 0 code (fixed-horizon
         plans of ``max_blocks`` blocks, e.g. for cost measurements)."""
         M = self._max_blocks(max_blocks)
-        bias = self._slot_bias(allow_end)
         times: list[float] = []
         t0 = time.perf_counter()
         cache = self.prefill(x)
@@ -259,12 +265,11 @@ class PlannerModel(nn.Module):
                 p = pos[:, None] + torch.arange(n, device=dev)
                 h, kv = self.backbone(self.backbone.embed(pending), p, masks.cached_mask(ar_all, pad_all, n), kv)
                 pos, fed = pos + n, seq.shape[1]
-                logits = self.backbone.logits(h[:, -1])  # [B, V]
-                tok = self._select(logits.float() + bias[j], temperature, generator)
+                tok = self._pick(h[:, -1], self.families[j], allow_end, temperature, generator)
                 seq = torch.cat([seq, tok[:, None]], 1)
                 times.append(time.perf_counter() - t0)
-                if keep_logits:
-                    logits_kept.append(logits)
+                if keep_logits:  # full-vocabulary logits, for checks
+                    logits_kept.append(self.backbone.logits(h[:, -1]))
             done |= seq[:, -1] == end_id
             if bool(done.all()):
                 break
@@ -275,10 +280,6 @@ class PlannerModel(nn.Module):
         return res
 
     # --- Block-AR -----------------------------------------------------------------------------------------
-    def _block_readout(self, h: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Three LM-head calls on one block's hidden states [B, L, W] -> raw logits per family [B, n_slots, V]."""
-        return {f: self.backbone.logits(h[:, idx]) for f, idx in self.readout.items()}
-
     @torch.no_grad()
     def decode_block_ar(
         self,
@@ -291,7 +292,6 @@ class PlannerModel(nn.Module):
     ) -> DecodeResult:
         """One prefill, then one pass per block (see ``decode_token_ar`` for the options)."""
         M = self._max_blocks(max_blocks)
-        bias = self._slot_bias(allow_end)
         L = self.L
         times: list[float] = []
         t0 = time.perf_counter()
@@ -317,12 +317,11 @@ class PlannerModel(nn.Module):
             h, kv = self.backbone(inp, p, masks.cached_mask(ar_all, pad_all, L), kv)
             pos = pos + L
             ids = skeleton.clone()
-            raw = self._block_readout(h)
-            for f, idx in self.readout.items():
-                ids[:, idx] = self._select(raw[f].float() + bias[idx], temperature, generator)
+            for f, idx in self.readout.items():  # three LM-head calls: configuration, gripper, duration slots
+                ids[:, idx] = self._pick(h[:, idx], f, allow_end, temperature, generator)
             times.append(time.perf_counter() - t0)
-            if keep_logits:
-                logits_kept.append(torch.cat([raw[f] for f in self.readout], 1))
+            if keep_logits:  # full-vocabulary logits of the value slots, for checks
+                logits_kept.append(self.backbone.logits(h[:, self.value_pos]))
             blocks.append(ids)
             done |= ids[:, -1] == end_id
             if bool(done.all()):
