@@ -1,0 +1,82 @@
+"""Per-segment latency of the action expert: one prefix prefill + N Euler denoising steps (paper §5: 160 ms on its GPU
+for the 300M expert; our target: under one 30 Hz control period, 33 ms, so the executor never stalls a tick).
+
+    python bench/expert.py [--config small] [--repeats 30] [--threads 2] [--device cpu]
+
+Measures through the policy object a node calls (Executor.actions: image resize/normalization, tokenization,
+prefill, denoising, unnormalization) for each conditioning mode side by side, and the planner-prefix reuse of a
+plan's first segment. Prints `name: value unit` lines, the headline (small, ngm, median) last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from wayvla_core.policy import Executor, Planner, random_init
+from wayvla_core.types import Observation, Waypoint
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--config", default="small")
+    ap.add_argument("--profile", default="dual_arm")
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--warmup", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--steps", type=int, default=10)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    dev = torch.device(a.device)
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    rng = np.random.default_rng(0)
+    results: dict[str, list[float]] = {}
+    for mode in ("suffix", "naive", "ngm"):
+        model = random_init(a.config, a.profile, conditioning=mode)
+        planner = Planner(model, device=dev)
+        ex = Executor.sharing(planner, steps=a.steps, seed=0)
+        p = model.profile
+        lim = p.limits()
+        state = (lim.position_lo + lim.position_hi) / 2
+        obs = Observation({c: rng.integers(0, 255, (480, 640, 3), dtype=np.uint8) for c in model.cfg.cameras},
+                          state, "put the pepper on the shelf")
+        wp = Waypoint(state[: p.n_config] + 0.05, np.array([False] * p.n_gripper), 12)
+        tot, pre, den = [], [], []
+        for i in range(a.warmup + a.repeats):
+            sync()
+            t0 = time.perf_counter()
+            ex.actions(obs, None, state, wp)
+            sync()
+            if i >= a.warmup:
+                tot.append(time.perf_counter() - t0)
+                pre.append(ex.last_timing["prefix_s"])
+                den.append(ex.last_timing["denoise_s"])
+        results[f"{mode}_total"], results[f"{mode}_prefix"], results[f"{mode}_denoise"] = tot, pre, den
+        if mode == "ngm":
+            planner.plan(obs)
+            reuse = []
+            for _ in range(a.repeats):
+                sync()
+                t0 = time.perf_counter()
+                ex.actions(obs, None, state, wp, prefix=planner.last_prefix)
+                sync()
+                reuse.append(time.perf_counter() - t0)
+            results["ngm_first_segment_reused_prefix"] = reuse
+    n_params = sum(p.numel() for p in model.expert.parameters())
+    print(f"config: {a.config} ({a.profile}), expert {n_params / 1e6:.2f}M params, {a.steps} Euler steps, "
+          f"{a.threads} thread(s), device {dev}, {a.repeats} repeats")
+    order = [k for k in results if not k.startswith("ngm_total")] + ["ngm_total"]
+    for k in order:
+        v = np.asarray(results[k]) * 1e3
+        med = statistics.median(v)
+        print(f"expert_{a.config}_{k}_p10_p90: {np.percentile(v, 10):.2f}..{np.percentile(v, 90):.2f} ms")
+        print(f"expert_{a.config}_{k}_median: {med:.2f} ms")
+
+
+if __name__ == "__main__":
+    main()
