@@ -1,11 +1,14 @@
 """Sustained recording: joint states at 500 Hz and three 224x224 RGB image streams at 30 Hz into the
-recorder node (a real process, started with bringup_scripts/ros2_run.sh), for each storage plugin.
+recorder node (a real process, started with bringup_scripts/ros2_run.sh).
 
     python bench/recorder.py [--seconds 60] [--repeats 3] [--storage mcap sqlite3]
+                             [--transports DEFAULT LARGE_DATA]
 
-Prints, per storage plugin, the median and spread over repeats of: messages lost (published minus
-recorded, target 0), recorder CPU share (% of one core, user + system, over the publishing window)
-and MB/s written (bag size / publishing time); the headline figure, messages lost, last.
+Side by side: each storage plugin, with Fast DDS's default transports and with its LARGE_DATA builtin
+transports (FASTDDS_BUILTIN_TRANSPORTS, set for both processes). Prints, per configuration, the median
+and spread over repeats of: messages lost (published minus recorded, target 0), recorder CPU share
+(% of one core, user + system, over the publishing window), MB/s written (bag size / publishing time)
+and the recorder's peak RSS; the headline figures, messages lost, last.
 """
 
 from __future__ import annotations
@@ -70,9 +73,10 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
 
 
-def run_once(seconds: float, storage: str, domain: int, tmp: Path) -> dict:
+def run_once(seconds: float, storage: str, domain: int, tmp: Path, transports: str = "DEFAULT") -> dict:
     from rosbags.rosbag2 import Reader
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               FASTDDS_BUILTIN_TRANSPORTS=transports)
     tmp.mkdir(parents=True)
     bag, counts_file = tmp / f"bag_{storage}", tmp / f"counts_{storage}.json"
     log = open(tmp / f"recorder_{storage}.log", "wb")
@@ -119,6 +123,8 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--storage", nargs="+", default=["mcap", "sqlite3"], choices=["mcap", "sqlite3"])
+    ap.add_argument("--transports", nargs="+", default=["DEFAULT", "LARGE_DATA"],
+                    help="FASTDDS_BUILTIN_TRANSPORTS values to compare")
     ap.add_argument("--publisher", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--count-file", help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -127,11 +133,12 @@ def main() -> None:
         return
     import domain_coordinator
     from tqdm import tqdm
-    results: dict[str, list[dict]] = {s: [] for s in a.storage}
+    configs = [(s, t) for s in a.storage for t in a.transports]
+    results: dict[str, list[dict]] = {f"{s}_{t.lower()}": [] for s, t in configs}
     with domain_coordinator.domain_id() as domain, tempfile.TemporaryDirectory() as d:
-        runs = [(s, i) for i in range(a.repeats) for s in a.storage]  # interleaved: side by side under equal load
-        for s, i in tqdm(runs, desc="recording runs", file=sys.stderr):
-            results[s].append(run_once(a.seconds, s, domain, Path(d) / f"{s}_{i}"))
+        runs = [(s, t, i) for i in range(a.repeats) for s, t in configs]  # interleaved: side by side, same load
+        for s, t, i in tqdm(runs, desc="recording runs", file=sys.stderr):
+            results[f"{s}_{t.lower()}"].append(run_once(a.seconds, s, domain, Path(d) / f"{s}_{t}_{i}", t))
 
     def fig(vals: list[float]) -> str:
         spread = f" (min {min(vals):.2f}, max {max(vals):.2f})" if len(vals) > 1 else ""

@@ -17,6 +17,7 @@ from sensor_msgs.msg import JointState
 from tests.ros_helpers import NodeProcess, ros_test_node, spin_until
 from wayvla_msgs.msg import PlanRequest
 from wayvla_ros.qos import RELIABLE, SENSOR
+from wayvla_telemetry.recorder import offered_qos
 from wayvla_telemetry.typestore import Types
 
 T0 = 1_800_000_000 * 10**9
@@ -30,8 +31,11 @@ def _write_bag(path: Path) -> tuple[list[int], list[int]]:
     Hdr, Time = st.types["std_msgs/msg/Header"], st.types["builtin_interfaces/msg/Time"]
     times, kinds, t = [], [], T0
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
-        js = w.add_connection("/joint_states", "sensor_msgs/msg/JointState", typestore=st)
-        pr = w.add_connection("/wayvla/plan_request", "wayvla_msgs/msg/PlanRequest", typestore=st)
+        # offered QoS as the recorder stores it: the player publishes with it
+        js = w.add_connection("/joint_states", "sensor_msgs/msg/JointState", typestore=st,
+                              offered_qos_profiles=[offered_qos(SENSOR)])
+        pr = w.add_connection("/wayvla/plan_request", "wayvla_msgs/msg/PlanRequest", typestore=st,
+                              offered_qos_profiles=[offered_qos(RELIABLE)])
         for i, gap in enumerate([0, *GAPS_MS]):
             t += gap * 1_000_000
             hdr = Hdr(stamp=Time(sec=0, nanosec=0), frame_id=str(i))
@@ -61,13 +65,23 @@ def _play(tmp: Path, args: list[str]) -> tuple[list[tuple[int, int]], list[int],
         node.create_subscription(Clock, "/clock", lambda m: clock.append(m.clock.sec * 10**9 + m.clock.nanosec), 10)
         proc = NodeProcess("wayvla_telemetry", "player", [str(bag), "--wait-subscribers", "1", "--delay", "0.5", *args],
                            env, tmp / "player.log")
+        qos: dict[str, str] = {}
+
+        def done() -> bool:  # also note the QoS the player's publishers offer, while they exist
+            for t in ("/joint_states", "/wayvla/plan_request"):
+                for info in node.get_publishers_info_by_topic(t):
+                    qos[t] = info.qos_profile.reliability.name
+            return proc.proc.poll() is not None
+
         try:
-            assert spin_until(node, lambda: proc.proc.poll() is not None, timeout=60), proc.output()
+            assert spin_until(node, done, timeout=60), proc.output()
             spin_until(node, lambda: False, timeout=0.3)
         finally:
             proc.kill()
         assert proc.proc.returncode == 0, proc.log_path.read_text()
     # in order of arrival at the DDS reader
+    if "--topics" not in args:
+        assert qos == {"/joint_states": "BEST_EFFORT", "/wayvla/plan_request": "RELIABLE"}  # as recorded
     return sorted(got, key=lambda x: x[1]), times, clock, proc.log_path.read_text()
 
 

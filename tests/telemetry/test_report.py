@@ -91,10 +91,11 @@ def test_not_a_bag_and_truncated_bags_give_clear_errors(bags: dict, tmp_path: Pa
     (tmp_path / "file.txt").write_text("hello")
     cases = {tmp_path / "missing": "no such file", tmp_path / "empty": "not a rosbag2 bag",
              tmp_path / "file.txt": "is a file"}
-    # killed before closing: storage file without metadata.yaml
+    # recorder killed (SIGKILL) before closing: the split still in its scratch directory, no metadata.yaml
     killed = tmp_path / "killed"
-    shutil.copytree(bags["block"][0], killed)
-    (killed / "metadata.yaml").unlink()
+    (killed / "killed_0").mkdir(parents=True)
+    src = next(bags["block"][0].glob("*.mcap"))
+    (killed / "killed_0" / "killed_0.mcap").write_bytes(src.read_bytes()[:4096])
     cases[killed] = "truncated bag"
     # storage file cut short after the metadata was written
     cut = tmp_path / "cut"

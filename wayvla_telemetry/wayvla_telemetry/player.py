@@ -25,8 +25,8 @@ from wayvla_telemetry.typestore import import_msg_class
 
 def publisher_qos(offered: list) -> QoSProfile:
     """Reliable unless every recorded publisher was best effort; transient local if all were."""
-    best_effort = bool(offered) and all(int(q.reliability) == int(ReliabilityPolicy.BEST_EFFORT) for q in offered)
-    latched = bool(offered) and all(int(q.durability) == int(DurabilityPolicy.TRANSIENT_LOCAL) for q in offered)
+    best_effort = bool(offered) and all(q.reliability.name == "BEST_EFFORT" for q in offered)
+    latched = bool(offered) and all(q.durability.name == "TRANSIENT_LOCAL" for q in offered)
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                       reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)

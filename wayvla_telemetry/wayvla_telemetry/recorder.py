@@ -119,7 +119,7 @@ class RecorderNode(Node):
 
     def _on_signal(self, *_) -> None:
         """Keep taking messages received before the signal (the subscriptions' queues may hold some) until
-        every topic has delivered one received after it or been quiet for 0.15 s (at most 2 s), then shut
+        every topic has delivered one received after it or been quiet for 0.3 s (at most 5 s), then shut
         down. A second signal shuts down at once."""
         if self._stop_ns is not None:
             rclpy.try_shutdown()
@@ -127,10 +127,10 @@ class RecorderNode(Node):
         self._stop_ns = time.time_ns()
 
         def drain() -> None:
-            deadline = time.monotonic() + 2.0
+            deadline = time.monotonic() + 5.0
             while time.monotonic() < deadline:
                 now = time.monotonic()
-                if all(t in self._drained or now - last > 0.15 for t, last in list(self._last_rx.items())):
+                if all(t in self._drained or now - last > 0.3 for t, last in list(self._last_rx.items())):
                     break
                 time.sleep(0.01)
             rclpy.try_shutdown()
@@ -177,16 +177,31 @@ class RecorderNode(Node):
         self.received[topic] = 0
         qos = subscription_qos(profiles, self.params["queue_depth"])
 
-        def on_message(data: bytes, info: dict, _topic: str = topic) -> None:
+        def accept(data: bytes, info: dict) -> None:
             rx = info.get("received_timestamp") or time.time_ns()
-            self._last_rx[_topic] = time.monotonic()
+            self._last_rx[topic] = time.monotonic()
             if self._stop_ns is not None and rx > self._stop_ns:
-                self._drained.add(_topic)
+                self._drained.add(topic)
                 return
-            self.received[_topic] += 1
-            self.queue.put((_topic, rx, data))
+            self.received[topic] += 1
+            self.queue.put((topic, rx, data))
 
-        self.subs[topic] = self.create_subscription(cls, topic, on_message, qos, raw=True)
+        def on_message(data: bytes, info: dict) -> None:
+            accept(data, info)
+            # Take whatever else is already queued on this subscription in the same callback: one executor
+            # wake-up per burst instead of per message, so a recorder that fell behind catches up quickly.
+            for _ in range(256):
+                try:
+                    with sub.handle:
+                        taken = sub.handle.take_message(cls, True)
+                except Exception:  # noqa: BLE001 - destroyed or shut down meanwhile
+                    return
+                if taken is None:
+                    return
+                accept(*taken)
+
+        sub = self.create_subscription(cls, topic, on_message, qos, raw=True)
+        self.subs[topic] = sub
         kind = "best effort" if qos.reliability == ReliabilityPolicy.BEST_EFFORT else "reliable"
         self.get_logger().info(f"recording {topic} [{msgtype}] ({kind}, {len(pubs)} publisher(s))")
 
