@@ -197,7 +197,7 @@ def test_sigint_exits_zero_within_two_seconds(bridge: tuple[Probe, NodeProcess])
 
 def test_sim_clock_real_time_factor_and_camera_subset(tmp_path: Path) -> None:
     """publish_clock: /clock and header stamps are simulated time; real_time_factor 2 runs twice as fast;
-    `cameras` picks the published cameras and `camera_rate_hz` their rate."""
+    `cameras` picks the published cameras and `camera_rate_hz` their rate; SIGTERM ends it cleanly."""
     from rosgraph_msgs.msg import Clock
 
     with ros_test_node("bridge_clock_probe") as (node, env):
@@ -222,6 +222,8 @@ def test_sim_clock_real_time_factor_and_camera_subset(tmp_path: Path) -> None:
             assert 14 <= len(frames) <= 26, f"{len(frames)} frames in 2 s at 5 Hz x factor 2"
             assert frames[-1].width == 32
             assert not probe.images["left_wrist"] and not probe.images["right_wrist"]
+            rc, seconds = proc.stop(signal.SIGTERM, timeout=10)  # what `kill`, systemd and docker send
+            assert rc == 0 and seconds < 2.0, f"SIGTERM: exit {rc} after {seconds:.2f} s"
         finally:
             proc.kill()
 

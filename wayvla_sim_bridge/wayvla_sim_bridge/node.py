@@ -76,6 +76,10 @@ class SimBridgeNode(Node):
         self.create_service(ResetTask, "/sim/reset", self._on_reset)
         self.create_service(TaskStatus, "/sim/task_status", self._on_status)
         self.runner.start()
+        # Reports trouble from the physics/render threads. Also keeps the executor waking up, so a
+        # Python-level SIGTERM handler gets to run (a wait set with nothing due blocks in C forever).
+        self._lag_resets_seen, self._render_error_seen = 0, ""
+        self.create_timer(0.2, self._watch)
         self.get_logger().info(
             f"sim bridge running task {p['task']} seed {p['seed']} at real-time factor {p['real_time_factor']}: "
             f"/joint_states {p['joint_state_rate_hz']} Hz, cameras {list(cameras)} at {p['camera_rate_hz']} Hz, "
@@ -139,6 +143,17 @@ class SimBridgeNode(Node):
         response.steps, response.step_budget, response.sim_time = s["steps"], s["step_budget"], s["sim_time"]
         response.message = f"real_time_factor={s['real_time_factor']:.3f} {s['counters'].summary()}"
         return response
+
+    def _watch(self) -> None:
+        c, err = self.runner.counters, self.runner.render_error
+        if c.lag_resets > self._lag_resets_seen:
+            self._lag_resets_seen = c.lag_resets
+            self.get_logger().warn(f"physics fell more than {self.runner.pacer.max_lag_s} s behind wall-clock time and "
+                                   f"dropped the backlog ({c.lag_resets} times so far); the machine is too busy for "
+                                   f"real_time_factor {self.params['real_time_factor']}", throttle_duration_sec=5.0)
+        if err and err != self._render_error_seen:
+            self._render_error_seen = err
+            self.get_logger().error(f"rendering failed: {err}", throttle_duration_sec=5.0)
 
     def close(self) -> None:
         self.runner.stop()
