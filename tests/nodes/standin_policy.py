@@ -1,8 +1,10 @@
 """A deterministic scripted policy with the wayvla_core.policy interface, plugged in through
-`checkpoint:=python:tests.nodes.standin_policy:make` (node tests that must not depend on a model)."""
+`checkpoint:=python:tests.nodes.standin_policy:make` (node tests that must not depend on a model, and the
+duty-cycle bench, where only the timing matters). `WAYVLA_SCRIPTED_DURATION` sets d (default 8 ticks)."""
 
 from __future__ import annotations
 
+import os
 import time
 import zlib
 
@@ -13,11 +15,12 @@ from wayvla_core.types import Observation, Plan, Waypoint
 
 
 class ScriptedPlanner:
-    """K = 3 waypoints sweeping the joints back and forth around zero, d = 8; deterministic in the state."""
+    """K = 3 waypoints sweeping the joints back and forth around zero, d ticks each; deterministic in the state."""
 
     def __init__(self, profile: str) -> None:
         self.profile = get_profile(profile)
         self.calls = 0
+        self.duration = int(os.environ.get("WAYVLA_SCRIPTED_DURATION", "8"))
 
     def plan(self, observation: Observation, instruction: str | None = None, decoder: str = "block_ar") -> Plan:
         self.calls += 1
@@ -26,7 +29,7 @@ class ScriptedPlanner:
         phase = zlib.crc32((instruction or observation.instruction).encode()) % 7
         direction = 1.0 if (np.round(s[0] * 10) + phase) % 6 < 3 else -1.0
         wps = [Waypoint(q=np.clip(s + direction * 0.04 * (k + 1), -0.6, 0.6),
-                        gripper_closed=np.array([k == 2, False]), duration=8) for k in range(3)]
+                        gripper_closed=np.array([k == 2, False]), duration=self.duration) for k in range(3)]
         passes = 1 + len(wps) if decoder == "block_ar" else 1 + len(wps) * self.profile.value_slots_per_block
         return Plan(waypoints=wps, ends=False, decoder=decoder, backbone_passes=passes,
                     pass_times_s=[(time.perf_counter() - t0) / passes] * passes)
