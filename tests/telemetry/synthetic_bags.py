@@ -58,8 +58,8 @@ def write_episode(path: Path, reqs: list[Req], decoder: str = "block_ar", storag
             expert_latency_ms=lat, lookahead=False, plans_rejected=rejected_count, holds=holds, commands_sent=0)))
 
     t = T0
-    expected = {"plan_ms": [], "transport_ms": [], "round_trip_ms": [], "segment_expert_ms": [], "motion_ms": [],
-                "moving_ns": 0}
+    expected = {"plan_ms": [], "planner_ms": [], "transport_ms": [], "round_trip_ms": [], "segment_expert_ms": [],
+                "motion_ms": [], "moving_ns": 0}
     for i, r in enumerate(reqs):
         rid = i + 1
         sent = t
@@ -74,7 +74,8 @@ def write_episode(path: Path, reqs: list[Req], decoder: str = "block_ar", storag
             decoder=decoder, backbone_passes=r.passes, request_received=tm(recv), decode_start=tm(d0),
             decode_end=tm(d1), injected_delay_ms=r.injected_ms)))
         expected["plan_ms"].append(r.plan_ms)
-        expected["transport_ms"].append(r.request_leg_ms + r.plan_leg_ms)
+        expected["transport_ms"].append(r.plan_leg_ms)
+        expected["planner_ms"].append(r.request_leg_ms + r.queue_ms + r.plan_ms + r.injected_ms)
         waiting_until = plan_rx + (T if r.rejected else round(r.expert_ms * MS))
         k = sent
         while k < waiting_until:

@@ -38,12 +38,14 @@ def test_per_request_figures_are_the_known_timings(bags: dict) -> None:
     answered = [r for r in ep.requests if r.round_trip_ms is not None]
     assert [r.round_trip_ms for r in answered] == pytest.approx(exp["round_trip_ms"], abs=1e-6)
     assert ep.requests[2].rejected and ep.requests[2].round_trip_ms is None  # never executed
-    assert ep.requests[4].planner_ms == pytest.approx(125.0 + 50.0)  # injected latency counts as planner time
+    assert [r.planner_ms for r in ep.requests] == pytest.approx(exp["planner_ms"], abs=1e-6)
+    assert ep.requests[4].planner_ms == pytest.approx(1.0 + 125.0 + 50.0)  # injected latency is planner time
+    assert [r.request_wait_ms for r in ep.requests] == pytest.approx([3.0, 3.0, 3.0, 3.0, 1.0], abs=1e-6)
     assert [r.motion_ns / 1e6 for r in answered] == pytest.approx(exp["motion_ms"], abs=1e-6)
     assert ep.segment_expert_ms == pytest.approx(exp["segment_expert_ms"])
     assert ep.duty == pytest.approx(exp["duty"], rel=1e-9)
     assert (ep.rejected, ep.holds) == (exp["rejected"], exp["holds"]) == (1, 1)
-    # round trip = transport + planner + expert wait, request by request
+    # round trip = planner + transport + expert wait, request by request
     for r in answered:
         assert r.round_trip_ms == pytest.approx(r.transport_ms + r.planner_ms + r.expert_wait_ms, abs=1e-6)
 
@@ -57,6 +59,8 @@ def test_summary_groups_by_decoder_and_averages_duty_over_episodes(bags: dict) -
     assert blk["plan_ms"] == pytest.approx(sum(e1["plan_ms"] + e2["plan_ms"]) / 7)
     rts = e1["round_trip_ms"] + e2["round_trip_ms"]
     assert blk["round_trip_ms"] == pytest.approx(sum(rts) / len(rts))
+    c = blk["complete"]  # the Fig. 4(b) parts add up to the round trip
+    assert c["planner_ms"] + c["transport_ms"] + c["expert_wait_ms"] == pytest.approx(blk["round_trip_ms"])
     assert blk["duty_pct"] == pytest.approx(100 * (e1["duty"] + e2["duty"]) / 2)  # per episode, then averaged
     assert tok["duty_pct"] == pytest.approx(100 * et["duty"])
     assert tok["expert_ms"] == pytest.approx(160.0) and tok["plan_ms"] == pytest.approx(1094.0)

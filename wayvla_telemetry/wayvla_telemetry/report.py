@@ -9,13 +9,13 @@ Definitions, per request r (matched by `request_id`):
 - sent: PlanRequest.header.stamp (the bag receive time if the stamp is zero).
 - plan received: bag receive time of the first WaypointPlan carrying r.
 - Plan ms (plan latency): decode_end - decode_start of that plan.
-- planner ms: request_received -> decode_end + injected_delay_ms: all time spent in the planner
-  (observation assembly, decoding, artificial latency); equals Plan ms when nothing queues.
-- transport ms: the two DDS legs, (request_received - sent) + (plan received - decode_end - injected delay).
-  When the request leg is unknown (request not recorded or request_received zero) only the plan leg counts.
+- planner ms: sent -> decode_end + injected_delay_ms: all waiting on the planner (request delivery and
+  queueing while the planner is busy, observation assembly, decoding, artificial latency).
+  `request_wait_ms` (sent -> request_received) is reported separately in the JSON.
+- transport ms: plan received - decode_end - injected delay (the plan's DDS delivery; same machine clock).
 - expert wait ms: plan received -> expert done, where expert done is the header stamp of the first
   ExecutorState in phase `moving` with request_id r (the first segment's expert has run).
-- round trip ms: sent -> expert done (= transport + planner + expert wait).
+- round trip ms: sent -> expert done (= planner + transport + expert wait, exactly).
 - motion s: wall time the executor spends in `moving` on r's plan (ExecutorState k holds from its
   stamp to the next state's stamp).
 - expert ms (Table column): the expert latency of each executed segment, ExecutorState.expert_latency_ms
@@ -80,16 +80,17 @@ class Request:
 
     @property
     def planner_ms(self) -> float | None:
-        ms = _ms(self.request_received or self.decode_start, self.decode_end)
+        ms = _ms(self.sent or self.request_received or self.decode_start, self.decode_end)
         return None if ms is None else ms + self.injected_ms
+
+    @property
+    def request_wait_ms(self) -> float | None:
+        return _ms(self.sent, self.request_received) if self.request_received else None
 
     @property
     def transport_ms(self) -> float | None:
         leg = _ms(self.decode_end, self.plan_received)
-        if leg is None:
-            return None
-        request_leg = _ms(self.sent, self.request_received) if self.request_received else None
-        return leg - self.injected_ms + (request_leg or 0.0)
+        return None if leg is None else leg - self.injected_ms
 
     @property
     def expert_wait_ms(self) -> float | None:
@@ -101,7 +102,8 @@ class Request:
 
     def row(self) -> dict:
         d = asdict(self)
-        d.update(plan_ms=self.plan_ms, planner_ms=self.planner_ms, transport_ms=self.transport_ms,
+        d.update(plan_ms=self.plan_ms, planner_ms=self.planner_ms, request_wait_ms=self.request_wait_ms,
+                 transport_ms=self.transport_ms,
                  expert_wait_ms=self.expert_wait_ms, round_trip_ms=self.round_trip_ms, motion_ms=self.motion_ns / 1e6)
         return d
 
@@ -247,6 +249,9 @@ def summarize(episodes: Sequence[Episode]) -> dict[str, dict]:
             "expert_wait_ms": _mean([r.expert_wait_ms for r in reqs]),
             "transport_ms": _mean([r.transport_ms for r in reqs]),
             "motion_ms": _mean([r.motion_ns / 1e6 for r in reqs if r.expert_done is not None]),
+            # over requests that completed the round trip, so that the three parts add up to it (Fig. 4b)
+            "complete": {k: _mean([getattr(r, k) for r in reqs if r.round_trip_ms is not None and r.sent])
+                         for k in ("planner_ms", "transport_ms", "expert_wait_ms", "round_trip_ms")},
             "duty_pct": None if (d := _mean([e.duty for e in eps])) is None else 100 * d,
             "passes_mean": _mean([r.passes for r in plans]),
             "passes_max": max((r.passes for r in plans if r.passes is not None), default=None),

@@ -26,10 +26,8 @@ def _request_segments(ep: Episode) -> list[tuple[str, int, int]]:
     for r in ep.requests:
         if r.sent is None or r.plan_received is None or r.decode_end is None:
             continue
-        recv = r.request_received or r.decode_start or r.sent
         planner_end = r.decode_end + round(r.injected_ms * 1e6)
-        segs.append(("transport", r.sent, recv))
-        segs.append(("planner", recv, planner_end))
+        segs.append(("planner", r.sent, planner_end))
         segs.append(("transport", planner_end, r.plan_received))
         if r.expert_done is not None:
             segs.append(("expert", r.plan_received, r.expert_done))
@@ -73,14 +71,15 @@ def plot_timeline(bags: Sequence[str | Path], out: str | Path, seconds: float = 
     labels, y = [], 0.0
     for dec in decs:
         s = summary[dec]
-        parts = [("planner", s["planner_ms"]), ("expert", s["expert_wait_ms"]), ("transport", s["transport_ms"])]
+        c = s["complete"]
+        parts = [("planner", c["planner_ms"]), ("expert", c["expert_wait_ms"]), ("transport", c["transport_ms"])]
         left = 0.0
         for kind, ms in parts:
             if ms:
                 bx.barh(y + 0.22, ms, left=left, height=0.4, color=COLORS[kind])
                 left += ms
-        bx.text(left, y + 0.22, f"  request {left:.0f} ms (planner {s['planner_ms'] or 0:.0f}, "
-                f"expert {s['expert_wait_ms'] or 0:.0f}, transport {s['transport_ms'] or 0:.0f})", va="center",
+        bx.text(left, y + 0.22, f"  round trip {left:.0f} ms (planner {c['planner_ms'] or 0:.0f}, "
+                f"expert {c['expert_wait_ms'] or 0:.0f}, transport {c['transport_ms'] or 0:.0f})", va="center",
                 fontsize=8)
         if s["motion_ms"]:
             bx.barh(y - 0.22, s["motion_ms"], height=0.4, color=COLORS["motion"])
@@ -88,8 +87,8 @@ def plot_timeline(bags: Sequence[str | Path], out: str | Path, seconds: float = 
         labels.append((y, f"{LABELS.get(dec, dec)}\n({s['requests']} requests)"))
         y -= 1.0
     bx.set_yticks([p for p, _ in labels], [t for _, t in labels])
-    xmax = max([1.0] + [sum(v or 0 for v in (s["planner_ms"], s["expert_wait_ms"], s["transport_ms"]))
-                        for s in summary.values()] + [s["motion_ms"] or 0 for s in summary.values()])
+    xmax = max([1.0] + [s["complete"]["round_trip_ms"] or 0 for s in summary.values()]
+               + [s["motion_ms"] or 0 for s in summary.values()])
     bx.set_xlim(0, xmax * 1.6)
     bx.set_xlabel("mean per request (ms)")
     bx.set_title("(b) mean request and commanded-motion durations", fontsize=10, loc="left")
