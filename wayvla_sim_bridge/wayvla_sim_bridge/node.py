@@ -145,7 +145,7 @@ class SimBridgeNode(Node):
         return response
 
     def _watch(self) -> None:
-        c, err = self.runner.counters, self.runner.render_error
+        c, err = self.runner.counters, self.runner.physics_error or self.runner.render_error
         if c.lag_resets > self._lag_resets_seen:
             self._lag_resets_seen = c.lag_resets
             self.get_logger().warn(f"physics fell more than {self.runner.pacer.max_lag_s} s behind wall-clock time and "
@@ -153,7 +153,7 @@ class SimBridgeNode(Node):
                                    f"real_time_factor {self.params['real_time_factor']}", throttle_duration_sec=5.0)
         if err and err != self._render_error_seen:
             self._render_error_seen = err
-            self.get_logger().error(f"rendering failed: {err}", throttle_duration_sec=5.0)
+            self.get_logger().error(f"simulation thread failed: {err}", throttle_duration_sec=5.0)
 
     def close(self) -> None:
         self.runner.stop()

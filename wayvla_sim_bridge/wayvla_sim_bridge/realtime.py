@@ -182,7 +182,8 @@ class SimRunner:
         self._frame_ready = threading.Condition()
         # The next frame to render: ((task, seed, generation), clock, cameras, state); newest wins.
         self._pending: tuple[tuple[str, int, int], float, list[str], np.ndarray] | None = None
-        self.render_error = ""
+        self.render_error = ""  # last failure of the render / physics thread, reported by the node
+        self.physics_error = ""
         self._generation = 0
         self._threads: list[threading.Thread] = []
         self.task = ""
@@ -201,7 +202,7 @@ class SimRunner:
             self._clock_base = clock
             self._t_reset = self.sim.time
             self.task, self.seed, self.instruction = task, seed, instruction
-            self.target = np.clip(self.sim.joint_positions(), self.lo, self.hi)
+            self.target = np.clip(self.sim.command(), self.lo, self.hi)  # hold the task's initial pose
             self.sim.set_command(self.target)
             self._generation += 1
             self._schedules = self._make_schedules()
@@ -260,20 +261,28 @@ class SimRunner:
         return s
 
     def _physics_loop(self) -> None:
-        dt = float(self.sim.dt)
         while not self._stop.is_set():
-            with self.lock:
-                n = self.pacer.steps_due(time.monotonic(), self.sim.time, dt)
-                if n < 0:
-                    self.counters.lag_resets += 1
-                    n = 0
-                for _ in range(n):
-                    self.sim.step(1)
-                    self._emit()
-                sim_now = self.sim.time
-                self.rate.add(time.monotonic(), sim_now)
-                wake = self.pacer.wall_at(sim_now + dt)
+            try:
+                wake = self._physics_tick()
+            except Exception as e:  # noqa: BLE001 - keep the robot alive; the node reports the error
+                self.physics_error = f"{type(e).__name__}: {e}"
+                wake = time.monotonic() + 0.1
             self._stop.wait(max(0.0, wake - time.monotonic()))
+
+    def _physics_tick(self) -> float:
+        """Run the physics steps that are due; returns the wall-clock time of the next one."""
+        with self.lock:
+            dt = self.sim.dt
+            n = self.pacer.steps_due(time.monotonic(), self.sim.time, dt)
+            if n < 0:
+                self.counters.lag_resets += 1
+                n = 0
+            for _ in range(n):
+                self.sim.step(1)
+                self._emit()
+            sim_now = self.sim.time
+            self.rate.add(time.monotonic(), sim_now)
+            return self.pacer.wall_at(sim_now + dt)
 
     def _emit(self) -> None:
         """After a physics step (lock held): publish what is due."""
