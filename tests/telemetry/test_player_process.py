@@ -122,3 +122,24 @@ def test_player_rate_scales_the_spacing_and_topics_filter(tmp_path: Path) -> Non
     seqs = [s for s, _ in got]
     assert seqs == [i for i in range(len(times)) if i % 4 != 3]  # only the chosen topic
     _assert_timing(got, times, 2.0, log)  # played at rate 1 these would be off by up to 0.6 s
+
+
+@pytest.mark.integration
+def test_player_loop_replays_until_stopped(tmp_path: Path) -> None:
+    bag = tmp_path / "bag"
+    times, _ = _write_bag(bag)
+    got: list[int] = []
+    with ros_test_node() as (node, env):
+        node.create_subscription(PlanRequest, "/wayvla/plan_request", lambda m: got.append(int(m.request_id)),
+                                 RELIABLE)
+        proc = NodeProcess("wayvla_telemetry", "player", [str(bag), "--loop", "--rate", "4", "--topics",
+                                                          "/wayvla/plan_request", "--wait-subscribers", "1",
+                                                          "--delay", "0.3"], env, tmp_path / "player.log")
+        try:
+            once = [i for i in range(len(times)) if i % 4 == 3]
+            assert spin_until(node, lambda: len(got) >= 3 * len(once), timeout=60), proc.output()
+            rc, _ = proc.stop()
+        finally:
+            proc.kill()
+    assert rc == 0, proc.log_path.read_text()
+    assert got[: 3 * len(once)] == once * 3  # the same sequence, pass after pass
