@@ -10,11 +10,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from trajectory_msgs.msg import JointTrajectory
 
+from tests.nodes.fakes import NAMES
 from tests.nodes.stack import Recorder, node, stop_all
 from tests.ros_helpers import ros_test_node
+from wayvla_ros.qos import RELIABLE
 
 SIM = ["image_size:=64", "camera_rate_hz:=10.0"]
+TRAJECTORY = "/position_joint_trajectory_controller/joint_trajectory"
 
 
 @pytest.mark.integration
@@ -22,9 +26,12 @@ SIM = ["image_size:=64", "camera_rate_hz:=10.0"]
 def test_plans_flow_commands_stream_and_phases_follow_the_protocol(tmp_path: Path, mode: str) -> None:
     with ros_test_node() as (n, env):
         rec = Recorder(n)
+        trajectories: list[JointTrajectory] = []
+        n.create_subscription(JointTrajectory, TRAJECTORY, trajectories.append, RELIABLE)
         procs = [node("wayvla_sim_bridge", "sim_bridge", SIM, env, tmp_path / "sim.log"),
                  node("wayvla_planner_node", "planner", ["checkpoint:=tiny"], env, tmp_path / "planner.log"),
-                 node("wayvla_executor_node", "executor", ["checkpoint:=tiny", f"replan_mode:={mode}"], env,
+                 node("wayvla_executor_node", "executor", ["checkpoint:=tiny", f"replan_mode:={mode}",
+                                                           f"trajectory_topic:={TRAJECTORY}"], env,
                       tmp_path / "executor.log")]
         try:
             logs = lambda: "\n".join(p.output()[-3000:] for p in procs)  # noqa: E731
@@ -67,3 +74,8 @@ def test_plans_flow_commands_stream_and_phases_follow_the_protocol(tmp_path: Pat
         assert any(wi > 0 for _, wi in moving)
     duty = phases.count("moving") / len(phases)
     assert duty > 0.2, duty
+    # the same stream as JointTrajectory for a ros2_control controller: one point per tick, the 14 arm joints
+    assert len(trajectories) > 0.9 * len(rec.commands)
+    assert all(list(t.joint_names) == NAMES and len(t.points) == 1 for t in trajectories)
+    last = trajectories[-1].points[0]
+    assert len(last.positions) == 14 and abs(last.time_from_start.nanosec * 1e-9 - 1 / 30) < 1e-3
