@@ -192,6 +192,17 @@ def test_checkpoint_errors(tmp_path: Path):
         load_checkpoint(p)
 
 
+def test_suffix_weights_initialize_an_ngm_model_only_when_allowed():
+    from wayvla_core.checkpoint import load_into
+
+    suffix, ngm = trained_like("suffix", seed=1), random_init("tiny", "dual_arm", conditioning="ngm", seed=2)
+    with pytest.raises(CheckpointError, match=r"missing \d+ key\(s\), e\.g\. \['expert\.ngm"):
+        load_into(ngm, suffix.state_dict())
+    load_into(ngm, suffix.state_dict(), may_lack=("expert.ngm.", "expert.null_"))
+    assert torch.equal(ngm.expert.action_out.weight, suffix.expert.action_out.weight)
+    assert torch.count_nonzero(ngm.expert.ngm.out.weight) == 0  # the new route keeps its zero init
+
+
 def test_joint_loss_and_knowledge_insulation(demo_root: Path):
     from wayvla_core.data.dataset import DemoDataset, collate
 

@@ -124,10 +124,12 @@ def read_weights(path: Path | str) -> dict[str, torch.Tensor]:
         raise CheckpointError(f"{f} is corrupted or not a safetensors file ({e}); re-save or re-copy it") from None
 
 
-def load_into(model: torch.nn.Module, weights: dict[str, torch.Tensor], source: str = "checkpoint") -> None:
-    """Strict load with errors that name the key (and both shapes)."""
+def load_into(model: torch.nn.Module, weights: dict[str, torch.Tensor], source: str = "checkpoint",
+              may_lack: tuple[str, ...] = ()) -> None:
+    """Strict load with errors that name the key (and both shapes). Keys starting with ``may_lack`` may be absent
+    from ``weights`` (they keep the model's values, e.g. a new zero-initialized NGM route on a suffix checkpoint)."""
     own = model.state_dict()
-    missing = sorted(set(own) - set(weights))
+    missing = sorted(k for k in set(own) - set(weights) if not (may_lack and k.startswith(may_lack)))
     unexpected = sorted(set(weights) - set(own))
     if missing or unexpected:
         parts = []
@@ -138,7 +140,9 @@ def load_into(model: torch.nn.Module, weights: dict[str, torch.Tensor], source: 
         raise CheckpointError(f"{source} does not fit this model: " + "; ".join(parts)
                               + " (was it saved with another config or conditioning mode?)")
     for k, v in own.items():
-        if tuple(weights[k].shape) != tuple(v.shape):
+        if k not in weights:
+            weights = {**weights, k: v}
+        elif tuple(weights[k].shape) != tuple(v.shape):
             raise CheckpointError(f"{source}: key {k!r} has shape {tuple(weights[k].shape)} in the checkpoint "
                                   f"but {tuple(v.shape)} in the model")
     model.load_state_dict({k: w.to(own[k].dtype) for k, w in weights.items()}, strict=True)

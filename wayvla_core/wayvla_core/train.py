@@ -278,7 +278,7 @@ def train(args: argparse.Namespace) -> Path:
                         knowledge_insulation=args.knowledge_insulation)
     if args.init is not None:
         init = load_checkpoint(args.init)
-        load_into(model, init.state_dict(), source=str(args.init))
+        load_into(model, init.state_dict(), source=str(args.init), may_lack=("expert.ngm.", "expert.null_"))
         model.set_sigma_delta(data.sigma_delta)
     lora = args.lora_rank if args.lora_rank is not None else (16 if args.config == "pi05" else 0)
     if lora:
