@@ -73,6 +73,7 @@ def bench_node(seconds: float, image_size: int) -> None:
 
     with domain_coordinator.domain_id() as domain:
         env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+        (ROOT / "log").mkdir(exist_ok=True)
         log = open(ROOT / "log" / "bench_sim_bridge_node.log", "wb")
         proc = subprocess.Popen([str(ROOT / "bringup_scripts" / "ros2_run.sh"), "wayvla_sim_bridge", "sim_bridge",
                                  "--ros-args", "-p", "publish_clock:=true", "-p", f"image_size:={image_size}",

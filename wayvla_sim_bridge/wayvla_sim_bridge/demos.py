@@ -8,6 +8,10 @@ episode (`<out>/<task>_<seed:04d>/`, CONVENTIONS.md): `/joint_states` at 100 Hz,
 at every 30 Hz control step, all stamped with simulated time, plus `episode.json`. These are the
 topics a real robot gives, so demonstrations recorded on hardware train the same way.
 Failed episodes are kept (episode.json says `success: false`) so the success rate stays visible.
+
+On a real robot, record the same five topics (`/joint_states`, the three
+`/camera/*/image_raw/compressed`, `/wayvla/instruction`, `/wayvla/joint_command`) into
+`<out>/<task>_<seed:04d>/` as MCAP and write the same `episode.json` beside it.
 """
 
 from __future__ import annotations
