@@ -1,0 +1,81 @@
+"""The planner node over DDS: requests arriving during a decode are coalesced to the newest; timings and
+injected latency are carried on the plan; and the plain pieces (latency injection, Plan <-> msg)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.nodes.stack import STANDIN, Recorder, fake_sim, node, stop_all
+from tests.ros_helpers import ros_test_node
+from wayvla_core.types import Plan, Waypoint
+from wayvla_msgs.msg import PlanRequest
+from wayvla_ros.convert import seconds_from_stamp
+from wayvla_ros.latency import LatencyInjection
+from wayvla_ros.plan_msgs import msg_to_plan, plan_to_msg
+from wayvla_ros.qos import RELIABLE
+
+
+@pytest.mark.integration
+def test_requests_during_a_decode_are_coalesced_to_the_newest_and_timings_are_reported(tmp_path: Path) -> None:
+    with ros_test_node() as (n, env):
+        rec = Recorder(n)
+        pub = n.create_publisher(PlanRequest, "/wayvla/plan_request", RELIABLE)
+        procs = [fake_sim(env, tmp_path / "sim.log", static=True),
+                 node("wayvla_planner_node", "planner", [STANDIN, "injected_delay_ms:=600.0", "decoder:=token_ar"],
+                      env, tmp_path / "planner.log")]
+        try:
+            for _ in range(60):  # wait until the planner answers at all
+                pub.publish(PlanRequest(request_id=1))
+                if rec.wait_for(lambda: rec.plans, timeout=1.0):
+                    break
+            rec.wait_for(lambda: False, timeout=1.0)
+            rec.plans.clear()
+            t_sent = time.time()
+            for rid in (10, 11, 12, 13):  # 10 starts decoding; 11..13 arrive while it runs
+                pub.publish(PlanRequest(request_id=rid))
+                rec.spin(0.05)
+            assert rec.wait_for(lambda: len(rec.plans) >= 2, timeout=10), procs[1].output()
+            rec.spin(1.0)
+        finally:
+            stop_all(procs)
+    ids = [m.request_id for _, m in rec.plans]
+    assert ids == [10, 13]
+    first = rec.plans[0][1]
+    got = seconds_from_stamp
+    assert t_sent - 0.5 < got(first.request_received) <= got(first.decode_start) <= got(first.decode_end)
+    assert first.injected_delay_ms == pytest.approx(600.0, abs=1.0)
+    assert first.decoder == "token_ar" and first.backbone_passes == 1 + 3 * 17
+    assert rec.plans[1][0] - rec.plans[0][0] >= 0.55  # the second decode also waited its injected 600 ms
+    assert first.header.stamp.sec > 0  # stamped with the observation (joint state) time
+
+
+def test_latency_injection_adds_or_pads_fixed_or_sampled_delays() -> None:
+    t0 = time.perf_counter()
+    assert LatencyInjection(50.0, mode="add").sleep_after(0.01) == pytest.approx(50.0)
+    assert time.perf_counter() - t0 >= 0.05
+    assert LatencyInjection(50.0, mode="pad").sleep_after(0.03) == pytest.approx(20.0)
+    assert LatencyInjection(50.0, mode="pad").sleep_after(0.08) == 0.0
+    inj = LatencyInjection(100.0, 20.0, seed=1)
+    draws = np.array([inj.sample_ms() for _ in range(2000)])
+    assert abs(draws.mean() - 100.0) < 2.0 and abs(draws.std() - 20.0) < 2.0 and draws.min() >= 0.0
+    assert draws[0] == LatencyInjection(100.0, 20.0, seed=1).sample_ms()  # seeded
+    with pytest.raises(ValueError, match="mode"):
+        LatencyInjection(1.0, mode="sometimes")
+
+
+def test_plan_message_round_trip() -> None:
+    plan = Plan([Waypoint(np.linspace(-1, 1, 14), np.array([True, False]), 12),
+                 Waypoint(np.zeros(14), np.array([False, False]), 32)], ends=True, decoder="block_ar",
+                backbone_passes=4)
+    msg = plan_to_msg(plan, 7, [f"j{i}" for i in range(14)], ["l", "r"], stamp_s=12.5, request_received_s=12.6,
+                      decode_start_s=12.7, decode_end_s=12.9, injected_delay_ms=3.0)
+    back = msg_to_plan(msg)
+    assert msg.request_id == 7 and msg.ends_plan and msg.backbone_passes == 4
+    assert seconds_from_stamp(msg.header.stamp) == pytest.approx(12.5)
+    assert [w.duration for w in back.waypoints] == [12, 32] and back.ends and back.decoder == "block_ar"
+    assert np.allclose(back.waypoints[0].q, plan.waypoints[0].q)
+    assert back.waypoints[0].gripper_closed.tolist() == [True, False]
