@@ -6,7 +6,7 @@ Token-AR and Block-AR interleaved in alternating order. Prints passes, plan late
 prefill and per-pass times, where Block-AR's time goes, with ``--threads 1`` also the plans' thread CPU time
 (less sensitive to other jobs on a shared machine), and the Token-AR / Block-AR latency ratio, dual_arm last.
 
-    python bench/planning_cost.py [--config small] [--repeats 15] [--threads 2]
+    python bench/planning_cost.py [--config small] [--repeats 15] [--threads 1]
 """
 
 from __future__ import annotations
@@ -52,6 +52,7 @@ def run(config: str, profile: str, repeats: int, warmup: int) -> float:
     cpu: dict[str, list[float]] = {d: [] for d in decoders}  # this thread's CPU time: robust to a busy machine
     prefill: dict[str, list[float]] = {d: [] for d in decoders}
     per_pass: dict[str, list[float]] = {d: [] for d in decoders}
+    shares: list[tuple[float, float]] = []  # Block-AR: (prefill, block passes) / plan latency, per plan
     passes: dict[str, int] = {}
     for r in range(warmup + repeats):
         for d in decoders if r % 2 == 0 else decoders[::-1]:  # interleaved, alternating order
@@ -64,6 +65,8 @@ def run(config: str, profile: str, repeats: int, warmup: int) -> float:
                 prefill[d].append(res.pass_times_s[0])
                 per_pass[d].extend(res.pass_times_s[1:])
                 passes[d] = res.passes
+                if d == "block_ar":
+                    shares.append((res.pass_times_s[0] / dt, sum(res.pass_times_s[1:]) / dt))
     tag = f"{profile}_{config}"
     print(f"params_{tag}: {num_params(model) / 1e6:.2f} M")
     print(f"prefix_tokens_{tag}: {model.prefill(x).pad.shape[1]} tokens")
@@ -75,9 +78,10 @@ def run(config: str, profile: str, repeats: int, warmup: int) -> float:
         print(f"plan_latency_{d}_{tag}: {m:.1f} ms (IQR {iqr(lat[d]) * 1e3:.1f} ms, "
               f"min {min(lat[d]) * 1e3:.1f}, max {max(lat[d]) * 1e3:.1f}, n={len(lat[d])})")
     b = float(np.median(lat["block_ar"]))
-    blocks = float(np.median(per_pass["block_ar"])) * (passes["block_ar"] - 1)
-    print(f"block_ar_share_prefill_{tag}: {100 * np.median(prefill['block_ar']) / b:.0f} %")
-    print(f"block_ar_share_block_passes_{tag}: {100 * blocks / b:.0f} %")
+    sh = np.median(np.array(shares), axis=0)
+    print(f"block_ar_share_prefill_{tag}: {100 * sh[0]:.0f} %")
+    print(f"block_ar_share_block_passes_{tag}: {100 * sh[1]:.0f} %")
+    print(f"block_ar_share_other_{tag}: {100 * (1 - sh.sum()):.0f} % (plan assembly, Python between passes)")
     if torch.get_num_threads() == 1:  # with one thread, thread CPU time is the compute the plan took
         for d in decoders:
             print(f"plan_cpu_time_{d}_{tag}: {np.median(cpu[d]) * 1e3:.1f} ms (IQR {iqr(cpu[d]) * 1e3:.1f} ms)")
@@ -93,7 +97,8 @@ def main() -> None:
     ap.add_argument("--config", default="small", help="tiny | small | pi05 (pi05 needs ~12 GB and minutes)")
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--warmup", type=int, default=2)
-    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch CPU threads (1: on a shared 2-core machine a second thread spins against other jobs)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     print(f"threads: {a.threads}")

@@ -302,15 +302,16 @@ class PlannerModel(nn.Module):
         kv, ar_all, pad_all = cache.kv, cache.ar, cache.pad
         pos = cache.next_pos.clone()
         block_flags = masks.block_ar(B, 1, L, dev)
-        inp = self.first_block_input(cache.state_ids)
         blocks: list[torch.Tensor] = []
         done = torch.zeros(B, dtype=torch.bool, device=dev)
         logits_kept: list[torch.Tensor] = []
         skeleton = torch.full((B, L), self.tok.WP_ID, dtype=torch.long, device=dev)
         skeleton[:, [i for i, f in enumerate(self.families) if f == "dur"]] = self.tok.DUR_ID
         end_id = int(self.tok.duration_ids[END_CODE])
-        for _ in range(M):
+        for k in range(M):
             t0 = time.perf_counter()
+            # input block k: the first-block query, then the previous block (inputs shifted by one block)
+            inp = self.first_block_input(cache.state_ids) if k == 0 else self.backbone.embed(blocks[-1])
             ar_all = torch.cat([ar_all, block_flags], 1)
             pad_all = torch.cat([pad_all, torch.zeros(B, L, dtype=torch.bool, device=dev)], 1)
             p = pos[:, None] + torch.arange(L, device=dev)
@@ -326,7 +327,6 @@ class PlannerModel(nn.Module):
             done |= ids[:, -1] == end_id
             if bool(done.all()):
                 break
-            inp = self.backbone.embed(ids)
         res = self._to_plans(torch.cat(blocks, 1), "block_ar", len(times), times)
         res.logits, res.raw_ids, res.prefix = logits_kept, torch.cat(blocks, 1), cache
         return res
