@@ -115,3 +115,29 @@ def test_tiny_expert_learns_a_conditional_distribution(mode, min_corr):
     assert (end - q).abs().mean() < 0.35  # goals spread over [-0.8, 0.8]: a goal-blind guess errs by ~0.55
     grip = out[:, :, NC:].mean(1).squeeze(-1)  # ... and the gripper dims follow the command
     assert torch.all((grip > 0) == closed.squeeze(-1).bool())
+
+
+def test_openpi_expert_weights_map_onto_ours_with_openpi_gates():
+    from wayvla_core.models.expert import OPENPI_NAMES, load_openpi_expert
+
+    src = ActionExpert(CFG, NC, NG, horizon=D)
+    with torch.no_grad():
+        for n, p in src.named_parameters():
+            if ".dense." in n:
+                p.normal_(std=0.05)
+    back = {v: k for k, v in OPENPI_NAMES.items()}
+    openpi = {f"{back.get(k.split('.')[0], k.split('.')[0])}.{k.partition('.')[2]}": v
+              for k, v in src.state_dict().items()
+              if k.startswith(("blocks", "final_norm", "action_in", "action_out", "time_in", "time_out"))}
+    assert "layers.0.input_layernorm.dense.weight" in openpi and "time_mlp_in.weight" in openpi
+    dst = ActionExpert(CFG, NC, NG, horizon=D, conditioning="ngm")
+    rest = load_openpi_expert(dst, openpi)
+    assert any(k.startswith("ngm.") for k in rest) and "state_in.weight" in rest
+    assert all(m.gate_offset == 0.0 for m in dst.modules() if hasattr(m, "gate_offset") and not torch.is_tensor(
+        m.gate_offset))
+    assert torch.equal(dst.blocks[1].mlp.down_proj.weight, src.blocks[1].mlp.down_proj.weight)
+    again = ActionExpert(CFG, NC, NG, horizon=D, conditioning="ngm")  # the offset travels with the state dict
+    again.load_state_dict(dst.state_dict())
+    assert again.blocks[0].input_layernorm.gate_offset == 0.0
+    with pytest.raises(ValueError, match="no counterpart"):
+        load_openpi_expert(dst, {"lm_head.weight": torch.zeros(1)})

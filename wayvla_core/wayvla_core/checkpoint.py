@@ -161,6 +161,7 @@ def load_checkpoint(path: Path | str, device: str | torch.device = "cpu", text_t
     tr = cfg.get("training", {})
     model = WayvlaModel(mcfg, stats, np.asarray(cfg["sigma_delta"]), text_tokenizer=text_tokenizer,
                         fm_weight=tr.get("fm_weight", 1.7), knowledge_insulation=tr.get("knowledge_insulation", False))
-    load_into(model, read_weights(path), source=str(Path(path) / WEIGHTS))
+    # expert.gate_offset: absent from checkpoints written before it existed, which all used the default (1)
+    load_into(model, read_weights(path), source=str(Path(path) / WEIGHTS), may_lack=("expert.gate_offset",))
     model.checkpoint_metadata = cfg.get("metadata", {})
     return model.to(device).eval()

@@ -81,9 +81,18 @@ class ActionExpert(nn.Module):
         if self.mode == "ngm":  # the null goal as the suffix route sees it (the deep route has its own)
             self.null_q = nn.Parameter(torch.randn(w) * 0.02)
             self.null_g = nn.Parameter(torch.randn(w) * 0.02)
+        # AdaRMS residual gate = dense(c) + offset: 1 for our zero-init training, 0 for openpi's pi0.5 weights.
+        # A buffer, so a checkpoint restores it; a load hook hands it to every norm.
+        self.register_buffer("gate_offset", torch.ones(()))
+        self.register_load_state_dict_post_hook(lambda m, _: m._apply_gate_offset())
         init_weights(self)  # Normal(0.02) linears; AdaRMS modulation stays zero
         if self.mode != "suffix":
             self.ngm.zero_output()  # r = 0 at init (init_weights re-randomized it)
+
+    def _apply_gate_offset(self) -> None:
+        for m in self.modules():
+            if isinstance(m, AdaRMSNorm):
+                m.gate_offset = float(self.gate_offset)
 
     # --- goal ---------------------------------------------------------------------------------------------
     def make_goal(
@@ -204,3 +213,30 @@ class ActionExpert(nn.Module):
             t = torch.full((B,), 1.0 - k * dt, device=x.device, dtype=x.dtype)
             x = x - dt * self.velocity(prefix_kv, prefix_pad, x, t, ctok, r, layout)
         return x
+
+
+OPENPI_NAMES = {"action_in_proj": "action_in", "action_out_proj": "action_out", "time_mlp_in": "time_in",
+                "time_mlp_out": "time_out", "layers": "blocks", "norm": "final_norm"}
+
+
+def load_openpi_expert(expert: ActionExpert, tensors: dict[str, torch.Tensor]) -> list[str]:
+    """Copy pi0.5's expert (``weights.expert_tensors``: ``layers.*``, ``norm.*``, ``action_in_proj``, ``time_mlp_*``)
+    into ``expert``; switch its AdaRMS gates to openpi's ``x + y·gate`` (offset 0). Returns the keys of ours that
+    the checkpoint has no counterpart for (the suffix conditioning tokens and NGM route, which keep their init)."""
+    own = expert.state_dict()
+    mapped = {}
+    for k, v in tensors.items():
+        head, _, rest = k.partition(".")
+        ours = f"{OPENPI_NAMES.get(head, head)}.{rest}"
+        if ours not in own:
+            raise ValueError(f"openpi expert tensor {k!r} has no counterpart ({ours!r}) in this expert")
+        if tuple(v.shape) != tuple(own[ours].shape):
+            raise ValueError(f"openpi expert tensor {k!r} has shape {tuple(v.shape)}, ours {ours!r} "
+                             f"{tuple(own[ours].shape)}: load it into the pi05 config")
+        mapped[ours] = v.to(own[ours].dtype)
+    with torch.no_grad():
+        for k, v in mapped.items():
+            own[k].copy_(v)
+        expert.gate_offset.fill_(0.0)
+    expert._apply_gate_offset()
+    return sorted(k for k in own if k not in mapped and k != "gate_offset")
