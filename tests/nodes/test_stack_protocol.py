@@ -18,7 +18,9 @@ from tests.ros_helpers import ros_test_node
 from wayvla_ros.qos import RELIABLE
 
 SIM = ["image_size:=64", "camera_rate_hz:=10.0"]
-TRAJECTORY = "/position_joint_trajectory_controller/joint_trajectory"
+# overlap run: one controller for all 14 arm joints; wait run: one controller per arm ('{arm}' in the topic)
+TRAJECTORY = {"overlap": "/position_joint_trajectory_controller/joint_trajectory",
+              "wait": "/{arm}/position_joint_trajectory_controller/joint_trajectory"}
 
 
 @pytest.mark.integration
@@ -26,12 +28,14 @@ TRAJECTORY = "/position_joint_trajectory_controller/joint_trajectory"
 def test_plans_flow_commands_stream_and_phases_follow_the_protocol(tmp_path: Path, mode: str) -> None:
     with ros_test_node() as (n, env):
         rec = Recorder(n)
-        trajectories: list[JointTrajectory] = []
-        n.create_subscription(JointTrajectory, TRAJECTORY, trajectories.append, RELIABLE)
+        trajectories: dict[str, list[JointTrajectory]] = {}
+        for arm in (("left", "right") if "{arm}" in TRAJECTORY[mode] else ("",)):
+            box = trajectories.setdefault(arm, [])
+            n.create_subscription(JointTrajectory, TRAJECTORY[mode].replace("{arm}", arm), box.append, RELIABLE)
         procs = [node("wayvla_sim_bridge", "sim_bridge", SIM, env, tmp_path / "sim.log"),
                  node("wayvla_planner_node", "planner", ["checkpoint:=tiny"], env, tmp_path / "planner.log"),
                  node("wayvla_executor_node", "executor", ["checkpoint:=tiny", f"replan_mode:={mode}",
-                                                           f"trajectory_topic:={TRAJECTORY}"], env,
+                                                           f"trajectory_topic:={TRAJECTORY[mode]}"], env,
                       tmp_path / "executor.log")]
         try:
             logs = lambda: "\n".join(p.output()[-3000:] for p in procs)  # noqa: E731
@@ -74,8 +78,12 @@ def test_plans_flow_commands_stream_and_phases_follow_the_protocol(tmp_path: Pat
         assert any(wi > 0 for _, wi in moving)
     duty = phases.count("moving") / len(phases)
     assert duty > 0.2, duty
-    # the same stream as JointTrajectory for a ros2_control controller: one point per tick, the 14 arm joints
-    assert len(trajectories) > 0.9 * len(rec.commands)
-    assert all(list(t.joint_names) == NAMES and len(t.points) == 1 for t in trajectories)
-    last = trajectories[-1].points[0]
-    assert len(last.positions) == 14 and abs(last.time_from_start.nanosec * 1e-9 - 1 / 30) < 1e-3
+    # the same stream as JointTrajectory for ros2_control controllers: one point per tick, the arm joints
+    for arm, trajs in trajectories.items():
+        names = [j for j in NAMES if j.startswith(arm)]
+        assert len(trajs) > 0.9 * len(rec.commands)
+        assert all(list(t.joint_names) == names and len(t.points) == 1 for t in trajs)
+        last = trajs[-1].points[0]
+        assert len(last.positions) == len(names) and abs(last.time_from_start.nanosec * 1e-9 - 1 / 30) < 1e-3
+        idx = [NAMES.index(j) for j in names]
+        assert np.allclose(last.positions, rec.commands[-1][1][idx], atol=0.2)

@@ -72,7 +72,8 @@ PARAMS = [
     Param("cameras", ["external", "left_wrist"], "camera names fed to the expert, in order", check=_cameras_ok),
     Param("command_topic", "/wayvla/joint_command", "sensor_msgs/JointState command stream"),
     Param("trajectory_topic", "", "also publish trajectory_msgs/JointTrajectory (one point per tick) here; "
-          "empty = off (e.g. /position_joint_trajectory_controller/joint_trajectory)"),
+          "empty = off (e.g. /position_joint_trajectory_controller/joint_trajectory). With '{arm}' in it, one "
+          "topic per arm (left/right), each with that arm's joints (and gripper): one controller per arm"),
     Param("trajectory_include_grippers", False, "include the gripper joints in the JointTrajectory"),
     Param("seed", 0, "seed of a random-init model and of the sampled delays", min=0),
     Param("torch_threads", 1, "torch CPU threads for the expert", min=1, max=64),
@@ -118,8 +119,7 @@ class ExecutorNode(Node):
                                      callback_group=inputs)
         self.create_subscription(String, "/wayvla/instruction", self._on_instruction, LATCHED, callback_group=inputs)
         self.command_pub = self.create_publisher(JointState, p["command_topic"], RELIABLE)
-        self.trajectory_pub = self.create_publisher(JointTrajectory, p["trajectory_topic"], RELIABLE) \
-            if p["trajectory_topic"] else None
+        self.trajectory_pubs = self._trajectory_publishers(p["trajectory_topic"])
         self.request_pub = self.create_publisher(PlanRequest, "/wayvla/plan_request", RELIABLE)
         self.state_pub = self.create_publisher(ExecutorState, "/wayvla/executor_state", RELIABLE)
         self.reject_pub = self.create_publisher(PlanRejection, "/wayvla/plan_rejected", PLAN_QOS)
@@ -128,7 +128,7 @@ class ExecutorNode(Node):
         self.get_logger().info(
             f"executor serving /wayvla/plan -> {p['command_topic']} at {p['control_rate_hz']:.0f} Hz "
             f"(replan_mode={p['replan_mode']}, lookahead_ticks={p['lookahead_ticks']}"
-            + (f", trajectory on {p['trajectory_topic']}" if self.trajectory_pub else "")
+            + (f", trajectory on {', '.join(t for t, _, _ in self.trajectory_pubs)}" if self.trajectory_pubs else "")
             + (f", expert delay {p['expert_delay_ms']:.0f} ms ({p['expert_delay_mode']})" if self.delay.active else "")
             + ")")
 
@@ -206,8 +206,8 @@ class ExecutorNode(Node):
             cmd = JointState(name=list(self.profile.joint_names), position=out.command.tolist())
             cmd.header.stamp = now
             self.command_pub.publish(cmd)
-            if self.trajectory_pub is not None:
-                self.trajectory_pub.publish(self._trajectory(out.command))
+            for _, pub, idx in self.trajectory_pubs:
+                pub.publish(self._trajectory(out.command, idx))
         if out.request_id is not None:
             req = PlanRequest(request_id=out.request_id, instruction="")
             req.header.stamp = now
@@ -222,15 +222,27 @@ class ExecutorNode(Node):
         for line in out.log:
             self.get_logger().info(line)
 
-    def _trajectory(self, command: np.ndarray) -> JointTrajectory:
+    def _trajectory_publishers(self, topic: str) -> list[tuple[str, Any, list[int]]]:
+        """(topic, publisher, indices into the action vector) for the JointTrajectory stream."""
+        if not topic:
+            return []
+        names = self.profile.joint_names
+        grippers = self.params["trajectory_include_grippers"]
+        groups = {"": [i for i, nm in enumerate(names) if grippers or nm in self.profile.config_names]}
+        if "{arm}" in topic:
+            groups = {arm: [i for i in groups[""] if names[i].startswith(f"{arm}_")] for arm in ("left", "right")}
+        return [(topic.replace("{arm}", arm), self.create_publisher(JointTrajectory, topic.replace("{arm}", arm),
+                                                                    RELIABLE), idx) for arm, idx in groups.items()]
+
+    def _trajectory(self, command: np.ndarray, idx: list[int]) -> JointTrajectory:
         """One point, reached one tick from now: what a joint trajectory controller streams best."""
-        k = self.profile.n_config + (self.profile.n_gripper if self.params["trajectory_include_grippers"] else 0)
-        names = list(self.profile.joint_names[:k])
-        vel = self.ctl.smoother.state.velocity[:k] if self.ctl.smoother.state is not None else np.zeros(k)
+        state = self.ctl.smoother.state
+        vel = state.velocity[idx] if state is not None else np.zeros(len(idx))
         ns = int(round(self.dt * 1e9))
-        point = JointTrajectoryPoint(positions=command[:k].tolist(), velocities=np.asarray(vel).tolist(),
+        point = JointTrajectoryPoint(positions=command[idx].tolist(), velocities=np.asarray(vel).tolist(),
                                      time_from_start=Duration(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000))
-        return JointTrajectory(joint_names=names, points=[point])  # header.stamp 0 = start on receipt
+        # header.stamp 0 = start on receipt
+        return JointTrajectory(joint_names=[self.profile.joint_names[i] for i in idx], points=[point])
 
     def close(self) -> None:
         self._pool.shutdown(wait=False, cancel_futures=True)
