@@ -1,14 +1,15 @@
 """Sustained recording: joint states at 500 Hz and three 224x224 RGB image streams at 30 Hz into the
 recorder node (a real process, started with bringup_scripts/ros2_run.sh).
 
-    python bench/recorder.py [--seconds 60] [--repeats 3] [--storage mcap sqlite3]
+    python bench/recorder.py [--seconds 60] [--repeats 3] [--storage counter mcap sqlite3]
                              [--transports DEFAULT LARGE_DATA]
 
-Side by side: each storage plugin, with Fast DDS's default transports and with its LARGE_DATA builtin
-transports (FASTDDS_BUILTIN_TRANSPORTS, set for both processes). Prints, per configuration, the median
-and spread over repeats of: messages lost (published minus recorded, target 0), recorder CPU share
-(% of one core, user + system, over the publishing window), MB/s written (bag size / publishing time)
-and the recorder's peak RSS; the headline figures, messages lost, last.
+Side by side: a baseline subscriber that only counts (what the transport delivers to a Python node on
+this machine), and the recorder with each storage plugin; each with Fast DDS's default transports and
+with its LARGE_DATA builtin transports (FASTDDS_BUILTIN_TRANSPORTS, set for both processes). Prints,
+per configuration, the median and spread over repeats of: messages lost (published minus recorded,
+target 0), recorder CPU share (% of one core, user + system, over the publishing window), MB/s written
+(bag size / publishing time) and the recorder's peak RSS; the headline figures, messages lost, last.
 """
 
 from __future__ import annotations
@@ -68,6 +69,30 @@ def publisher(seconds: float, count_file: str) -> None:
     rclpy.try_shutdown()
 
 
+def counter(count_file: str) -> None:
+    """Child process, the baseline: bare raw subscriptions that only count, with the recorder's QoS and
+    executor, until SIGINT. Losses here are the transport's, not the recorder's."""
+    import rclpy
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image, JointState
+
+    from wayvla_ros.run import run_node
+    counts = {"/joint_states": 0, **{f"/camera/{c}/image_raw": 0 for c in CAMERAS}}
+
+    def make():
+        node = rclpy.create_node("bench_counter")
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT)
+        for topic in counts:
+            cls = JointState if topic == "/joint_states" else Image
+            node.create_subscription(cls, topic, lambda _m, t=topic: counts.__setitem__(t, counts[t] + 1), qos,
+                                     raw=True)
+            print(f"recording {topic}", flush=True)
+        return node
+
+    run_node(make, num_threads=2, args=[])
+    Path(count_file).write_text(json.dumps(counts))
+
+
 def _cpu_s(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
@@ -80,10 +105,12 @@ def run_once(seconds: float, storage: str, domain: int, tmp: Path, transports: s
     tmp.mkdir(parents=True)
     bag, counts_file = tmp / f"bag_{storage}", tmp / f"counts_{storage}.json"
     log = open(tmp / f"recorder_{storage}.log", "wb")
-    rec = subprocess.Popen([str(ROOT / "bringup_scripts" / "ros2_run.sh"), "wayvla_telemetry", "recorder",
-                            "--ros-args", "-p", f"output:={bag}", "-p", f"storage:={storage}",
-                            "-p", "exclude:=['/rosout', '/parameter_events']"], env=env, stdout=log,
-                           stderr=subprocess.STDOUT, start_new_session=True)
+    if storage == "counter":
+        cmd = [sys.executable, __file__, "--counter", "--count-file", str(tmp / "received.json")]
+    else:
+        cmd = [str(ROOT / "bringup_scripts" / "ros2_run.sh"), "wayvla_telemetry", "recorder", "--ros-args", "-p",
+               f"output:={bag}", "-p", f"storage:={storage}", "-p", "exclude:=['/rosout', '/parameter_events']"]
+    rec = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         pub = subprocess.Popen([sys.executable, __file__, "--publisher", "--seconds", str(seconds),
                                 "--count-file", str(counts_file)], env=env)
@@ -106,9 +133,12 @@ def run_once(seconds: float, storage: str, domain: int, tmp: Path, transports: s
             os.killpg(rec.pid, signal.SIGKILL)
         log.close()
     info = json.loads(counts_file.read_text())
-    with Reader(bag) as r:
-        got = {c.topic: c.msgcount for c in r.connections}
-    size = sum(f.stat().st_size for f in bag.iterdir())
+    if storage == "counter":
+        got, size = json.loads((tmp / "received.json").read_text()), 0
+    else:
+        with Reader(bag) as r:
+            got = {c.topic: c.msgcount for c in r.connections}
+        size = sum(f.stat().st_size for f in bag.iterdir())
     lost = sum(n - got.get(t, 0) for t, n in info["counts"].items())
     if lost:
         print(f"{storage}: lost per topic {({t: n - got.get(t, 0) for t, n in info['counts'].items()})}",
@@ -122,14 +152,20 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--storage", nargs="+", default=["mcap", "sqlite3"], choices=["mcap", "sqlite3"])
+    ap.add_argument("--storage", nargs="+", default=["counter", "mcap", "sqlite3"],
+                    choices=["counter", "mcap", "sqlite3"],
+                    help="storage plugins to record with; 'counter' = baseline subscriber that only counts")
     ap.add_argument("--transports", nargs="+", default=["DEFAULT", "LARGE_DATA"],
                     help="FASTDDS_BUILTIN_TRANSPORTS values to compare")
     ap.add_argument("--publisher", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--counter", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--count-file", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.publisher:
         publisher(a.seconds, a.count_file)
+        return
+    if a.counter:
+        counter(a.count_file)
         return
     import domain_coordinator
     from tqdm import tqdm
@@ -148,7 +184,8 @@ def main() -> None:
         print(f"{s}_published_messages: {fig([r['published'] for r in rs])} messages")
         print(f"{s}_joint_state_rate: {fig([r['rate_hz'] for r in rs])} Hz")
         print(f"{s}_recorder_cpu: {fig([r['cpu_pct'] for r in rs])} % of one core")
-        print(f"{s}_written: {fig([r['mb_s'] for r in rs])} MB/s")
+        if not s.startswith("counter"):
+            print(f"{s}_written: {fig([r['mb_s'] for r in rs])} MB/s")
         print(f"{s}_recorder_peak_rss: {fig([r['rss_mb'] for r in rs])} MB")
     for s, rs in results.items():
         print(f"{s}_messages_lost: {fig([r['lost'] for r in rs])} messages")
