@@ -96,3 +96,15 @@ def test_configs_expert_shares_backbone_head_layout():
             c.backbone.num_kv_heads, c.backbone.head_dim, c.backbone.depth)
     with pytest.raises(ValueError, match="unknown model config"):
         get_config("huge")
+
+
+def test_byte_tokenizer_round_trip_and_padding():
+    from wayvla_core.models.text import ByteTokenizer, SentencePieceTokenizer
+
+    t = ByteTokenizer(12)
+    ids, pad = t.encode("Pick the cup")
+    assert ids.shape == pad.shape == (12,) and pad.sum() == 0 and t.decode(ids) == "pick the c"  # truncated
+    ids, pad = t.encode("go")
+    assert pad.tolist() == [False] * 4 + [True] * 8 and t.decode(ids) == "go"
+    with pytest.raises((RuntimeError, FileNotFoundError), match="sentencepiece|SentencePiece"):
+        SentencePieceTokenizer("/nonexistent/paligemma_tokenizer.model", 48)

@@ -33,7 +33,7 @@ from torch import nn
 from wayvla_core.models import masks
 from wayvla_core.models.configs import OWN_VOCAB, WayvlaConfig
 from wayvla_core.models.gemma import KV, Gemma
-from wayvla_core.models.text import ByteTokenizer
+from wayvla_core.models.text import ByteTokenizer, TextTokenizer
 from wayvla_core.models.vision import VisionEncoder, preprocess_image
 from wayvla_core.profiles import get_profile
 from wayvla_core.tokenizer import END_CODE, WaypointTokenizer
@@ -80,7 +80,7 @@ class DecodeResult:
 
 
 class PlannerModel(nn.Module):
-    def __init__(self, cfg: WayvlaConfig, tokenizer: WaypointTokenizer, text_tokenizer=None):
+    def __init__(self, cfg: WayvlaConfig, tokenizer: WaypointTokenizer, text_tokenizer: TextTokenizer | None = None):
         super().__init__()
         if tokenizer.vocab_size != cfg.backbone.vocab_size:
             raise ValueError(
