@@ -59,12 +59,6 @@ start() {  # start NAME PACKAGE EXECUTABLE ARGS...
   pids+=($!)
 }
 start sim_bridge wayvla_sim_bridge sim_bridge --ros-args "${sim_args[@]}"
-if [ $colocated = 1 ]; then
-  start colocated wayvla_executor_node colocated --ros-args "${planner_args[@]}" "${executor_args[@]}"
-else
-  start planner wayvla_planner_node planner --ros-args "${planner_args[@]}"
-  start executor wayvla_executor_node executor --ros-args "${executor_args[@]}"
-fi
 if [ -n "$record" ]; then
   if [ -x "$root/bringup_scripts/record.sh" ]; then
     "$root/bringup_scripts/record.sh" "$record" > "$logs/record.log" 2>&1 &
@@ -72,6 +66,12 @@ if [ -n "$record" ]; then
   else
     echo "sim_stack: --record needs bringup_scripts/record.sh (telemetry); not recording" >&2
   fi
+fi
+if [ $colocated = 1 ]; then
+  start colocated wayvla_executor_node colocated --ros-args "${planner_args[@]}" "${executor_args[@]}"
+else
+  start planner wayvla_planner_node planner --ros-args "${planner_args[@]}"
+  start executor wayvla_executor_node executor --ros-args "${executor_args[@]}"
 fi
 python "$root/bringup_scripts/reset_task.py" "$task" "$seed" || { echo "sim_stack: task reset failed; see $logs" >&2; exit 1; }
 echo "sim_stack: running$([ -n "$duration" ] && echo " for $duration s" || echo "; Ctrl-C stops everything")"
