@@ -13,6 +13,7 @@ import numpy as np
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
+from std_srvs.srv import SetBool
 
 from tests.nodes.fakes import LIMITS
 from tests.ros_helpers import ROOT, NodeProcess, spin_until
@@ -88,6 +89,13 @@ class Recorder:
 
     def phases(self, since: float = 0.0) -> list[str]:
         return [m.phase for t, m in self.states if t >= since]
+
+
+def call_set_bool(rec: Recorder, name: str, value: bool) -> None:
+    cli = rec.node.create_client(SetBool, name)
+    assert cli.wait_for_service(timeout_sec=20), f"{name} not available"
+    fut = cli.call_async(SetBool.Request(data=value))
+    assert rec.wait_for(fut.done, timeout=10) and fut.result().success
 
 
 def stop_all(procs: list[NodeProcess]) -> None:

@@ -9,8 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.nodes.stack import Recorder, fake_sim, node, stop_all
-from tests.nodes.test_executor_safety import _call
+from tests.nodes.stack import Recorder, call_set_bool, fake_sim, node, stop_all
 from tests.ros_helpers import node_names, ros_test_node
 from wayvla_msgs.msg import PlanRequest, WaypointPlan
 from wayvla_ros.qos import RELIABLE
@@ -42,11 +41,11 @@ def test_colocated_plans_equal_separate_process_plans(tmp_path: Path) -> None:
             colo = node("wayvla_executor_node", "colocated", params, env, tmp_path / "colocated.log")
             procs.append(colo)
             assert rec.wait_for(lambda: {"planner", "executor"} <= node_names(n), timeout=60), colo.output()
-            _call(rec, "/executor/enable", False)  # no requests of its own while we compare
+            call_set_bool(rec, "/executor/enable", False)  # no requests of its own while we compare
             rec.spin(0.5)
             together = _ask(rec, pub, 2000)
             # the co-located executor runs plans too, reusing the planner's prefix for their first segment
-            _call(rec, "/executor/enable", True)
+            call_set_bool(rec, "/executor/enable", True)
             t_on = rec.states[-1][0] if rec.states else 0.0
             assert rec.wait_for(lambda: rec.phases(t_on).count("moving") > 20, timeout=60), colo.output()[-2000:]
         finally:

@@ -7,21 +7,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from std_srvs.srv import SetBool
 
-from tests.nodes.stack import DT, STANDIN, Recorder, fake_sim, node, stop_all
+from tests.nodes.stack import DT, STANDIN, Recorder, call_set_bool, fake_sim, node, stop_all
 from tests.ros_helpers import ros_test_node
 
 TIMEOUT_S = 1.0
 STALE_S = 0.1
 SLACK_S = 0.03  # DDS delivery of the joint state and of the ExecutorState on a loaded 2-core machine
-
-
-def _call(rec: Recorder, name: str, value: bool) -> None:
-    cli = rec.node.create_client(SetBool, name)
-    assert cli.wait_for_service(timeout_sec=20), f"{name} not available"
-    fut = cli.call_async(SetBool.Request(data=value))
-    assert rec.wait_for(fut.done, timeout=10) and fut.result().success
 
 
 def _first(rec: Recorder, since: float, pred) -> tuple[float, object] | None:
@@ -63,7 +55,7 @@ def test_killed_planner_stopped_joint_states_and_disable_hold_and_recover(tmp_pa
             assert rec.wait_for(lambda: "moving" in rec.phases(t_new), timeout=60), executor.output()[-2000:]
             rec.spin(1.0)
             # --- stop the joint states
-            _call(rec, "/fake_sim/publish", False)
+            call_set_bool(rec, "/fake_sim/publish", False)
             t_stop = rec.joint_states[-1][0]
             rec.spin(1.5)
             last_js = max(t for t, _ in rec.joint_states)
@@ -72,16 +64,16 @@ def test_killed_planner_stopped_joint_states_and_disable_hold_and_recover(tmp_pa
             assert hold[0] - last_js <= STALE_S + 2 * DT + SLACK_S, hold[0] - last_js
             c = np.array([q for t, q in rec.commands if t >= hold[0] + 0.5])
             assert len(c) > 10 and np.ptp(c, axis=0).max() < 1e-9
-            _call(rec, "/fake_sim/publish", True)
+            call_set_bool(rec, "/fake_sim/publish", True)
             t_back = rec.states[-1][0]
             assert rec.wait_for(lambda: "moving" in rec.phases(t_back), timeout=20)
             # --- ~/enable false: hold; true: resume
-            _call(rec, "/executor/enable", False)
+            call_set_bool(rec, "/executor/enable", False)
             t_off = rec.states[-1][0]
             rec.spin(1.0)
             assert _first(rec, t_off, lambda m: m.hold_reason == "disabled") is not None
             assert rec.phases()[-1] == "holding"
-            _call(rec, "/executor/enable", True)
+            call_set_bool(rec, "/executor/enable", True)
             t_on = rec.states[-1][0]
             assert rec.wait_for(lambda: "moving" in rec.phases(t_on), timeout=20)
             assert executor.proc.poll() is None

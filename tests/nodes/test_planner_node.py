@@ -16,6 +16,7 @@ from wayvla_msgs.msg import PlanRequest
 from wayvla_ros.convert import seconds_from_stamp
 from wayvla_ros.latency import LatencyInjection
 from wayvla_ros.plan_msgs import msg_to_plan, plan_to_msg
+from wayvla_ros.policy_factory import PolicyLoadError, make_policies
 from wayvla_ros.qos import RELIABLE
 
 
@@ -79,3 +80,14 @@ def test_plan_message_round_trip() -> None:
     assert [w.duration for w in back.waypoints] == [12, 32] and back.ends and back.decoder == "block_ar"
     assert np.allclose(back.waypoints[0].q, plan.waypoints[0].q)
     assert back.waypoints[0].gripper_closed.tolist() == [True, False]
+
+
+def test_policy_factory_names_what_is_wrong_with_a_checkpoint(tmp_path: Path) -> None:
+    with pytest.raises(PolicyLoadError, match="not a directory"):
+        make_policies(str(tmp_path / "missing"), ("planner",))
+    with pytest.raises(PolicyLoadError, match="python:MODULE:FUNCTION"):
+        make_policies("python:no_such_module:make", ("executor",))
+    with pytest.raises(PolicyLoadError, match="subset"):
+        make_policies("tiny", ("critic",))
+    made = make_policies("python:tests.nodes.standin_policy:make", ("planner", "executor"))
+    assert set(made) == {"planner", "executor"}
