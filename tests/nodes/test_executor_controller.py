@@ -210,3 +210,11 @@ def test_a_large_jump_of_the_measured_state_brings_the_command_there_within_limi
     rig.step(30)
     assert "moving" in rig.phases[-20:] and len(rig.requests) > n_req
     check_limits(rig.commands)
+
+
+def test_an_empty_plan_leads_to_a_new_request_at_a_bounded_rate() -> None:
+    rig = Rig("overlap", k=0, plan_ticks=0)
+    rig.step(60)  # 2 s
+    assert "moving" not in rig.phases and set(rig.phases) == {"waiting_plan"}
+    # asked again after every empty answer, but not faster than min_request_interval_s (0.1 s = 3 ticks)
+    assert 10 <= len(rig.requests) <= 21, len(rig.requests)
