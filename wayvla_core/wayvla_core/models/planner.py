@@ -123,6 +123,8 @@ class PlannerModel(nn.Module):
     def prepare(self, observations: Sequence[Observation]) -> PrefixInputs:
         """Observations -> prefix tensors (images resized and normalized, instruction and state tokenized)."""
         cams, size, p = self.cfg.cameras, self.cfg.image_size, self.profile
+        if not observations:
+            raise ValueError("prepare needs at least one observation")
         imgs, text, tpad, state = [], [], [], []
         for o in observations:
             missing = [c for c in cams if c not in o.images]
