@@ -19,9 +19,7 @@ setup(
     entry_points={
         "console_scripts": [
             'wayvla-waypoints = wayvla_core.waypoints_cli:main',
-            'wayvla-train = wayvla_core.train:main',
-            'wayvla-eval = wayvla_core.eval:main',
-            'wayvla-faithfulness = wayvla_core.faithfulness:main'
+            'wayvla-train = wayvla_core.train:main'
         ],
     },
 )

@@ -15,6 +15,7 @@
   <depend>wayvla_msgs</depend>
   <depend>wayvla_core</depend>
   <depend>wayvla_ros</depend>
+  <exec_depend>wayvla_executor_node</exec_depend>
 
 
   <test_depend>python3-pytest</test_depend>

@@ -22,7 +22,9 @@ setup(
     entry_points={
         "console_scripts": [
             'sim_bridge = wayvla_sim_bridge.node:main',
-            'wayvla-sim-demos = wayvla_sim_bridge.demos:main'
+            'wayvla-sim-demos = wayvla_sim_bridge.demos:main',
+            'wayvla-eval = wayvla_sim_bridge.evaluate:main',
+            'wayvla-faithfulness = wayvla_sim_bridge.faithfulness:main'
         ],
     },
 )

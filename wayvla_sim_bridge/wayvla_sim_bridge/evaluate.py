@@ -1,0 +1,370 @@
+"""Closed-loop evaluation in simulation: ``wayvla-eval --checkpoint C --task T --seeds 50``.
+
+Path used: the policy objects in-process (``wayvla_core.policy.Planner`` / ``Executor``) and the executor node's own
+segment state machine, ruckig smoother and plan validation (``wayvla_executor_node.controller``), driven
+synchronously in simulated time by a thin driver (``EpisodeRunner``) instead of ROS topics and timers: every
+30 Hz tick the measured joint state goes into the controller, its command into the sim, and the sim steps one
+control period. The planner and the expert run while the sim is paused, so their latency costs no sim time (the
+node-based path, with real latency, is the bringup stack). As the paper does in simulation, a new plan is decoded
+once the current plan has been executed (``--replan plan``); ``--replan receding`` executes only each plan's first
+segment (the robot protocol). Each segment starts from the measured state; its first d_i actions are streamed one
+per tick. ``--erase-endpoint`` sets q̃_i := s_i for every segment (for U).
+
+Failure kinds of an unsuccessful episode, first that applies: sim_error (physics diverged or raised),
+policy_error (the planner raised), nan_action (the expert gave non-finite actions at least once), invalid_plan
+(a plan failed validation at least once), timeout (the step budget ran out).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from wayvla_core.metrics import erase_endpoint, success_summary, utility
+from wayvla_core.types import Observation, Plan
+from wayvla_executor_node.controller import Controller, ControllerConfig, ExpertJob, ExpertResult
+from wayvla_executor_node.validation import PlanLimits
+
+REPLAN = ("plan", "receding")
+RETRY_S = 1.0  # a rejected plan is asked for again after this much sim time (arms held meanwhile)
+PREFIX_STATE_TOLERANCE = 1e-3  # as the co-located node: reuse the planner's prefix for the plan's first segment
+PATH = "in-process policy objects + executor controller/smoother/validation, synchronous in sim time"
+
+
+# --- policies ------------------------------------------------------------------------------------------------
+@dataclass
+class PolicyInfo:
+    spec: str
+    config: str
+    conditioning: str
+    decoder: str
+    metadata: dict
+
+
+def load_policy(spec: str, decoder: str | None = None, seed: int = 0):
+    """(Planner, Executor sharing its model, PolicyInfo) for a checkpoint directory or ``random-<config>[:mode]``.
+
+    ``random-tiny`` is a randomly initialized tiny model (NGM conditioning; ``random-tiny:suffix`` / ``:naive``
+    pick another), for tests and smoke runs without a trained checkpoint.
+    """
+    from wayvla_core.checkpoint import load_checkpoint
+    from wayvla_core.policy import Executor, Planner, random_init
+
+    if spec.startswith("random-"):
+        name, _, mode = spec[len("random-"):].partition(":")
+        try:
+            model = random_init(name, "dual_arm", conditioning=mode or None, seed=seed)
+        except (KeyError, ValueError) as e:
+            raise SystemExit(f"--checkpoint {spec!r}: expected random-<config>[:ngm|suffix|naive] ({e})") from None
+        meta: dict = {"random_init": True}
+    else:
+        if not Path(spec).is_dir():
+            raise SystemExit(f"--checkpoint {spec!r} is not a checkpoint directory (or use random-tiny)")
+        model = load_checkpoint(spec)
+        meta = dict(getattr(model, "checkpoint_metadata", {}) or {})
+    dec = decoder or meta.get("decoder") or "block_ar"
+    planner = Planner(model, decoder=dec)
+    executor = Executor.sharing(planner, seed=seed)
+    info = PolicyInfo(spec, model.cfg.name, model.cfg.conditioning, dec, meta)
+    return planner, executor, info
+
+
+# --- one episode -------------------------------------------------------------------------------------------
+@dataclass
+class EvalConfig:
+    replan: str = "plan"
+    erase_endpoint: bool = False
+    step_budget: int | None = None  # None = the task's
+    image_size: int = 224  # rendered camera size (the demonstrations' size); the policy resizes
+
+    def __post_init__(self) -> None:
+        if self.replan not in REPLAN:
+            raise ValueError(f"replan must be one of {REPLAN}, got {self.replan!r}")
+        if self.step_budget is not None and self.step_budget < 1:
+            raise ValueError(f"step_budget must be >= 1, got {self.step_budget}")
+
+
+class EpisodeRunner:
+    """Runs episodes of one policy on one sim (a process holds one runner)."""
+
+    def __init__(self, planner, executor, cfg: EvalConfig) -> None:
+        from wayvla_sim_bridge.sim import DualArmSim
+
+        self.planner, self.executor, self.cfg = planner, executor, cfg
+        self.profile = planner.profile
+        self.cameras = tuple(planner.model.cfg.cameras)
+        self.sim = DualArmSim(cfg.image_size, cameras=self.cameras)
+        self.limits = self.profile.limits()
+        n = self.profile.n_config
+        self.plan_limits = PlanLimits(self.profile.config_names, self.profile.gripper_names,
+                                      self.limits.position_lo[:n], self.limits.position_hi[:n],
+                                      self.profile.max_duration, self.profile.max_blocks)
+
+    def _observation(self, state: np.ndarray) -> Observation:
+        return Observation({c: self.sim.render(c) for c in self.cameras}, state, self.instruction, self.sim.time)
+
+    def _submit(self, job: ExpertJob) -> Future:
+        """The expert, synchronously: the returned future is already done (the controller starts the segment now)."""
+        fut: Future = Future()
+        t0 = time.perf_counter()
+        try:
+            wp = erase_endpoint(job.waypoint, job.state) if self.cfg.erase_endpoint else job.waypoint
+            state, kw = job.state, {}
+            pp = self._plan_prefix
+            if job.index == 0 and not job.lookahead and pp is not None and pp[0] == job.request_id \
+                    and np.max(np.abs(pp[1].state - job.state)) <= PREFIX_STATE_TOLERANCE:
+                kw["prefix"], state = pp[1], pp[1].state
+            acts = self.executor.actions(self._observation(job.state), self.instruction, state, wp, **kw)
+            if not np.all(np.isfinite(acts[: wp.duration])):
+                self.counts["nan_actions"] += 1
+            self.counts["segments"] += 1
+            self.policy_s += time.perf_counter() - t0
+            fut.set_result(ExpertResult(acts, 1000.0 * (time.perf_counter() - t0)))
+        except Exception as e:  # noqa: BLE001 - the controller holds on a failed expert, as the node does
+            self.counts["expert_errors"] += 1
+            self.errors.append(f"expert: {e!r}")
+            fut.set_exception(e)
+        return fut
+
+    def _deliver(self, ctl: Controller, rid: int) -> bool:
+        """Decode a plan from the current observation and hand it to the controller; False if it was rejected."""
+        t0 = time.perf_counter()
+        plan: Plan = self.planner.plan(self._observation(self.sim.joint_positions()))
+        self.policy_s += time.perf_counter() - t0
+        self.counts["plans"] += 1
+        self.counts["waypoints"] += len(plan.waypoints)
+        self.passes.append(plan.backbone_passes)
+        p = self.profile
+        msg = SimpleNamespace(joint_names=list(p.config_names), gripper_names=list(p.gripper_names),
+                              ends_plan=plan.ends, decoder=plan.decoder, backbone_passes=plan.backbone_passes,
+                              waypoints=[SimpleNamespace(q=list(w.q), gripper_closed=list(w.gripper_closed),
+                                                         duration=int(w.duration)) for w in plan.waypoints])
+        reason = ctl.on_plan(msg, rid)
+        if reason is not None:
+            self.counts["plans_rejected"] += 1
+            if len(self.errors) < 5:
+                self.errors.append(f"plan rejected: {reason}")
+            return False
+        lp = self.planner.last_prefix
+        self._plan_prefix = (rid, lp) if lp is not None else None
+        return True
+
+    def run(self, task: str, seed: int) -> dict:
+        sim, cfg = self.sim, self.cfg
+        t_start = time.perf_counter()
+        self.instruction = sim.reset(task, seed)
+        budget = cfg.step_budget or sim.task.step_budget
+        self.executor.generator.manual_seed(int(seed))  # the same flow noise for intact and erased runs of a seed
+        self.counts = dict(plans=0, plans_rejected=0, waypoints=0, segments=0, nan_actions=0, expert_errors=0,
+                           clamped_commands=0)
+        self.errors: list[str] = []
+        self.passes: list[int] = []
+        self.policy_s = 0.0
+        self._plan_prefix = None
+        clock = [0.0]
+        mode = "overlap" if cfg.replan == "plan" else "wait"  # overlap + a plan held back until used up = replan
+        ccfg = ControllerConfig(dt=1.0 / self.profile.control_hz, replan_mode=mode, planner_timeout_s=math.inf)
+        ctl = Controller(ccfg, self.limits, self.plan_limits, self._submit, clock=lambda: clock[0])
+        dt, spc = 1.0 / self.profile.control_hz, sim.steps_per_control
+        lo, hi, vmax = self.limits.position_lo, self.limits.position_hi, self.limits.velocity
+        pending: int | None = None
+        retry_at = -math.inf
+        success, failure, last_cmd = False, None, None
+        max_step_ratio, out_of_limits, moving_ticks, steps = 0.0, 0, 0, 0
+        try:
+            for steps in range(1, budget + 1):
+                clock[0] = (steps - 1) * dt
+                q = sim.joint_positions()
+                if not np.all(np.isfinite(q)):
+                    raise FloatingPointError("the simulation produced non-finite joint positions")
+                ctl.on_joint_state(q, sim.time)
+                used_up = ctl.segment is None and ctl.incoming is None and \
+                    (ctl.plan is None or ctl.wp_index >= len(ctl.plan.waypoints))
+                if pending is not None and clock[0] >= retry_at and (cfg.replan == "receding" or used_up):
+                    try:
+                        accepted = self._deliver(ctl, pending)
+                    except Exception as e:  # noqa: BLE001 - reported as the episode's failure
+                        failure = "policy_error"
+                        self.errors.append(f"planner: {e!r}")
+                        break
+                    if accepted:
+                        pending = None
+                    else:
+                        retry_at = clock[0] + RETRY_S
+                out = ctl.tick()
+                if out.request_id is not None:
+                    pending = out.request_id
+                    retry_at = -math.inf
+                if out.command is not None:
+                    cmd = out.command
+                    out_of_limits += int(np.any(cmd < lo - 1e-9) or np.any(cmd > hi + 1e-9))
+                    if last_cmd is not None:
+                        max_step_ratio = max(max_step_ratio, float(np.max(np.abs(cmd - last_cmd) / (vmax * dt))))
+                    last_cmd = cmd
+                    self.counts["clamped_commands"] += int(sim.set_command(cmd) > 0)
+                moving_ticks += out.status.phase == "moving"
+                sim.step(spc)
+                if sim.success():
+                    success = True
+                    break
+        except Exception as e:  # noqa: BLE001 - a physics failure ends the episode, the evaluation goes on
+            failure = "sim_error"
+            self.errors.append(f"sim: {e!r}")
+        if not success and failure is None:
+            failure = "nan_action" if self.counts["nan_actions"] or self.counts["expert_errors"] else \
+                "invalid_plan" if self.counts["plans_rejected"] else "timeout"
+        return {"task": task, "seed": int(seed), "success": success, "failure": None if success else failure,
+                "steps": steps, "step_budget": budget, "sim_time_s": round(sim.time, 3),
+                "erase_endpoint": cfg.erase_endpoint, **self.counts,
+                "mean_backbone_passes": float(np.mean(self.passes)) if self.passes else 0.0,
+                "duty_cycle": moving_ticks / max(steps, 1), "max_command_step_ratio": round(max_step_ratio, 4),
+                "commands_out_of_limits": out_of_limits, "unsafe_commands_refused": ctl.unsafe_commands,
+                "holds": ctl.status.holds, "wall_s": round(time.perf_counter() - t_start, 3),
+                "policy_s": round(self.policy_s, 3), "errors": self.errors[:5]}
+
+
+# --- many episodes, across processes -------------------------------------------------------------------------
+_WORKER: EpisodeRunner | None = None
+
+
+def _init_worker(spec: str, decoder: str | None, cfg: EvalConfig, threads: int) -> None:
+    global _WORKER
+    import torch
+
+    torch.set_num_threads(threads)
+    planner, executor, _ = load_policy(spec, decoder)
+    _WORKER = EpisodeRunner(planner, executor, cfg)
+
+
+def _run_one(task: str, seed: int) -> dict:
+    return _WORKER.run(task, seed)
+
+
+def episode_list(tasks: list[str], n_seeds: int) -> list[tuple[str, int]]:
+    from wayvla_sim_bridge.tasks import TASKS, make_task
+
+    out = []
+    for t in tasks:
+        if t not in TASKS:
+            raise SystemExit(f"unknown task {t!r}; known tasks: {', '.join(TASKS)} (or 'all')")
+        seeds = make_task(t).eval_seeds
+        if not 1 <= n_seeds <= len(seeds):
+            raise SystemExit(f"--seeds must be in 1..{len(seeds)} (task {t} has {len(seeds)} fixed evaluation seeds)")
+        out += [(t, s) for s in seeds[:n_seeds]]
+    return out
+
+
+def evaluate(spec: str, episodes: list[tuple[str, int]], cfg: EvalConfig, workers: int = 1,
+             decoder: str | None = None, progress: bool = True, desc: str = "episodes") -> list[dict]:
+    """Per-episode result dicts, in the order of ``episodes``."""
+    from tqdm import tqdm
+
+    results: dict[int, dict] = {}
+    bar = tqdm(total=len(episodes), desc=desc, disable=not progress, file=sys.stderr)
+    if workers <= 1:
+        _init_worker(spec, decoder, cfg, threads=1)
+        for i, (t, s) in enumerate(episodes):
+            results[i] = _run_one(t, s)
+            bar.update(1)
+            bar.set_postfix(success=sum(r["success"] for r in results.values()))
+    else:
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker,
+                                 initargs=(spec, decoder, cfg, 1)) as pool:
+            futs = {pool.submit(_run_one, t, s): i for i, (t, s) in enumerate(episodes)}
+            for f in as_completed(futs):
+                results[futs[f]] = f.result()
+                bar.update(1)
+                bar.set_postfix(success=sum(r["success"] for r in results.values()))
+    bar.close()
+    return [results[i] for i in range(len(episodes))]
+
+
+def summarize(results: list[dict]) -> dict:
+    out = {"all": success_summary(results)}
+    for t in dict.fromkeys(r["task"] for r in results):
+        out[t] = success_summary([r for r in results if r["task"] == t])
+    wall = [r["wall_s"] / max(r["steps"], 1) for r in results]
+    out["timing"] = {"wall_s_per_episode_median": float(np.median([r["wall_s"] for r in results])),
+                     "wall_ms_per_step_median": 1000 * float(np.median(wall)),
+                     "policy_s_per_episode_median": float(np.median([r["policy_s"] for r in results]))}
+    return out
+
+
+def format_report(info: PolicyInfo, cfg: EvalConfig, results: list[dict], summary: dict) -> str:
+    lines = [f"wayvla-eval: {info.spec} ({info.config}, {info.conditioning} conditioning, {info.decoder})",
+             f"path: {PATH}; replan={cfg.replan}" + ("; endpoint erased (q~ := s)" if cfg.erase_endpoint else "")]
+    for t, s in summary.items():
+        if t in ("all", "timing"):
+            continue
+        lo, hi = s["success_ci95"]
+        fails = ", ".join(f"{k} {v}" for k, v in s["failures"].items()) or "none"
+        lines.append(f"{t}: success {s['successes']}/{s['episodes']} = {100 * s['success_rate']:.1f}% "
+                     f"(95% CI {100 * lo:.0f}-{100 * hi:.0f}%), timeouts {s['failures'].get('timeout', 0)}; "
+                     f"failures: {fails}")
+    ev = {k: sum(r[k] for r in results) for k in ("plans", "plans_rejected", "segments", "nan_actions",
+                                                  "expert_errors", "clamped_commands", "commands_out_of_limits")}
+    lines.append("events: " + ", ".join(f"{k} {v}" for k, v in ev.items())
+                 + f", max command step {max(r['max_command_step_ratio'] for r in results):.2f} x v_max*dt")
+    tm = summary["timing"]
+    lines.append(f"timing: {tm['wall_s_per_episode_median']:.2f} s/episode median "
+                 f"({tm['wall_ms_per_step_median']:.1f} ms per control step, policy "
+                 f"{tm['policy_s_per_episode_median']:.2f} s/episode)")
+    a = summary["all"]
+    lines.append(f"success_rate: {100 * a['success_rate']:.1f} %")
+    return "\n".join(lines)
+
+
+def add_common_args(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                    help="episodes in parallel processes (default min(2, cores))")
+    ap.add_argument("--replan", default="plan", choices=REPLAN,
+                    help="plan: decode a new plan after the plan is executed (paper, sim); receding: after its first "
+                         "segment")
+    ap.add_argument("--step-budget", type=int, default=None, help="control steps per episode (default: the task's)")
+    ap.add_argument("--image-size", type=int, default=224, help="rendered camera size, px (the demos' size)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="wayvla-eval", description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", required=True, help="checkpoint directory, or random-tiny[:suffix|naive|ngm]")
+    ap.add_argument("--task", nargs="+", required=True, help="task name(s), or 'all'")
+    ap.add_argument("--seeds", type=int, default=50, help="the first N of each task's fixed evaluation seeds")
+    ap.add_argument("--decoder", default=None, choices=("block_ar", "token_ar"),
+                    help="default: the checkpoint's training decoder")
+    ap.add_argument("--erase-endpoint", action="store_true", help="q~_i := s_i for every segment (for U)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object instead of the text report")
+    ap.add_argument("--out", type=Path, default=None, help="also write the JSON report to this file")
+    add_common_args(ap)
+    a = ap.parse_args(argv)
+    from wayvla_sim_bridge.tasks import TASKS
+
+    tasks = list(TASKS) if a.task == ["all"] else a.task
+    cfg = EvalConfig(a.replan, a.erase_endpoint, a.step_budget, a.image_size)
+    episodes = episode_list(tasks, a.seeds)
+    _, _, info = load_policy(a.checkpoint, a.decoder)  # fails fast on a bad checkpoint, before any worker starts
+    results = evaluate(a.checkpoint, episodes, cfg, a.workers, a.decoder)
+    summary = summarize(results)
+    report = {"mode": "in_process", "path": PATH, "policy": asdict(info), "config": asdict(cfg),
+              "summary": summary, "episodes": results}
+    if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps(report, indent=1))
+    print(json.dumps(report, indent=1) if a.json else format_report(info, cfg, results, summary))
+    return 0
+
+
+__all__ = ["EpisodeRunner", "EvalConfig", "evaluate", "load_policy", "summarize", "utility", "main"]
+
+if __name__ == "__main__":
+    sys.exit(main())
