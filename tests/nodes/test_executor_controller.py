@@ -143,8 +143,25 @@ def test_stale_joint_states_hold_smoothly_and_recover() -> None:
     n_req = len(rig.requests)
     rig.publish_joint_states = True
     rig.step(30)
-    assert "moving" in rig.phases[-20:] and len(rig.requests) > n_req
+    assert "moving" in rig.phases[-20:] and len(rig.requests) > n_req  # after > 1 s: a new plan
     assert rig.ctl.status.holds == 1
+
+
+def test_a_short_joint_state_gap_resumes_the_same_plan_from_the_measured_state() -> None:
+    rig = Rig("overlap", expert_ticks=0, plan_ticks=20, d=10, k=5)
+    rig.step(25)  # plan 1, waypoint 1 in progress; plan 2 requested
+    plan_id, wp = rig.statuses[-1][1], rig.statuses[-1][2]
+    n_req = len(rig.requests)
+    rig.publish_joint_states = False
+    rig.step(6)
+    assert rig.statuses[-1][3] == "stale_joint_states"
+    rig.publish_joint_states = True
+    rig.step(3)
+    moving = [(rid, wi) for ph, rid, wi, _ in rig.statuses[-3:] if ph == "moving"]
+    assert moving and moving[0] == (plan_id, wp)  # the interrupted waypoint runs again
+    assert len(rig.requests) == n_req  # no extra request: the outstanding one is still answered
+    job = rig.expert.jobs[-1]
+    assert np.allclose(job.state, rig.ctl.measured, atol=0.05)
 
 
 def test_nan_actions_are_never_sent_and_a_new_plan_is_requested() -> None:

@@ -35,6 +35,8 @@ from wayvla_executor_node.validation import PlanLimits, PlanRejected, validate_p
 
 MOVING, WAITING_PLAN, WAITING_EXPERT, HOLDING, IDLE = "moving", "waiting_plan", "waiting_expert", "holding", "idle"
 REPLAN_MODES = ("wait", "overlap")
+# Holds after which the current plan is resumed (if short) rather than replaced by a new one.
+PAUSE_REASONS = ("stale_joint_states", "stopped_sim")
 
 
 @dataclass
@@ -46,6 +48,7 @@ class ControllerConfig:
     planner_timeout_s: float = 5.0
     resync_threshold: float = 0.3  # rad (or m): measured state this far from the command = robot moved elsewhere
     min_request_interval_s: float = 0.1  # an empty answer is not re-asked faster than this
+    keep_plan_s: float = 1.0  # after a joint-state gap up to this long the plan is resumed, else replaced
 
     def __post_init__(self) -> None:
         if self.replan_mode not in REPLAN_MODES:
@@ -136,6 +139,7 @@ class Controller:
         self.segment: _Segment | None = None
         self.fault = ""  # nan_action / expert_error / planner_timeout: cleared by the next accepted plan
         self.holding = False
+        self.hold_since = -np.inf
         self.tracking = False  # the measured state is far from the command: converging before replanning
         self.last_command: np.ndarray | None = None
         self.unsafe_commands = 0
@@ -194,7 +198,11 @@ class Controller:
                 self.holding = True
                 st.holds += 1
                 self._log.append(f"holding: {reason}")
-                self._drop_execution()
+                self.hold_since = now
+                if reason in PAUSE_REASONS:
+                    self._pause_execution()  # a short gap in the inputs: the plan stays, the segment restarts
+                else:
+                    self._drop_execution()
             if reason == "planner_timeout" and now - self.last_request_s > self.cfg.planner_timeout_s:
                 request = self._request(now)  # keep asking: a restarted planner answers the newest
             st.phase, st.hold_reason = HOLDING, reason
@@ -207,9 +215,14 @@ class Controller:
             return self._out(self.smoother.hold(), request)
         if self.holding:  # inputs are back
             self.holding = False
+            resume_plan = st.hold_reason in PAUSE_REASONS and self.plan is not None \
+                and now - self.hold_since <= self.cfg.keep_plan_s
             st.hold_reason = ""
-            self._log.append("resuming")
-            if not self.sent_ids and self.incoming is None:
+            if resume_plan:
+                self._log.append(f"resuming plan {self.plan_id} at waypoint {self.wp_index} from the measured state")
+            else:
+                self._log.append("resuming with a new plan")
+                self._drop_execution()
                 request = self._request(now)
         elif self.plan is None and self.incoming is None and not self.sent_ids:
             request = self._request(now)  # start-up: first request
@@ -285,6 +298,12 @@ class Controller:
         self.sent_ids[rid] = now
         self.last_request_s = now
         return rid
+
+    def _pause_execution(self) -> None:
+        """Stop the segment and any expert work (their start state is no longer true); keep the plan."""
+        if self.segment is not None:
+            self.wp_index = self.segment.index  # the interrupted waypoint runs again, from the measured state
+        self.segment, self.job, self.future = None, None, None
 
     def _drop_execution(self) -> None:
         """Forget the plan, the segment and any expert work (their start state is no longer true)."""
