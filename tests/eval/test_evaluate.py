@@ -1,0 +1,124 @@
+"""Closed-loop evaluation (wayvla-eval) on a random-init tiny policy: short episodes, no success required."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from wayvla_sim_bridge.evaluate import EpisodeRunner, EvalConfig, load_policy, main
+
+torch.set_num_threads(1)
+TASK, BUDGET = "pepper_banana", 70
+FIELDS = {"task", "seed", "success", "failure", "steps", "plans", "segments", "plans_rejected", "nan_actions",
+          "max_command_step_ratio", "commands_out_of_limits", "wall_s", "duty_cycle"}
+
+
+@pytest.fixture(scope="module")
+def policy():
+    return load_policy("random-tiny")
+
+
+def recording(executor):
+    """Wrap Executor.actions to record (state, waypoint) of every segment."""
+    calls, orig = [], executor.actions
+
+    def actions(obs, instruction, state, wp, **kw):
+        calls.append((np.asarray(state).copy(), wp))
+        return orig(obs, instruction, state, wp, **kw)
+
+    executor.actions = actions
+    return calls
+
+
+def test_episode_runs_within_limits_and_replans_after_the_plan(policy):
+    planner, executor, _ = policy
+    runner = EpisodeRunner(planner, executor, EvalConfig(step_budget=BUDGET))
+    calls = recording(executor)
+    try:
+        r = runner.run(TASK, 1000)
+    finally:
+        del executor.actions
+    assert FIELDS <= set(r)
+    assert r["steps"] == BUDGET and r["failure"] == "timeout" and not r["success"]
+    assert r["plans"] >= 1 and r["segments"] >= 2
+    assert r["commands_out_of_limits"] == 0 and r["unsafe_commands_refused"] == 0
+    assert 0 < r["max_command_step_ratio"] <= 1.01  # the arms moved, never faster than the velocity limit
+    # replan=plan: one plan, its segments executed in turn, each from the measured state (not the plan's targets)
+    assert r["segments"] > r["plans"]
+    states = [s for s, _ in calls]
+    assert not np.allclose(states[0], states[1])
+
+
+def test_receding_horizon_and_endpoint_erasure(policy):
+    planner, executor, _ = policy
+    runner = EpisodeRunner(planner, executor, EvalConfig(replan="receding", erase_endpoint=True, step_budget=BUDGET))
+    calls = recording(executor)
+    try:
+        r = runner.run(TASK, 1001)
+    finally:
+        del executor.actions
+    assert r["segments"] >= 2 and r["plans"] >= r["segments"]  # receding: one segment per plan
+    for state, wp in calls:  # q~_i := s_i on every segment
+        np.testing.assert_allclose(wp.q, state[:14])
+
+
+def test_failure_kinds(policy):
+    planner, executor, _ = policy
+    runner = EpisodeRunner(planner, executor, EvalConfig(step_budget=40))
+    orig_plan = planner.plan
+
+    def bad_plan(obs, *a, **k):  # a plan whose first waypoint is far outside the joint limits
+        p = orig_plan(obs, *a, **k)
+        p.waypoints[0].q = p.waypoints[0].q + 50.0
+        return p
+
+    planner.plan = bad_plan
+    try:
+        r = runner.run(TASK, 1002)
+    finally:
+        del planner.plan
+    assert r["failure"] == "invalid_plan" and r["plans_rejected"] >= 1 and r["segments"] == 0
+    executor.actions = lambda *a, **k: np.full((32, 16), np.nan)
+    runner.cfg = EvalConfig(step_budget=15)
+    try:
+        r = runner.run(TASK, 1002)
+    finally:
+        del executor.actions
+    assert r["failure"] == "nan_action" and r["nan_actions"] >= 1 and r["commands_out_of_limits"] == 0
+
+    def boom(*a, **k):
+        raise RuntimeError("planner crashed")
+
+    planner.plan = boom
+    try:
+        r = runner.run(TASK, 1002)
+    finally:
+        del planner.plan
+    assert r["failure"] == "policy_error" and "planner crashed" in r["errors"][0]
+
+
+def test_cli_reports_success_rate_and_failures(capsys):
+    # two worker processes (spawned), results back in seed order
+    assert main(["--checkpoint", "random-tiny", "--task", TASK, "--seeds", "2", "--step-budget", "40",
+                 "--workers", "2", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["mode"] == "in_process" and rep["policy"]["conditioning"] == "ngm"
+    s = rep["summary"][TASK]
+    assert s["episodes"] == 2 and s["successes"] + sum(s["failures"].values()) == 2
+    assert [e["seed"] for e in rep["episodes"]] == [1000, 1001]
+    assert main(["--checkpoint", "random-tiny", "--task", TASK, "--seeds", "1", "--step-budget", "30",
+                 "--workers", "1"]) == 0
+    text = capsys.readouterr().out
+    assert "path: in-process" in text and "success 0/1" in text and text.strip().endswith("%")
+
+
+def test_bad_arguments_are_explained():
+    with pytest.raises(SystemExit, match="unknown task"):
+        main(["--checkpoint", "random-tiny", "--task", "nope", "--seeds", "1"])
+    with pytest.raises(SystemExit, match="--seeds must be"):
+        main(["--checkpoint", "random-tiny", "--task", TASK, "--seeds", "51"])
+    with pytest.raises(SystemExit, match="not a checkpoint directory"):
+        main(["--checkpoint", "/nonexistent", "--task", TASK, "--seeds", "1"])
