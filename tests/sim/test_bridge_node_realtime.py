@@ -97,10 +97,11 @@ def test_slow_rendering_does_not_stall_physics() -> None:
     renderer.physics = runner.sim
     runner.reset("shelf_placement", 3)
     _run(runner, 1.5)
-    wall = sum(w for w, _ in renderer.progress)
-    sim = sum(s for _, s in renderer.progress)
+    during_physics = renderer.progress[len(CAMS):]  # the warm-up renders each camera once before physics starts
+    wall = sum(w for w, _ in during_physics)
+    sim = sum(s for _, s in during_physics)
     # Rendering under the physics lock would give 0 simulated seconds during renders.
-    assert len(renderer.progress) >= 3 and sim > 0.3 * wall, f"{sim:.2f} sim s during {wall:.2f} s of rendering"
+    assert len(during_physics) >= 3 and sim > 0.3 * wall, f"{sim:.2f} sim s during {wall:.2f} s of rendering"
     assert runner.counters.frames_dropped > 0  # 0.6 s of rendering per 0.1 s period: frames are superseded
 
 

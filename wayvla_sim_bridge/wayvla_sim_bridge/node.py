@@ -62,19 +62,22 @@ class SimBridgeNode(Node):
         p = self.params = declare_params(self, PARAMS)
         cameras = tuple(p["cameras"])
         make_sim = lambda: DualArmSim(image_size=p["image_size"], cameras=cameras)  # noqa: E731
-        self.joint_state_pub = self.create_publisher(JointState, "/joint_states", SENSOR)
-        self.image_pubs = {c: self.create_publisher(Image, f"/camera/{c}/image_raw", SENSOR) for c in cameras}
-        self.instruction_pub = self.create_publisher(String, "/wayvla/instruction", LATCHED)
-        self.clock_pub = self.create_publisher(Clock, "/clock", SENSOR) if p["publish_clock"] else None
+        # The slow part first (scene compile, GL context): the node shows up on the graph ready to serve.
         self.runner = SimRunner(make_sim(), real_time_factor=p["real_time_factor"],
                                 joint_state_hz=p["joint_state_rate_hz"],
                                 camera_hz=dict.fromkeys(cameras, p["camera_rate_hz"]),
                                 on_joint_state=self._publish_joint_state, on_image=self._publish_image,
                                 renderer=MirrorRenderer(make_sim) if cameras else None)
-        self.instruction_pub.publish(String(data=self.runner.reset(p["task"], p["seed"])))
+        instruction = self.runner.reset(p["task"], p["seed"])
+        self.runner.warm_up()
+        self.joint_state_pub = self.create_publisher(JointState, "/joint_states", SENSOR)
+        self.image_pubs = {c: self.create_publisher(Image, f"/camera/{c}/image_raw", SENSOR) for c in cameras}
+        self.instruction_pub = self.create_publisher(String, "/wayvla/instruction", LATCHED)
+        self.clock_pub = self.create_publisher(Clock, "/clock", SENSOR) if p["publish_clock"] else None
         self.create_subscription(JointState, "/wayvla/joint_command", self._on_command, RELIABLE)
         self.create_service(ResetTask, "/sim/reset", self._on_reset)
         self.create_service(TaskStatus, "/sim/task_status", self._on_status)
+        self.instruction_pub.publish(String(data=instruction))
         self.runner.start()
         # Reports trouble from the physics/render threads. Also keeps the executor waking up, so a
         # Python-level SIGTERM handler gets to run (a wait set with nothing due blocks in C forever).

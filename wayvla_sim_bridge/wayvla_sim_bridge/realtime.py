@@ -180,6 +180,7 @@ class SimRunner:
         self.lock = threading.RLock()
         self._stop = threading.Event()
         self._frame_ready = threading.Condition()
+        self._warm = threading.Event()
         # The next frame to render: ((task, seed, generation), clock, cameras, state); newest wins.
         self._pending: tuple[tuple[str, int, int], float, list[str], np.ndarray] | None = None
         self.render_error = ""  # last failure of the render / physics thread, reported by the node
@@ -238,15 +239,28 @@ class SimRunner:
                     "counters": Counters(**self.counters.__dict__)}
 
     # ------------------------------------------------------------------ threads
-    def start(self) -> None:
+    def warm_up(self, timeout: float = 60.0) -> None:
+        """Start the render thread and wait until it has built its mirror and rendered every camera once
+        (GL context, scene compile: ~1 s on a busy machine), so frames are on time from the start and a
+        shutdown never waits on a half-built GL context."""
         if not self.task:
-            raise RuntimeError("call reset(task, seed) before start()")
-        self._threads = [threading.Thread(target=self._physics_loop, name="sim-physics", daemon=True)]
-        if self.renderer is not None and self.camera_hz:
-            self._threads.append(threading.Thread(target=self._render_loop, name="sim-render", daemon=True))
-        self.pacer.anchor(time.monotonic(), self.sim.time)
-        for t in self._threads:
-            t.start()
+            raise RuntimeError("call reset(task, seed) before warm_up() / start()")
+        if self.renderer is None or not self.camera_hz or any(t.name == "sim-render" for t in self._threads):
+            return
+        thread = threading.Thread(target=self._render_loop, name="sim-render", daemon=True)
+        self._threads.append(thread)
+        thread.start()
+        if not self._warm.wait(timeout):
+            raise RuntimeError(f"the renderer did not start within {timeout:.0f} s")
+
+    def start(self) -> None:
+        """Warm up the renderer, then start the physics thread."""
+        self.warm_up()
+        with self.lock:
+            self.pacer.anchor(time.monotonic(), self.sim.time)
+        thread = threading.Thread(target=self._physics_loop, name="sim-physics", daemon=True)
+        self._threads.append(thread)
+        thread.start()
 
     def stop(self, timeout: float = 1.0) -> None:
         self._stop.set()
@@ -301,6 +315,15 @@ class SimRunner:
 
     def _render_loop(self) -> None:
         try:
+            try:
+                with self.lock:
+                    scene, state = (self.task, self.seed, self._generation), self.renderer.capture(self.sim)
+                for cam in self.camera_hz:
+                    self.renderer.render(scene, state, cam)
+            except Exception as e:  # noqa: BLE001 - reported by the node; later frames retry
+                self.render_error = f"warm-up: {type(e).__name__}: {e}"
+            finally:
+                self._warm.set()
             self._render_frames()
         finally:
             self.renderer.close()
