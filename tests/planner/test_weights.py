@@ -169,3 +169,46 @@ def test_pi05_parameter_count_on_meta_device():
     assert 2.88e9 < vision + lm < 2.94e9  # PaliGemma 3B, "about 2.9B"
     assert 0.30e9 < num_params(expert) < 0.45e9  # Gemma-300M layers (+ AdaRMS modulation)
     assert cfg.vision.num_tokens == 256
+
+
+def test_matches_hf_transformers_paligemma_numerically(tmp_path):
+    """A tiny HF PaliGemma (random weights), saved by save_pretrained, loads into ours and computes the same
+    image tokens, hidden states and logits: key names, RoPE layout, norms, GeGLU, MQA and scaling all agree."""
+    transformers = pytest.importorskip("transformers", reason="HF reference implementation (installed with peft)")
+    hcfg = transformers.PaliGemmaConfig(
+        text_config=dict(model_type="gemma", hidden_size=64, num_hidden_layers=2, intermediate_size=128,
+                         num_attention_heads=2, num_key_value_heads=1, head_dim=32, vocab_size=598),
+        vision_config=dict(model_type="siglip_vision_model", hidden_size=32, num_hidden_layers=1,
+                           num_attention_heads=2, intermediate_size=64, image_size=28, patch_size=14,
+                           projection_dim=64),
+        projection_dim=64, vocab_size=598, image_token_id=597)
+    torch.manual_seed(0)
+    hf = transformers.PaliGemmaForConditionalGeneration(hcfg).eval()
+    with torch.no_grad():
+        for p in hf.parameters():  # HF zero-inits norms; random values make every weight matter
+            p.normal_(0.0, 0.2)
+    hf.save_pretrained(tmp_path)
+    ours = tiny_model(1)
+    rep = load_planner_weights(ours, tmp_path)
+    assert rep.layout == "hf_paligemma"
+    with torch.no_grad():
+        px = torch.randn(2, 3, 28, 28)
+        hf_img = hf.model.get_image_features(px)
+        hf_img = getattr(hf_img, "pooler_output", hf_img)
+        assert torch.allclose(ours.vision(px), hf_img, atol=1e-5)
+        ids = torch.randint(0, 598, (1, 9))
+        from wayvla_core.models.masks import make_attn_mask
+
+        pos, flags = torch.arange(9)[None], torch.zeros(1, 9, dtype=torch.bool)
+        # HF's PaliGemma text model attends bidirectionally without token_type_ids: our prefix layout
+        h_hf = hf.model.language_model(input_ids=ids).last_hidden_state
+        h, _ = ours.backbone(ours.backbone.embed(ids), pos, make_attn_mask(flags, flags))
+        assert torch.allclose(h, h_hf, atol=1e-4), (h - h_hf).abs().max()
+        assert torch.allclose(ours.backbone.logits(h), hf.lm_head(h_hf), atol=1e-3)
+        text_cfg = {**hf.config.text_config.to_dict(), "use_bidirectional_attention": False}
+        causal_cfg = transformers.GemmaConfig(**text_cfg)
+        causal = transformers.GemmaModel(causal_cfg).eval()  # the same weights, causal: our Token-AR layout
+        causal.load_state_dict(hf.model.language_model.state_dict())
+        h_hf = causal(input_ids=ids).last_hidden_state
+        h, _ = ours.backbone(ours.backbone.embed(ids), pos, make_attn_mask(~flags, flags))
+        assert torch.allclose(h, h_hf, atol=1e-4), (h - h_hf).abs().max()

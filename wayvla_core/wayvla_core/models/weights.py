@@ -7,6 +7,7 @@ Layouts, by the prefix in front of the names our modules share with HF Gemma / S
 
     hf_paligemma (transformers < 4.52)   language_model.model.*  vision_tower.vision_model.*
                                          multi_modal_projector.linear.*  language_model.lm_head.weight
+                 (transformers 5 save_pretrained writes these names, with the vision tower as vision_tower.*)
     hf_paligemma (transformers >= 4.52)  model.language_model.*  model.vision_tower.vision_model.*
                                          model.multi_modal_projector.linear.*  lm_head.weight
     openpi   P.model.language_model.*  P.model.vision_tower.vision_model.*  P.model.multi_modal_projector.linear.*
@@ -24,8 +25,9 @@ Conventions (as each source's modeling and conversion code has them):
 - The LM head is tied to ``embed_tokens``. ``safetensors.save_model`` keeps one name of a tied pair, so a
   checkpoint may hold only ``lm_head.weight`` (HF) or ``paligemma.lm_head.weight`` (openpi/LeRobot); either is
   accepted as the embedding table.
-- Embedding scale: every source stores the raw table. HF multiplies *all* inputs by sqrt(width) inside
-  ``GemmaModel`` and therefore divides image features by sqrt(width) first; openpi/LeRobot multiply only the
+- Embedding scale: every source stores the raw table. HF transformers 4.x multiplies *all* inputs by
+  sqrt(width) inside ``GemmaModel`` and therefore divides image features by sqrt(width) first; transformers 5
+  scales inside the word embedding (``GemmaTextScaledWordEmbedding``); openpi/LeRobot multiply only the
   language embeddings by sqrt(width). Net effect in all three, and here (``Gemma.embed`` scales, the vision
   projector does not): text x sqrt(width), image tokens as the projector gives them. No weight is rescaled.
 - HF's PaliGemma config pads the vocabulary to 257,216 rows; the tokenizer has 257,152 ids, the size openpi
@@ -50,25 +52,23 @@ from torch import nn
 
 HF_VOCAB_PAD = 64  # HF's PaliGemma embedding has 257,216 rows for the 257,152-id tokenizer
 
-_PREFIXES: dict[str, list[tuple[str, str, str, list[str]]]] = {
-    # layout -> candidates of (language model prefix, vision prefix, projector prefix, lm_head names)
+_OPENPI = "paligemma_with_expert.paligemma."
+# layout -> candidates of (language model prefix, vision prefixes, projector prefix, lm_head names); the vision
+# tower is found under the first of its prefixes that holds ``embeddings.patch_embedding.weight``.
+_PREFIXES: dict[str, list[tuple[str, tuple[str, ...], str, list[str]]]] = {
     "hf_paligemma": [
-        ("language_model.model.", "vision_tower.vision_model.", "multi_modal_projector.linear.",
+        ("language_model.model.", ("vision_tower.vision_model.", "vision_tower."), "multi_modal_projector.linear.",
          ["language_model.lm_head.weight"]),
-        ("model.language_model.", "model.vision_tower.vision_model.", "model.multi_modal_projector.linear.",
-         ["lm_head.weight"]),
+        ("model.language_model.", ("model.vision_tower.vision_model.", "model.vision_tower."),
+         "model.multi_modal_projector.linear.", ["lm_head.weight"]),
     ],
     "openpi": [
-        ("paligemma_with_expert.paligemma.model.language_model.",
-         "paligemma_with_expert.paligemma.model.vision_tower.vision_model.",
-         "paligemma_with_expert.paligemma.model.multi_modal_projector.linear.",
-         ["paligemma_with_expert.paligemma.lm_head.weight"]),
+        (_OPENPI + "model.language_model.", (_OPENPI + "model.vision_tower.vision_model.",),
+         _OPENPI + "model.multi_modal_projector.linear.", [_OPENPI + "lm_head.weight"]),
     ],
     "lerobot": [
-        ("model.paligemma_with_expert.paligemma.model.language_model.",
-         "model.paligemma_with_expert.paligemma.model.vision_tower.vision_model.",
-         "model.paligemma_with_expert.paligemma.model.multi_modal_projector.linear.",
-         ["model.paligemma_with_expert.paligemma.lm_head.weight"]),
+        ("model." + _OPENPI + "model.language_model.", ("model." + _OPENPI + "model.vision_tower.vision_model.",),
+         "model." + _OPENPI + "model.multi_modal_projector.linear.", ["model." + _OPENPI + "lm_head.weight"]),
     ],
 }
 LAYOUTS = tuple(_PREFIXES)
@@ -123,14 +123,15 @@ class _Checkpoint:
 
 
 def _detect(ck: _Checkpoint, layout: str) -> tuple[str, tuple[str, str, str, list[str]]]:
+    """-> (layout name, (language model prefix, vision prefix, projector prefix, lm_head names))."""
     layouts = LAYOUTS if layout == "auto" else (layout,)
     if layout != "auto" and layout not in _PREFIXES:
         raise ValueError(f"unknown checkpoint layout {layout!r}; known: {', '.join(LAYOUTS)} or 'auto'")
     for name in layouts:
-        for cand in _PREFIXES[name]:
-            lm = cand[0]
+        for lm, visions, proj, heads in _PREFIXES[name]:
             if any(k.startswith(lm + "layers.") for k in ck.meta):
-                return name, cand
+                vis = next((v for v in visions if v + "embeddings.patch_embedding.weight" in ck.meta), visions[0])
+                return name, (lm, vis, proj, heads)
     sample = ", ".join(sorted(ck.meta)[:5])
     raise CheckpointError(f"checkpoint matches none of the layouts {list(layouts)} (no '<prefix>layers.*' language "
                           f"model keys); first keys: {sample}")
