@@ -3,6 +3,7 @@ receives a message, and shuts down cleanly on SIGINT; bad parameters end it with
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -80,3 +81,20 @@ def test_bad_parameter_exits_nonzero_naming_it(package: str, executable: str, pa
                          capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
     assert out.returncode != 0
     assert param in (out.stdout + out.stderr)
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize(("package", "executable", "name", "topics"), NODES, ids=[n[1] for n in NODES])
+def test_node_exits_cleanly_on_sigterm(tmp_path: Path, package: str, executable: str, name: str,
+                                       topics: set[str]) -> None:
+    args = ["--ros-args", "-p", f"output:={tmp_path / 'bag'}"] if executable == "recorder" else []
+    with ros_test_node() as (node, env):
+        proc = NodeProcess(package, executable, args, env, tmp_path / "node.log")
+        try:
+            assert spin_until(node, lambda: name in node_names(node), timeout=60), proc.output()
+            time.sleep(1.0)  # idle: nothing but the wait set keeps the node's main thread busy
+            rc, seconds = proc.stop(signal.SIGTERM)
+        finally:
+            proc.kill()
+    assert rc == 0, proc.output()
+    assert seconds < 2.0, f"shutdown took {seconds:.2f} s"

@@ -2,28 +2,35 @@
 
 from __future__ import annotations
 
-import signal
 import sys
 from collections.abc import Callable
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 
 from wayvla_ros.params import ParameterError
 
 
 def run_node(make_node: Callable[[], Node], num_threads: int = 4, args: list[str] | None = None) -> int:
-    rclpy.init(args=args if args is not None else sys.argv)
-    # SIGTERM is turned into the same clean shutdown as SIGINT.
-    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
-    node = None
+    # rclpy's own handlers (C level, so they wake a blocked wait set) turn SIGINT and SIGTERM
+    # into a context shutdown; a Python-level handler would only run once the main thread
+    # returned to Python, which a node with nothing to do may never do.
+    rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.ALL)
     try:
         node = make_node()
     except ParameterError as e:
         print(f"[FATAL] {e}", file=sys.stderr, flush=True)
         rclpy.try_shutdown()
         return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        rclpy.try_shutdown()  # stopped while starting up: that is a clean stop too
+        return 0
+    except Exception:
+        if not rclpy.ok():  # the context was shut down under a node still being built
+            return 0
+        raise
     executor = MultiThreadedExecutor(num_threads=num_threads)
     executor.add_node(node)
     try:
