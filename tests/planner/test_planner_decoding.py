@@ -166,7 +166,7 @@ def test_teacher_forcing_learns_and_both_decoders_reproduce_plans(profile):
         opt.zero_grad()
         loss.backward()
         opt.step()
-        if step > 40 and max(float(v.detach()) for v in losses.values()) < 0.02:
+        if step > 40 and max(float(v.detach()) for v in losses.values()) < 0.01:
             break
     m.eval()
     last = {d: float(m.loss(x, ids, pad, d)) for d in ("token_ar", "block_ar")}
