@@ -5,12 +5,15 @@ for the 300M expert; our target: under one 30 Hz control period, 33 ms, so the e
 
 Measures through the policy object a node calls (Executor.actions: image resize/normalization, tokenization,
 prefill, denoising, unnormalization) for each conditioning mode side by side, and the planner-prefix reuse of a
-plan's first segment. Prints `name: value unit` lines, the headline (small, ngm, median) last.
+plan's first segment. `*_cpu_time` is the process's CPU time per segment (with --threads 1 it is what the wall
+time would be on an otherwise idle core; wall times on a shared machine include waiting for the CPU; the load
+average is printed). Prints `name: value unit` lines, the headline (small, ngm, wall-clock median) last.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -46,17 +49,19 @@ def main() -> None:
         obs = Observation({c: rng.integers(0, 255, (480, 640, 3), dtype=np.uint8) for c in model.cfg.cameras},
                           state, "put the pepper on the shelf")
         wp = Waypoint(state[: p.n_config] + 0.05, np.array([False] * p.n_gripper), 12)
-        tot, pre, den = [], [], []
+        tot, pre, den, cpu = [], [], [], []
         for i in range(a.warmup + a.repeats):
             sync()
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             ex.actions(obs, None, state, wp)
             sync()
             if i >= a.warmup:
                 tot.append(time.perf_counter() - t0)
+                cpu.append(time.process_time() - c0)
                 pre.append(ex.last_timing["prefix_s"])
                 den.append(ex.last_timing["denoise_s"])
         results[f"{mode}_total"], results[f"{mode}_prefix"], results[f"{mode}_denoise"] = tot, pre, den
+        results[f"{mode}_total_cpu_time"] = cpu  # CPU seconds of this process: the wall time on an idle core
         if mode == "ngm":
             planner.plan(obs)
             reuse = []
@@ -68,6 +73,7 @@ def main() -> None:
                 reuse.append(time.perf_counter() - t0)
             results["ngm_first_segment_reused_prefix"] = reuse
     n_params = sum(p.numel() for p in model.expert.parameters())
+    print(f"load average: {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} CPUs")
     print(f"config: {a.config} ({a.profile}), expert {n_params / 1e6:.2f}M params, {a.steps} Euler steps, "
           f"{a.threads} thread(s), device {dev}, {a.repeats} repeats")
     order = [k for k in results if not k.startswith("ngm_total")] + ["ngm_total"]

@@ -56,7 +56,7 @@ def test_conventions_with_the_oracle_velocity():
     s, q, closed, dur, a = toy_batch(4, torch.Generator().manual_seed(1))
     e.velocity = lambda kv_, pad_, x, t, *rest: (x - a) / t[:, None, None]
     assert e.fm_loss(kv, pad, a, torch.ones(4, D), s, q, closed, dur).item() == pytest.approx(0.0, abs=1e-8)
-    out = e.sample(kv, pad, s, q, closed, dur, noise=torch.randn(4, D, A), steps=10)
+    out = e.sample(kv, pad, s, q, closed, dur, noise=torch.randn(4, D, A), steps=10, fast=False)
     assert torch.allclose(out, a, atol=1e-5)
 
 
@@ -141,3 +141,21 @@ def test_openpi_expert_weights_map_onto_ours_with_openpi_gates():
     assert again.blocks[0].input_layernorm.gate_offset == 0.0
     with pytest.raises(ValueError, match="no counterpart"):
         load_openpi_expert(dst, {"lm_head.weight": torch.zeros(1)})
+
+
+@pytest.mark.parametrize("mode,offset", [("suffix", 1.0), ("naive", 1.0), ("ngm", 1.0), ("ngm", 0.0)])
+def test_fast_inference_path_equals_the_training_network(mode, offset):
+    kv, pad = prefix(3)
+    e = ActionExpert(CFG, NC, NG, horizon=D, conditioning=mode).eval()
+    with torch.no_grad():
+        for n, p in e.named_parameters():
+            if ".dense." in n or n.startswith(("ngm.out", "final_norm")):
+                p.normal_(std=0.1)
+        e.gate_offset.fill_(offset)
+    e._apply_gate_offset()
+    s, q, closed, dur, _ = toy_batch(3, torch.Generator().manual_seed(8))
+    noise = torch.randn(3, D, A)
+    slow = e.sample(kv, pad, s, q, closed, dur, noise=noise, steps=5, fast=False)
+    fast = e.sample(kv, pad, s, q, closed, dur, noise=noise, steps=5, fast=True)
+    assert torch.allclose(slow, fast, atol=1e-5), (slow - fast).abs().max()
+    assert not torch.allclose(slow, noise, atol=1e-2)

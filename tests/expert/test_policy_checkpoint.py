@@ -62,7 +62,7 @@ def test_executor_output_is_in_robot_units():
     """Executor = normalize inputs with the NormStats, sample in the normalized domain, unnormalize."""
     m = trained_like()
     ex = Executor(m)
-    obs = observation(m)
+    obs = observation(m, m.cfg.image_size, m.cfg.image_size)  # already at the model's size: no resize differences
     wp = waypoint(m, obs)
     noise = RNG.standard_normal((32, 16))
     a = ex.actions(obs, None, obs.state, wp, noise=noise)
@@ -84,17 +84,8 @@ def test_prefix_is_computed_once_per_segment_and_reused_from_the_planner():
     ex = Executor.sharing(planner)
     obs = observation(m)
     calls = {"backbone": 0, "expert": 0}
-    bb_forward, vel = m.planner.backbone.forward, m.expert.velocity
-
-    def count_bb(*a, **k):
-        calls["backbone"] += 1
-        return bb_forward(*a, **k)
-
-    def count_vel(*a, **k):
-        calls["expert"] += 1
-        return vel(*a, **k)
-
-    m.planner.backbone.forward, m.expert.velocity = count_bb, count_vel
+    m.planner.backbone.register_forward_hook(lambda *_: calls.__setitem__("backbone", calls["backbone"] + 1))
+    m.expert.action_out.register_forward_hook(lambda *_: calls.__setitem__("expert", calls["expert"] + 1))
     noise = RNG.standard_normal((32, 16))
     wp = waypoint(m, obs)
     a = ex.actions(obs, None, obs.state, wp, noise=noise)

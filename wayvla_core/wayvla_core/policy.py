@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -73,7 +74,24 @@ class _PolicyBase:
                              f"{self.profile.action_dim} ({', '.join(self.profile.joint_names)})")
         if not np.all(np.isfinite(s)):
             raise ValueError("state must be finite")
-        return Observation(images=observation.images, state=s, instruction=text, stamp_s=observation.stamp_s)
+        return Observation(images=self._images(observation.images), state=s, instruction=text,
+                           stamp_s=observation.stamp_s)
+
+    def _images(self, images: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The model's cameras, resized to its input size the way the training cache was built (cv2 INTER_AREA
+        on uint8, ``data.dataset.decode_resize``): the same pixels as in training, and cheap."""
+        size, out = self.model.cfg.image_size, {}
+        for cam in self.model.cfg.cameras:
+            if cam not in images:
+                raise ValueError(f"observation lacks camera {cam!r}; this model is fed by "
+                                 f"{list(self.model.cfg.cameras)} (got {sorted(images)})")
+            img = np.asarray(images[cam])
+            if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+                raise ValueError(f"camera {cam!r}: expected an (H, W, 3) uint8 RGB image, got {img.shape} {img.dtype}")
+            if img.shape[:2] != (size, size):
+                img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
+            out[cam] = img
+        return out
 
     def prefix(self, observation: Observation, instruction: str | None = None,
                state: np.ndarray | None = None) -> CachedPrefix:

@@ -197,10 +197,16 @@ class ActionExpert(nn.Module):
         duration: torch.Tensor,
         noise: torch.Tensor | None = None,
         steps: int = 10,
+        fast: bool = True,
     ) -> torch.Tensor:
-        """Euler integration from t = 1 (noise) to t = 0: [B, D, A] normalized actions. Reuses prefix_kv."""
+        """Euler integration from t = 1 (noise) to t = 0: [B, D, A] normalized actions. Reuses prefix_kv.
+
+        ``fast`` runs the same network with the step-invariant work hoisted out of the loop (``_denoise_fast``);
+        ``fast=False`` calls ``velocity`` (the training path) at every step."""
         if steps < 1:
             raise ValueError(f"the number of denoising steps must be >= 1, got {steps}")
+        if len(prefix_kv) != len(self.blocks):
+            raise ValueError(f"prefix K/V has {len(prefix_kv)} layers; the expert has {len(self.blocks)}")
         B = state.shape[0]
         shape = (B, self.horizon, self.action_dim)
         x = torch.randn(shape, device=state.device, dtype=state.dtype) if noise is None else noise.to(state)
@@ -208,10 +214,65 @@ class ActionExpert(nn.Module):
             raise ValueError(f"noise must have shape {shape}, got {tuple(x.shape)}")
         ctok, r = self._routes(state, q, closed, duration)  # the goal routes do not depend on t
         layout = self.layout(prefix_pad, self.horizon)
+        if fast:
+            return self._denoise_fast(prefix_kv, x, ctok, r, layout, steps)
         dt = 1.0 / steps
         for k in range(steps):
             t = torch.full((B,), 1.0 - k * dt, device=x.device, dtype=x.dtype)
             x = x - dt * self.velocity(prefix_kv, prefix_pad, x, t, ctok, r, layout)
+        return x
+
+    def _denoise_fast(
+        self, prefix_kv: KV, x: torch.Tensor, ctok: torch.Tensor, r: torch.Tensor | None,
+        layout: tuple[torch.Tensor, torch.Tensor], steps: int,
+    ) -> torch.Tensor:
+        """``steps`` Euler steps of exactly ``velocity``'s network, for inference. The time schedule is known in
+        advance, so φ(t) (+ g(t)·r) and every layer's AdaRMS (scale, shift, gate) for all steps come from two MLP
+        calls and one matmul, and the RoPE tables are built once: per step only attention and MLP remain. On a
+        CPU this halves the per-segment cost, which is mostly per-call overhead at the small config's size."""
+        c, (mask, positions) = self.cfg, layout
+        B, dev, dt = x.shape[0], x.device, 1.0 / steps
+        ts = torch.tensor([1.0 - k * dt for k in range(steps)], device=dev, dtype=x.dtype).repeat_interleave(B)
+        cond = self.condition(ts, None if r is None else r.repeat(steps, 1))  # [steps*B, w]
+        norms = [n for b in self.blocks for n in (b.input_layernorm, b.post_attention_layernorm)] + [self.final_norm]
+        w_all = torch.cat([n.dense.weight for n in norms])
+        b_all = torch.cat([n.dense.bias for n in norms])
+        mods = F.linear(cond, w_all, b_all).view(steps, B, len(norms), 3, c.width)  # (scale, shift, gate) chunks
+        off = float(self.gate_offset)
+        half = c.head_dim // 2
+        inv = c.rope_base ** (-torch.arange(half, device=dev, dtype=torch.float32) / half)
+        ang = positions.float()[:, None, :, None] * inv  # [B, 1, S, hd/2]
+        cos, sin = ang.cos(), ang.sin()
+
+        def rope(t: torch.Tensor) -> torch.Tensor:
+            t1, t2 = t.float()[..., :half], t.float()[..., half:]
+            return torch.cat([t1 * cos - t2 * sin, t2 * cos + t1 * sin], dim=-1).to(t.dtype)
+
+        scale1 = 1.0 + mods[:, :, :, 0].float()  # [steps, B, n_norms, w]
+        shift = mods[:, :, :, 1].float()
+
+        def norm(h: torch.Tensor, k: int, j: int, eps: float) -> torch.Tensor:
+            y = F.rms_norm(h.float(), (c.width,), eps=eps)
+            return torch.addcmul(shift[k, :, None, j], y, scale1[k, :, None, j]).to(h.dtype)
+
+        H, KVH, hd = c.num_heads, c.num_kv_heads, c.head_dim
+        amask = mask[:, None]
+        for k in range(steps):
+            h = torch.cat([ctok, self.action_in(x) + self.type_embed[N_COND_TOKENS]], dim=1)
+            S = h.shape[1]
+            for i, (blk, (pk, pv)) in enumerate(zip(self.blocks, prefix_kv, strict=True)):
+                m1, m2 = mods[k, :, 2 * i], mods[k, :, 2 * i + 1]
+                att = blk.self_attn
+                a = norm(h, k, 2 * i, blk.input_layernorm.eps)
+                q = rope(att.q_proj(a).view(B, S, H, hd).transpose(1, 2))
+                kk = rope(att.k_proj(a).view(B, S, KVH, hd).transpose(1, 2))
+                vv = att.v_proj(a).view(B, S, KVH, hd).transpose(1, 2)
+                o = F.scaled_dot_product_attention(q, torch.cat([pk, kk], 2), torch.cat([pv, vv], 2), attn_mask=amask,
+                                                   scale=hd**-0.5, enable_gqa=H != KVH)
+                h = h + att.o_proj(o.transpose(1, 2).reshape(B, S, H * hd)) * (m1[:, None, 2] + off)
+                h = h + blk.mlp(norm(h, k, 2 * i + 1, blk.post_attention_layernorm.eps)) * (m2[:, None, 2] + off)
+            y = norm(h[:, N_COND_TOKENS:], k, len(norms) - 1, self.final_norm.eps)
+            x = x - dt * self.action_out(y)
         return x
 
 
