@@ -156,9 +156,9 @@ def test_teacher_forcing_learns_and_both_decoders_reproduce_plans(profile):
     obs = [make_obs(m, 10, "pick up the pepper"), make_obs(m, 11, "place the banana")]
     x = m.prepare(obs)
     ids, pad = m.targets(plans)
-    opt = torch.optim.AdamW(m.parameters(), lr=3e-3, weight_decay=0.0)
+    opt = torch.optim.AdamW(m.parameters(), lr=5e-3, weight_decay=0.0)
     first = None
-    for step in range(150):
+    for step in range(200):
         losses = {d: m.loss(x, ids, pad, d) for d in ("token_ar", "block_ar")}
         loss = losses["token_ar"] + losses["block_ar"]
         if first is None:
@@ -166,7 +166,7 @@ def test_teacher_forcing_learns_and_both_decoders_reproduce_plans(profile):
         opt.zero_grad()
         loss.backward()
         opt.step()
-        if step > 40 and max(float(v.detach()) for v in losses.values()) < 0.01:
+        if step > 40 and max(float(v.detach()) for v in losses.values()) < 0.005:
             break
     m.eval()
     last = {d: float(m.loss(x, ids, pad, d)) for d in ("token_ar", "block_ar")}
