@@ -1,21 +1,47 @@
 #!/usr/bin/env bash
-# make demo: bring up sim bridge, planner and executor, show that they see each other
-# on the ROS graph, and stop them cleanly.
+# make demo: the whole stack in simulation on the bundled default policy. Starts sim bridge + planner +
+# executor (bringup_scripts/sim_stack.sh) with a recorder, runs one episode to success or its step budget,
+# stops everything, and prints the bag's telemetry report; the timeline PNG is written beside the bag.
+#
+#   bringup_scripts/demo.sh [--task NAME] [--seed N] [--timeout S] [--mode wait|overlap] [sim_stack args...]
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 . "$root/bringup_scripts/env.sh"
-run_dir="$root/runs/demo_$(date +%Y%m%d_%H%M%S)"
-mkdir -p "$run_dir"
-echo "demo: ROS_DOMAIN_ID=$ROS_DOMAIN_ID, logs in ${run_dir#"$root"/}"
-pids=()
-cleanup() {
-  for pid in "${pids[@]}"; do kill -INT "$pid" 2>/dev/null || true; done
-  for pid in "${pids[@]}"; do wait "$pid" 2>/dev/null || true; done
-}
-trap cleanup EXIT
-for spec in "wayvla_sim_bridge sim_bridge" "wayvla_planner_node planner" "wayvla_executor_node executor"; do
-  set -- $spec
-  "$root/bringup_scripts/ros2_run.sh" "$1" "$2" > "$run_dir/$2.log" 2>&1 &
-  pids+=($!)
+task=pepper_banana seed=1000 timeout=240 extra=()
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --task) task="$2"; shift ;;
+    --seed) seed="$2"; shift ;;
+    --timeout) timeout="$2"; shift ;;
+    *) extra+=("$1") ;;
+  esac
+  shift
 done
-python "$root/bringup_scripts/graph_check.py" sim_bridge planner executor
+run_dir="$root/runs/demo_$(date +%Y%m%d_%H%M%S)"
+mkdir -p "$run_dir/bag"
+ckpt=$(python -c 'from wayvla_ros.policy_factory import default_checkpoint as d; print(d() or "")')
+echo "demo: task $task seed $seed, policy ${ckpt:+${ckpt#"$root"/}}${ckpt:-random-init tiny (no bundled checkpoint)}, run in ${run_dir#"$root"/}"
+
+"$root/bringup_scripts/sim_stack.sh" --task "$task" --seed "$seed" --record "$run_dir/bag" --logs "$run_dir" \
+  "${extra[@]}" > "$run_dir/sim_stack.log" 2>&1 &
+stack=$!
+stop_stack() { kill -TERM "$stack" 2>/dev/null || true; wait "$stack" 2>/dev/null || true; }
+trap stop_stack EXIT
+python "$root/bringup_scripts/run_episode.py" --timeout "$timeout" --result "$run_dir/episode.json"
+stop_stack
+trap - EXIT
+
+bag=$(ls -d "$run_dir"/bag/*/ 2>/dev/null | head -1)
+[ -n "$bag" ] || { echo "demo: no bag was recorded; see $run_dir/record.log" >&2; exit 1; }
+bag="${bag%/}"
+echo
+wayvla-telemetry report "$bag"
+wayvla-telemetry timeline "$bag" --out "$bag/timeline.png" > /dev/null
+echo
+python - "$run_dir/episode.json" <<'PY'
+import json, sys
+r = json.load(open(sys.argv[1]))
+print(f"demo: {r.get('task')} seed {r.get('seed')}: success={r['success']} ({r.get('reason')}, "
+      f"{r.get('steps', '?')}/{r.get('step_budget', '?')} steps, {r.get('wall_time_s', '?')} s)")
+PY
+echo "demo: bag ${bag#"$root"/}, timeline ${bag#"$root"/}/timeline.png"

@@ -1,0 +1,65 @@
+#!/usr/bin/env bash
+# make policy: scripted sim demonstrations -> waypoint extraction (inside the dataset) -> training of the
+# `small` config in the paper's three variants with the same data, initialization, seed and steps ->
+# the Block-AR + NGM checkpoint exported as the bundled default (fp16 safetensors).
+#
+#   bringup_scripts/make_policy.sh            # everything, with the settings below
+#   EPISODES=48 STEPS=1500 VARIANTS="block_ar_ngm" bringup_scripts/make_policy.sh
+#
+# Every stage skips work that is already done (episodes on disk, finished training runs), and a
+# training run that was interrupted resumes from its last saved state.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+. "$root/bringup_scripts/env.sh"
+episodes="${EPISODES:-48}"          # per task; the paper uses ~40 training episodes per task
+seed_start="${SEED_START:-100}"     # training seeds 100.. (the tasks' evaluation seeds are 1000+)
+steps="${STEPS:-1500}"
+batch="${BATCH:-16}"                # planner windows and expert segments per step (paper: 80 + 80)
+seed="${SEED:-0}"
+variants="${VARIANTS:-token_ar_suffix block_ar_suffix block_ar_ngm}"
+data="${DATA:-$root/data/demos}"
+runs="${RUNS:-$root/runs/policy}"
+default_ckpt="$root/wayvla_core/wayvla_core/checkpoints/default"
+
+t0=$(date +%s)
+for task in pepper_banana pepper_swap shelf_placement; do
+  have=$(ls -d "$data/${task}_"* 2>/dev/null | wc -l)
+  if [ "$have" -ge "$episodes" ]; then
+    echo "make policy: $have $task episodes in ${data#"$root"/} (want $episodes): kept"
+  else
+    wayvla-sim-demos --task "$task" --episodes "$episodes" --seed-start "$seed_start" --out "$data"
+  fi
+done
+wayvla-waypoints stats "$data"
+
+for variant in $variants; do
+  decoder="${variant%_*}"; conditioning="${variant##*_}"
+  out="$runs/$variant"
+  if [ -f "$out/config.json" ] && python - "$out" "$steps" <<'PY'
+import json, sys
+meta = json.load(open(f"{sys.argv[1]}/config.json")).get("metadata", {})
+sys.exit(0 if meta.get("step") == int(sys.argv[2]) else 1)
+PY
+  then
+    echo "make policy: $variant already trained for $steps steps"
+    continue
+  fi
+  resume=(); [ -f "$out/train_state.pt" ] && resume=(--resume)
+  echo "make policy: training $variant ($decoder + $conditioning, $steps steps, batch $batch+$batch, seed $seed)"
+  python -m wayvla_core.train --config small --data "$data" --out "$out" --decoder "$decoder" \
+    --conditioning "$conditioning" --steps "$steps" --batch-planner "$batch" --batch-expert "$batch" \
+    --seed "$seed" --save-every 50 --val-every 250 --val-batches 4 --threads 2 "${resume[@]}"
+done
+
+if [ -d "$runs/block_ar_ngm" ]; then
+  python - "$runs/block_ar_ngm" "$default_ckpt" <<'PY'
+import sys
+from wayvla_core.checkpoint import load_checkpoint, save_checkpoint
+src, dst = sys.argv[1], sys.argv[2]
+model = load_checkpoint(src)
+meta = dict(model.checkpoint_metadata, exported_from=src.split("/runs/")[-1], exported_by="make policy")
+save_checkpoint(dst, model, fp16=True, metadata=meta)
+print(f"make policy: bundled default checkpoint written to {dst} (fp16)")
+PY
+fi
+echo "make policy: done in $(( ($(date +%s) - t0) / 60 )) min"

@@ -1,0 +1,65 @@
+"""run_episode.py [--timeout S] [--result JSON]: follow the running sim task until it succeeds or its step
+budget is spent (polling /sim/task_status), printing progress; writes the outcome as JSON."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import rclpy
+
+from wayvla_msgs.srv import TaskStatus
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--timeout", type=float, default=300.0, help="wall-clock limit, s")
+    ap.add_argument("--result", type=Path, help="write the outcome here as JSON")
+    a = ap.parse_args()
+    rclpy.init()
+    node = rclpy.create_node("run_episode")
+    cli = node.create_client(TaskStatus, "/sim/task_status")
+    t0 = time.monotonic()
+    outcome = {"success": False, "reason": "no answer from /sim/task_status"}
+    last_print = -10.0
+    try:
+        if not cli.wait_for_service(timeout_sec=60.0):
+            print("run_episode: /sim/task_status did not appear within 60 s", file=sys.stderr)
+            return 1
+        while time.monotonic() - t0 < a.timeout:
+            fut = cli.call_async(TaskStatus.Request())
+            deadline = time.monotonic() + 5.0
+            while not fut.done() and time.monotonic() < deadline:
+                rclpy.spin_once(node, timeout_sec=0.1)
+            st = fut.result()
+            if st is not None:
+                outcome = {"task": st.task, "seed": st.seed, "success": bool(st.success), "steps": int(st.steps),
+                           "step_budget": int(st.step_budget), "sim_time_s": round(st.sim_time, 2),
+                           "wall_time_s": round(time.monotonic() - t0, 1)}
+                if st.success:
+                    outcome["reason"] = "success"
+                    break
+                if st.step_budget and st.steps >= st.step_budget:
+                    outcome["reason"] = "step budget spent"
+                    break
+                if time.monotonic() - last_print >= 5.0:
+                    last_print = time.monotonic()
+                    print(f"episode: {st.task}/{st.seed} step {st.steps}/{st.step_budget}", flush=True)
+            time.sleep(0.5)
+        else:
+            outcome["reason"] = f"wall-clock limit of {a.timeout:.0f} s"
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    print(f"episode: {outcome.get('reason')}: success={outcome['success']} "
+          f"after {outcome.get('steps', '?')} of {outcome.get('step_budget', '?')} steps")
+    if a.result:
+        a.result.write_text(json.dumps(outcome, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
