@@ -17,6 +17,14 @@ test: setup
 demo: setup
 	@bash bringup_scripts/demo.sh
 
+# Demonstrations -> training of the three variants -> the bundled default checkpoint (hours on 2 cores).
+policy: setup
+	@bash bringup_scripts/make_policy.sh
+
+# Every benchmark script, one after another (each prints `name: value unit` lines).
+bench: setup
+	@$(ENV) && for b in bench/*.py; do echo "== $$b"; python $$b; done
+
 # Regenerate the lock file from the current .venv.
 lock:
 	@.venv/bin/python -m pip freeze --exclude-editable | grep -v '^-e' | sed 's/^torch==.*/torch==2.13.0/' \
