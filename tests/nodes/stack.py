@@ -18,6 +18,7 @@ from std_srvs.srv import SetBool
 from tests.nodes.fakes import LIMITS
 from tests.ros_helpers import ROOT, NodeProcess, spin_until
 from wayvla_msgs.msg import ExecutorState, PlanRejection, PlanRequest, WaypointPlan
+from wayvla_ros.convert import seconds_from_stamp
 from wayvla_ros.qos import RELIABLE, SENSOR
 
 STANDIN = "checkpoint:=python:tests.nodes.standin_policy:make"
@@ -60,6 +61,7 @@ class Recorder:
         self.rejections: list[PlanRejection] = []
         self.joint_states: list[tuple[float, np.ndarray]] = []
         self.violations: list[str] = []
+        self.joint_state_stamps: list[float] = []  # header stamps (sender clock)
         def stamped(box: list):
             return lambda m: box.append((time.monotonic(), m))
 
@@ -68,8 +70,15 @@ class Recorder:
         n.create_subscription(PlanRequest, "/wayvla/plan_request", stamped(self.requests), RELIABLE)
         n.create_subscription(WaypointPlan, "/wayvla/plan", stamped(self.plans), RELIABLE)
         n.create_subscription(PlanRejection, "/wayvla/plan_rejected", self.rejections.append, DEEP)
-        n.create_subscription(JointState, "/joint_states",
-                              lambda m: self.joint_states.append((time.monotonic(), np.asarray(m.position))), SENSOR)
+        n.create_subscription(JointState, "/joint_states", self._on_joint_state, SENSOR)
+
+    def _on_joint_state(self, msg: JointState) -> None:
+        self.joint_states.append((time.monotonic(), np.asarray(msg.position)))
+        self.joint_state_stamps.append(seconds_from_stamp(msg.header.stamp))
+
+    def ticks_between(self, start_stamp: float, end_stamp: float) -> int:
+        """Executor ticks (by their own stamps) strictly inside (start, end)."""
+        return sum(1 for _, m in self.states if start_stamp < seconds_from_stamp(m.header.stamp) < end_stamp)
 
     def _on_command(self, msg: JointState) -> None:
         q = np.asarray(msg.position, dtype=np.float64)

@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.nodes.stack import DT, STANDIN, Recorder, call_set_bool, fake_sim, node, stop_all
+from tests.nodes.stack import STANDIN, Recorder, call_set_bool, fake_sim, node, stop_all
 from tests.ros_helpers import ros_test_node
+from wayvla_ros.convert import seconds_from_stamp
 
 TIMEOUT_S = 1.0
 STALE_S = 0.1
-SLACK_S = 0.03  # DDS delivery of the joint state and of the ExecutorState on a loaded 2-core machine
 
 
 def _first(rec: Recorder, since: float, pred) -> tuple[float, object] | None:
@@ -39,9 +39,10 @@ def test_killed_planner_stopped_joint_states_and_disable_hold_and_recover(tmp_pa
             rec.wait_for(lambda: _first(rec, t_kill, lambda m: m.hold_reason == "planner_timeout"), timeout=10)
             hold = _first(rec, t_kill, lambda m: m.hold_reason == "planner_timeout")
             assert hold is not None, executor.output()[-2000:]
-            # the hold starts within 2 ticks of the planner timeout of the last request
-            last_req = max(t for t, _ in rec.requests if t <= hold[0])
-            assert hold[0] - last_req <= TIMEOUT_S + 2 * DT + SLACK_S, hold[0] - last_req
+            # the hold starts within 2 ticks of the planner timeout of the last request (executor clock)
+            hold_stamp = seconds_from_stamp(hold[1].header.stamp)
+            last_req = max(seconds_from_stamp(m.header.stamp) for t, m in rec.requests if t <= hold[0])
+            assert rec.ticks_between(last_req + TIMEOUT_S, hold_stamp) <= 2, hold_stamp - last_req
             # between the kill and the hold, nothing but the segment already running was executed
             moving_ids = {m.request_id for t, m in rec.states if t_kill <= t <= hold[0] and m.phase == "moving"}
             assert len(moving_ids) <= 1
@@ -58,10 +59,13 @@ def test_killed_planner_stopped_joint_states_and_disable_hold_and_recover(tmp_pa
             call_set_bool(rec, "/fake_sim/publish", False)
             t_stop = rec.joint_states[-1][0]
             rec.spin(1.5)
-            last_js = max(t for t, _ in rec.joint_states)
+            last_js = max(rec.joint_state_stamps)  # the last joint state sent (sender clock = executor clock)
             hold = _first(rec, t_stop, lambda m: m.phase == "holding" and m.hold_reason == "stale_joint_states")
             assert hold is not None
-            assert hold[0] - last_js <= STALE_S + 2 * DT + SLACK_S, hold[0] - last_js
+            # within 2 ticks of the state becoming older than stale_joint_state_s (the DDS delay of the last
+            # joint state counts against the executor: it is measured from the sender's stamp)
+            hold_stamp = seconds_from_stamp(hold[1].header.stamp)
+            assert rec.ticks_between(last_js + STALE_S, hold_stamp) <= 2, hold_stamp - last_js
             c = np.array([q for t, q in rec.commands if t >= hold[0] + 0.5])
             assert len(c) > 10 and np.ptp(c, axis=0).max() < 1e-9
             call_set_bool(rec, "/fake_sim/publish", True)

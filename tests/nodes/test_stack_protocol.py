@@ -15,6 +15,7 @@ from trajectory_msgs.msg import JointTrajectory
 from tests.nodes.fakes import NAMES
 from tests.nodes.stack import Recorder, node, stop_all
 from tests.ros_helpers import ros_test_node
+from wayvla_ros.convert import seconds_from_stamp
 from wayvla_ros.qos import RELIABLE
 
 SIM = ["image_size:=64", "camera_rate_hz:=10.0"]
@@ -46,10 +47,12 @@ def test_plans_flow_commands_stream_and_phases_follow_the_protocol(tmp_path: Pat
             stop_all(procs)
     assert not rec.violations, rec.violations[:3]
     window = [(t, m) for t, m in rec.states if t >= t0]
-    # 30 Hz: ExecutorState and commands each tick
-    rate = (len(window) - 1) / (window[-1][0] - window[0][0])
-    cmd_times = np.array([t for t, _ in rec.commands if t >= t0])
-    assert 27.0 < rate < 33.0 and 27.0 < (len(cmd_times) - 1) / (cmd_times[-1] - cmd_times[0]) < 33.0
+    # 30 Hz: the executor's ticks (its own stamps) are one period apart (median: robust to the stalls a loaded
+    # 2-core machine gives every process), and each tick sends one command
+    period = np.median(np.diff([seconds_from_stamp(m.header.stamp) for _, m in window]))
+    assert abs(period - 1 / 30) < 0.002, period
+    n_cmds = sum(1 for t, _ in rec.commands if t >= t0)
+    assert abs(n_cmds - len(window)) <= 0.05 * len(window) + 2, (n_cmds, len(window))
     # plans answer requests: every plan carries an id that was requested, decoded by block_ar in <= 8 passes
     asked = {m.request_id for _, m in rec.requests}
     answered = [m for t, m in rec.plans if t >= t0]

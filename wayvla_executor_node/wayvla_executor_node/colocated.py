@@ -23,7 +23,7 @@ from wayvla_executor_node.node import ExecutorNode
 from wayvla_planner_node.node import PlannerNode
 from wayvla_ros.fast_exit import exit_after
 from wayvla_ros.params import ParameterError
-from wayvla_ros.policy_factory import make_policies
+from wayvla_ros.policy_factory import check_cameras, make_policies
 
 PREFIX_STATE_TOLERANCE = 1e-3  # rad: the segment's measured start state vs the plan's observation state
 
@@ -61,6 +61,9 @@ def build(args: list[str] | None = None) -> tuple[PlannerNode, ExecutorNode, Sha
     p = planner_node.params
     policies = make_policies(p["checkpoint"], ("planner", "executor"), p["profile"], p["seed"], p["torch_threads"])
     planner_node.planner = policies["planner"]
+    check_cameras(policies["planner"], p["cameras"])
+    if hasattr(policies["planner"], "temperature"):
+        policies["planner"].temperature = p["temperature"]
     executor_node = ExecutorNode(policy=policies["executor"], name="executor")
     prefixes = SharedPrefixes()
 

@@ -37,7 +37,7 @@ from wayvla_ros.convert import ConversionError, image_to_rgb, joint_positions, s
 from wayvla_ros.fast_exit import main_fast
 from wayvla_ros.latency import MODES, LatencyInjection
 from wayvla_ros.params import Param, declare_params
-from wayvla_ros.policy_factory import make_policies
+from wayvla_ros.policy_factory import check_cameras, make_policies
 from wayvla_ros.qos import LATCHED, RELIABLE, SENSOR
 
 CAMERAS = ("external", "left_wrist", "right_wrist")
@@ -88,6 +88,7 @@ class ExecutorNode(Node):
         limits = self.profile.limits()
         self.expert = policy if policy is not None else make_policies(
             p["checkpoint"], ("executor",), p["profile"], p["seed"], p["torch_threads"])["executor"]
+        check_cameras(self.expert, p["cameras"])
         self.delay = LatencyInjection(p["expert_delay_ms"], p["expert_delay_jitter_ms"], p["expert_delay_mode"],
                                       p["seed"] + 1)
         self.dt = 1.0 / p["control_rate_hz"]

@@ -26,7 +26,7 @@ from wayvla_ros.fast_exit import main_fast
 from wayvla_ros.latency import MODES, LatencyInjection
 from wayvla_ros.params import Param, declare_params
 from wayvla_ros.plan_msgs import plan_to_msg
-from wayvla_ros.policy_factory import make_policies
+from wayvla_ros.policy_factory import check_cameras, make_policies
 from wayvla_ros.qos import LATCHED, RELIABLE, SENSOR
 
 CAMERAS = ("external", "left_wrist", "right_wrist")
@@ -60,6 +60,9 @@ class PlannerNode(Node):
         self.profile = get_profile(p["profile"])
         self.planner = policy if policy is not None else make_policies(
             p["checkpoint"], ("planner",), p["profile"], p["seed"], p["torch_threads"])["planner"]
+        if hasattr(self.planner, "temperature"):
+            self.planner.temperature = p["temperature"]
+        check_cameras(self.planner, p["cameras"])
         self.delay = LatencyInjection(p["injected_delay_ms"], p["injected_delay_jitter_ms"], p["injected_delay_mode"],
                                       p["seed"])
         self.on_plan_decoded = None  # co-located mode: called with (request_id, Plan, Observation | None)

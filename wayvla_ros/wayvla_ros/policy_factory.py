@@ -14,6 +14,7 @@ Asking for both roles at once (co-located mode) gives a planner and an executor 
 from __future__ import annotations
 
 import importlib
+import json
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,16 @@ ROLES = ("planner", "executor")
 
 class PolicyLoadError(RuntimeError):
     """The checkpoint parameter names nothing that can be loaded."""
+
+
+def check_cameras(policy: Any, cameras: list[str]) -> None:
+    """A node's `cameras` parameter must name the cameras the policy's model reads, in its order."""
+    wanted = getattr(getattr(getattr(policy, "model", None), "cfg", None), "cameras", None)
+    if wanted is not None and tuple(cameras) != tuple(wanted):
+        from wayvla_ros.params import ParameterError
+
+        raise ParameterError(f"parameter 'cameras' is {json.dumps(list(cameras))} but the policy's model reads "
+                             f"{json.dumps(list(wanted))}; set cameras:='{json.dumps(list(wanted))}'")
 
 
 def default_checkpoint() -> Path | None:
