@@ -1,7 +1,7 @@
 """Per-segment latency of the action expert: one prefix prefill + N Euler denoising steps (paper §5: 160 ms on its GPU
 for the 300M expert; our target: under one 30 Hz control period, 33 ms, so the executor never stalls a tick).
 
-    python bench/expert.py [--config small] [--repeats 30] [--threads 2] [--device cpu]
+    python bench/expert.py [--config small] [--repeats 30] [--threads 1] [--device cpu]
 
 Measures through the policy object a node calls (Executor.actions: image resize/normalization, tokenization,
 prefill, denoising, unnormalization) for each conditioning mode side by side, and the planner-prefix reuse of a
@@ -30,7 +30,7 @@ def main() -> None:
     ap.add_argument("--profile", default="dual_arm")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--warmup", type=int, default=5)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1, help="2+ threads spin-wait badly on a shared machine")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--steps", type=int, default=10)
     a = ap.parse_args()
@@ -76,7 +76,7 @@ def main() -> None:
     print(f"load average: {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} CPUs")
     print(f"config: {a.config} ({a.profile}), expert {n_params / 1e6:.2f}M params, {a.steps} Euler steps, "
           f"{a.threads} thread(s), device {dev}, {a.repeats} repeats")
-    order = [k for k in results if not k.startswith("ngm_total")] + ["ngm_total"]
+    order = [k for k in results if k != "ngm_total"] + ["ngm_total"]
     for k in order:
         v = np.asarray(results[k]) * 1e3
         med = statistics.median(v)
