@@ -119,3 +119,37 @@ def test_ddp_with_two_cpu_processes(demo_root: Path, tmp_path: Path):
     assert state["step"] == 3 and len(state["rng"]) == 2
     assert json.loads((out / "config.json").read_text())["metadata"]["world_size"] == 2
     load_checkpoint(out)
+
+
+def test_init_from_an_openpi_layout_checkpoint(tmp_path: Path):
+    """pi0.5 (openpi layout) -> planner + expert; exercised on tiny shapes written in openpi's key names."""
+    from safetensors.torch import save_file
+
+    from wayvla_core.models.expert import OPENPI_NAMES
+
+    src = random_init("tiny", "dual_arm", conditioning="ngm", seed=3)
+    P = "paligemma_with_expert.paligemma.model."
+    back = {v: k for k, v in OPENPI_NAMES.items()}
+    tensors = {}
+    for k, v in src.state_dict().items():
+        if k.startswith("planner.backbone."):
+            tensors[P + "language_model." + k[len("planner.backbone."):]] = v
+        elif k.startswith("planner.vision.vision_model."):
+            tensors[P + "vision_tower.vision_model." + k[len("planner.vision.vision_model."):]] = v
+        elif k.startswith("planner.vision.projector."):
+            tensors[P + "multi_modal_projector.linear." + k[len("planner.vision.projector."):]] = v
+        elif k.startswith("expert.") and k.split(".")[1] in back:
+            head, _, rest = k[len("expert."):].partition(".")
+            name = f"{back[head]}.{rest}"
+            prefix = "" if head.startswith(("action_", "time_")) else "paligemma_with_expert.gemma_expert.model."
+            tensors[prefix + name] = v
+    save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp_path / "model.safetensors"))
+    dst = random_init("tiny", "dual_arm", conditioning="ngm", seed=4)
+    msg = train_mod.init_from_pi05(dst, tmp_path)
+    assert "openpi layout" in msg and "ngm" in msg
+    a, b = src.state_dict(), dst.state_dict()
+    for k in ("planner.backbone.layers.1.mlp.up_proj.weight", "planner.vision.projector.weight",
+              "expert.blocks.0.self_attn.q_proj.weight", "expert.final_norm.dense.weight", "expert.time_in.weight"):
+        assert torch.equal(a[k], b[k]), k
+    assert not torch.equal(a["expert.state_in.weight"], b["expert.state_in.weight"])  # ours: keeps its own init
+    assert dst.expert.gate_offset.item() == 0.0 and dst.expert.blocks[0].input_layernorm.gate_offset == 0.0

@@ -86,7 +86,8 @@ def save_checkpoint(path: Path | str, model, fp16: bool = False, metadata: dict 
         "norm_stats": model.norm_stats.to_dict(),
         "sigma_delta": model.sigma_delta.tolist(),
         "tokenizer": {"waypoint": {"vocab_size": model.planner.tok.vocab_size, "n_bins": model.planner.tok.n_bins},
-                      "text": {"kind": type(text).__name__, "max_len": getattr(text, "max_len", None)}},
+                      "text": {"kind": type(text).__name__, "max_len": getattr(text, "max_len", None),
+                               "model_file": getattr(text, "model_file", None)}},
         "training": {"fm_weight": model.fm_weight, "knowledge_insulation": model.knowledge_insulation},
         "dtype": "float16" if fp16 else "float32",
         "metadata": metadata if metadata is not None else default_metadata(),
@@ -159,6 +160,14 @@ def load_checkpoint(path: Path | str, device: str | torch.device = "cpu", text_t
     except ValueError as e:
         raise CheckpointError(f"{Path(path) / CONFIG}: bad norm_stats ({e})") from None
     tr = cfg.get("training", {})
+    text = cfg.get("tokenizer", {}).get("text", {})
+    if text_tokenizer is None and text.get("kind") == "SentencePieceTokenizer":
+        from wayvla_core.models.text import SentencePieceTokenizer
+
+        if not text.get("model_file"):
+            raise CheckpointError(f"{Path(path) / CONFIG} names a SentencePiece tokenizer but no model file; "
+                                  "pass text_tokenizer=SentencePieceTokenizer(<paligemma_tokenizer.model>, max_len)")
+        text_tokenizer = SentencePieceTokenizer(text["model_file"], text["max_len"] or mcfg.max_text_len)
     model = WayvlaModel(mcfg, stats, np.asarray(cfg["sigma_delta"]), text_tokenizer=text_tokenizer,
                         fm_weight=tr.get("fm_weight", 1.7), knowledge_insulation=tr.get("knowledge_insulation", False))
     # expert.gate_offset: absent from checkpoints written before it existed, which all used the default (1)

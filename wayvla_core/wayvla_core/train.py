@@ -65,7 +65,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--val-every", type=int, default=100)
     ap.add_argument("--val-batches", type=int, default=4)
     ap.add_argument("--save-every", type=int, default=200)
-    ap.add_argument("--init", type=Path, default=None, help="start from this checkpoint's weights")
+    ap.add_argument("--init", type=Path, default=None, help="start from this wayvla checkpoint's weights")
+    ap.add_argument("--init-pi05", type=Path, default=None,
+                    help="start from an openpi / LeRobot pi0.5 PyTorch checkpoint (planner + expert; --config pi05)")
+    ap.add_argument("--text-tokenizer", type=Path, default=None,
+                    help="PaliGemma's SentencePiece model file (paligemma_tokenizer.model), needed by --config pi05")
     ap.add_argument("--fp16", action="store_true", help="store the checkpoint weights as float16")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--resume", action="store_true", help="continue from --out/train_state.pt")
@@ -128,6 +132,17 @@ def merged_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
         k2 = k.replace(".base_layer.", ".")
         out[k2] = (v + deltas[k2].to(v.dtype)) if k2 in deltas else v
     return out
+
+
+def init_from_pi05(model: WayvlaModel, path: Path) -> str:
+    """Planner (PaliGemma) and action expert weights from an openpi / LeRobot pi0.5 PyTorch checkpoint."""
+    from wayvla_core.models.expert import load_openpi_expert
+    from wayvla_core.models.weights import expert_tensors, load_planner_weights
+
+    report = load_planner_weights(model.planner, path)
+    fresh = load_openpi_expert(model.expert, expert_tensors(path))
+    return (f"pi0.5 weights from {path} ({report.layout} layout, {report.loaded} planner tensors); expert parts "
+            f"new to this work keep their init: {', '.join(sorted({k.split('.')[0] for k in fresh}))}")
 
 
 # --- data ----------------------------------------------------------------------------------------------------
@@ -274,8 +289,18 @@ def train(args: argparse.Namespace) -> Path:
     data = Data(args, cfg, show=main_proc)
     if world > 1 and main_proc:
         dist.barrier()
-    model = WayvlaModel(cfg, data.norm_stats, data.sigma_delta, fm_weight=args.fm_weight,
+    text = None
+    if args.text_tokenizer is not None:
+        from wayvla_core.models.text import SentencePieceTokenizer
+
+        text = SentencePieceTokenizer(args.text_tokenizer, cfg.max_text_len)
+        text.model_file = str(args.text_tokenizer.resolve())  # recorded in config.json so the checkpoint reloads it
+    model = WayvlaModel(cfg, data.norm_stats, data.sigma_delta, text_tokenizer=text, fm_weight=args.fm_weight,
                         knowledge_insulation=args.knowledge_insulation)
+    if args.init_pi05 is not None:
+        msg = init_from_pi05(model, args.init_pi05)
+        if main_proc:
+            print(f"wayvla-train: {msg}", flush=True)
     if args.init is not None:
         init = load_checkpoint(args.init)
         load_into(model, init.state_dict(), source=str(args.init), may_lack=("expert.ngm.", "expert.null_"))
