@@ -216,3 +216,15 @@ def test_joint_loss_and_knowledge_insulation(demo_root: Path):
     assert backbone_grad(False) > 0  # the paper's variant: FM reaches the backbone
     assert backbone_grad(True) == 0  # knowledge insulation: it does not
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in m.expert.parameters())
+
+
+def test_executor_noise_is_reproducible_only_when_seeded():
+    m = trained_like()
+    obs = observation(m)
+    wp = waypoint(m, obs)
+    a, b = (Executor(m, seed=7).actions(obs, None, obs.state, wp) for _ in range(2))
+    c, d = (Executor(m).actions(obs, None, obs.state, wp) for _ in range(2))
+    assert np.array_equal(a, b) and not np.allclose(c, d)
+    state = torch.get_rng_state()
+    random_init("tiny", "dual_arm", seed=1)
+    assert torch.equal(state, torch.get_rng_state())  # building a policy leaves the global RNG alone

@@ -48,8 +48,9 @@ def random_init(config_name: str = "tiny", profile: str = "dual_arm", conditioni
     cfg = get_config(config_name, profile)
     if conditioning is not None:
         cfg = replace(cfg, conditioning=conditioning)
-    torch.manual_seed(seed)
-    return WayvlaModel(cfg).eval()
+    with torch.random.fork_rng(devices=[]):  # the caller's global RNG stream is left as it was
+        torch.manual_seed(seed)
+        return WayvlaModel(cfg).eval()
 
 
 class _PolicyBase:
@@ -155,7 +156,9 @@ class Executor(_PolicyBase):
         self.steps = steps or model.cfg.num_denoise_steps
         self.generator = torch.Generator(device=self.device)
         if seed is not None:
-            self.generator.manual_seed(seed)
+            self.generator.manual_seed(seed)  # reproducible ε
+        else:
+            self.generator.seed()  # a fresh, non-deterministic seed
         self.last_timing: dict[str, float] = {}
 
     @classmethod
