@@ -89,6 +89,16 @@ def test_failure_kinds(policy):
         del executor.actions
     assert r["failure"] == "nan_action" and r["nan_actions"] >= 1 and r["commands_out_of_limits"] == 0
 
+    def sim_fails(n):
+        raise RuntimeError("physics exploded")
+
+    runner.sim.step = sim_fails
+    try:
+        r = runner.run(TASK, 1002)
+    finally:
+        del runner.sim.step
+    assert r["failure"] == "sim_error" and "physics exploded" in r["errors"][-1]
+
     def boom(*a, **k):
         raise RuntimeError("planner crashed")
 

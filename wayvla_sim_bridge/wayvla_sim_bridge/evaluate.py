@@ -161,6 +161,9 @@ class EpisodeRunner:
         return True
 
     def run(self, task: str, seed: int) -> dict:
+        import mujoco  # after wayvla_sim_bridge.sim (it picks the headless GL backend first)
+
+        BADQACC = mujoco.mjtWarning.mjWARN_BADQACC  # noqa: N806
         sim, cfg = self.sim, self.cfg
         t_start = time.perf_counter()
         self.instruction = sim.reset(task, seed)
@@ -179,6 +182,7 @@ class EpisodeRunner:
         dt, spc = 1.0 / self.profile.control_hz, sim.steps_per_control
         lo, hi, vmax = self.limits.position_lo, self.limits.position_hi, self.limits.velocity
         pending: int | None = None
+        bad_qacc = int(sim.data.warning[BADQACC].number)
         retry_at = -math.inf
         success, failure, last_cmd = False, None, None
         max_step_ratio, out_of_limits, moving_ticks, steps = 0.0, 0, 0, 0
@@ -191,6 +195,8 @@ class EpisodeRunner:
                 ctl.on_joint_state(q, sim.time)
                 used_up = ctl.segment is None and ctl.incoming is None and \
                     (ctl.plan is None or ctl.wp_index >= len(ctl.plan.waypoints))
+                if pending is not None and pending not in ctl.sent_ids:
+                    pending = None  # the controller dropped the request (a hold); it asks anew when it resumes
                 if pending is not None and clock[0] >= retry_at and (cfg.replan == "receding" or used_up):
                     try:
                         accepted = self._deliver(ctl, pending)
@@ -215,6 +221,8 @@ class EpisodeRunner:
                     self.counts["clamped_commands"] += int(sim.set_command(cmd) > 0)
                 moving_ticks += out.status.phase == "moving"
                 sim.step(spc)
+                if sim.data.warning[BADQACC].number > bad_qacc:
+                    raise FloatingPointError("MuJoCo reported an unstable simulation (bad qacc) and reset the state")
                 if sim.success():
                     success = True
                     break

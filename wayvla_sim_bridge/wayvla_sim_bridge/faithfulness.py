@@ -111,6 +111,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=50, help="closed-loop seeds per task for SR_intact and U (0: skip)")
     ap.add_argument("--tasks", nargs="+", default=["pepper_banana"], help="closed-loop task(s), or 'all'")
     ap.add_argument("--noise-seed", type=int, default=0, help="seed of the fixed flow noise and the segment choice")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads of the open-loop part (closed-loop workers "
+                                                            "use one each)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON report to this file")
     add_common_args(ap)
@@ -121,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("--seeds must be >= 0")
     if not a.data.is_dir():
         raise SystemExit(f"--data {a.data} is not a directory of demonstration episodes")
+    import torch
     from tqdm import tqdm
 
     from wayvla_core.data.dataset import DemoDataset
@@ -128,6 +131,7 @@ def main(argv: list[str] | None = None) -> int:
 
     tasks = list(TASKS) if a.tasks == ["all"] else a.tasks
     episodes = episode_list(tasks, a.seeds) if a.seeds else []
+    torch.set_num_threads(max(1, a.threads))
     policies = [load_policy(spec) for spec in a.checkpoint]
     infos = [p[2] for p in policies]
     t0 = time.perf_counter()
@@ -145,6 +149,9 @@ def main(argv: list[str] | None = None) -> int:
     first = policies[0][1].model
     ds0 = dataset_for(first.cfg)
     pool, source = held_out_keys(ds0, infos[0].metadata.get("val_episodes"))
+    splits = {tuple(sorted(i.metadata.get("val_episodes") or ())) for i in infos if not i.metadata.get("random_init")}
+    if len(splits) > 1:
+        source += "; WARNING: the checkpoints held out different episodes (segments follow the first checkpoint's)"
     rng = np.random.default_rng(a.noise_seed)
     picks = sorted(rng.choice(pool, size=min(a.segments, len(pool)), replace=False).tolist())
     D, A = first.cfg.action_horizon, first.profile.action_dim
