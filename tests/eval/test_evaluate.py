@@ -48,6 +48,7 @@ def test_episode_runs_within_limits_and_replans_after_the_plan(policy):
     assert 0 < r["max_command_step_ratio"] <= 1.01  # the arms moved, never faster than the velocity limit
     # replan=plan: one plan, its segments executed in turn, each from the measured state (not the plan's targets)
     assert r["segments"] > r["plans"]
+    assert r["prefix_reused"] == r["plans"]  # each plan's first segment reuses the planner's prefill
     states = [s for s, _ in calls]
     assert not np.allclose(states[0], states[1])
 

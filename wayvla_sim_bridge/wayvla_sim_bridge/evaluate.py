@@ -125,6 +125,7 @@ class EpisodeRunner:
             if job.index == 0 and not job.lookahead and pp is not None and pp[0] == job.request_id \
                     and np.max(np.abs(pp[1].state - job.state)) <= PREFIX_STATE_TOLERANCE:
                 kw["prefix"], state = pp[1], pp[1].state
+                self.counts["prefix_reused"] += 1
             acts = self.executor.actions(self._observation(job.state), self.instruction, state, wp, **kw)
             if not np.all(np.isfinite(acts[: wp.duration])):
                 self.counts["nan_actions"] += 1
@@ -169,8 +170,8 @@ class EpisodeRunner:
         self.instruction = sim.reset(task, seed)
         budget = cfg.step_budget or sim.task.step_budget
         self.executor.generator.manual_seed(int(seed))  # the same flow noise for intact and erased runs of a seed
-        self.counts = dict(plans=0, plans_rejected=0, waypoints=0, segments=0, nan_actions=0, expert_errors=0,
-                           clamped_commands=0)
+        self.counts = dict(plans=0, plans_rejected=0, waypoints=0, segments=0, prefix_reused=0, nan_actions=0,
+                           expert_errors=0, clamped_commands=0)
         self.errors: list[str] = []
         self.passes: list[int] = []
         self.policy_s = 0.0
