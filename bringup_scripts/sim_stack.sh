@@ -39,10 +39,12 @@ mkdir -p "$logs"
 echo "sim_stack: ROS_DOMAIN_ID=$ROS_DOMAIN_ID, task $task seed $seed, $([ $colocated = 1 ] && echo co-located || echo separate) planner/executor, logs in $logs"
 
 pids=()
+sleeper=""
 stopping=0
 cleanup() {
   [ $stopping = 1 ] && return
   stopping=1
+  [ -n "${sleeper:-}" ] && kill "$sleeper" 2>/dev/null
   for ((i=${#pids[@]}-1; i>=0; i--)); do kill -INT "${pids[$i]}" 2>/dev/null || true; done
   for pid in "${pids[@]}"; do
     for _ in $(seq 50); do kill -0 "$pid" 2>/dev/null || break; sleep 0.1; done
@@ -76,12 +78,12 @@ fi
 python "$root/bringup_scripts/reset_task.py" "$task" "$seed" || { echo "sim_stack: task reset failed; see $logs" >&2; exit 1; }
 echo "sim_stack: running$([ -n "$duration" ] && echo " for $duration s" || echo "; Ctrl-C stops everything")"
 if [ -n "$duration" ]; then
-  sleep "$duration" & wait $! || true
+  sleep "$duration" & sleeper=$!; wait $sleeper || true
 else
   while :; do
     for pid in "${pids[@]}"; do
       kill -0 "$pid" 2>/dev/null || { echo "sim_stack: a process exited (pid $pid); stopping; see $logs" >&2; exit 1; }
     done
-    sleep 1 & wait $! || true
+    sleep 1 & sleeper=$!; wait $sleeper || true
   done
 fi

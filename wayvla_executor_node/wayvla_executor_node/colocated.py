@@ -11,17 +11,17 @@ Parameters are shared: the ones both nodes know (checkpoint, seed, ...) apply to
 
 from __future__ import annotations
 
-import signal
 import sys
 import threading
 
 import numpy as np
 import rclpy
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
 
 from wayvla_executor_node.node import ExecutorNode
 from wayvla_planner_node.node import PlannerNode
-from wayvla_ros.fast_exit import exit_after
+from wayvla_ros.fast_exit import exit_after, load_interruptibly
 from wayvla_ros.params import ParameterError
 from wayvla_ros.policy_factory import check_cameras, make_policies
 
@@ -59,7 +59,8 @@ def build(args: list[str] | None = None) -> tuple[PlannerNode, ExecutorNode, Sha
     # planner's checkpoint parameter, then handed to both nodes.
     planner_node = PlannerNode(policy=_Deferred(), name="planner")
     p = planner_node.params
-    policies = make_policies(p["checkpoint"], ("planner", "executor"), p["profile"], p["seed"], p["torch_threads"])
+    policies = load_interruptibly(lambda: make_policies(p["checkpoint"], ("planner", "executor"), p["profile"],
+                                                        p["seed"], p["torch_threads"]), planner_node.context)
     planner_node.planner = policies["planner"]
     check_cameras(policies["planner"], p["cameras"])
     if hasattr(policies["planner"], "temperature"):
@@ -90,14 +91,17 @@ def main() -> None:
 
 
 def _run() -> int:
-    rclpy.init(args=sys.argv)
-    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+    # rclpy's C-level handlers turn SIGINT and SIGTERM into a context shutdown (as wayvla_ros.run does)
+    rclpy.init(args=sys.argv, signal_handler_options=SignalHandlerOptions.ALL)
     try:
         planner_node, executor_node, prefixes = build()
     except ParameterError as e:
         print(f"[FATAL] {e}", file=sys.stderr, flush=True)
         rclpy.try_shutdown()
         return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        rclpy.try_shutdown()  # stopped while loading: a clean stop
+        return 0
     executor = MultiThreadedExecutor(num_threads=6)
     executor.add_node(planner_node)
     executor.add_node(executor_node)
@@ -107,8 +111,9 @@ def _run() -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        executor_node.get_logger().info(f"prefix K/V reused for {prefixes.reused} first segments, "
-                                        f"recomputed for {prefixes.recomputed}")
+        # printed, not logged: the context (and so /rosout) is already shut down here
+        print(f"[executor] prefix K/V reused for {prefixes.reused} first segments, "
+              f"recomputed for {prefixes.recomputed}", file=sys.stderr, flush=True)
         for n in (executor_node, planner_node):
             n.close()
         executor.shutdown(timeout_sec=1.0)

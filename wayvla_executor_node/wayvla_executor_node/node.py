@@ -34,7 +34,7 @@ from wayvla_executor_node.controller import Controller, ControllerConfig, Expert
 from wayvla_executor_node.validation import PlanLimits
 from wayvla_msgs.msg import ExecutorState, PlanRejection, PlanRequest, WaypointPlan
 from wayvla_ros.convert import ConversionError, image_to_rgb, joint_positions, seconds_from_stamp
-from wayvla_ros.fast_exit import main_fast
+from wayvla_ros.fast_exit import load_interruptibly, main_fast
 from wayvla_ros.latency import MODES, LatencyInjection
 from wayvla_ros.params import Param, declare_params
 from wayvla_ros.policy_factory import check_cameras, make_policies
@@ -86,8 +86,8 @@ class ExecutorNode(Node):
         self.params = p = declare_params(self, PARAMS)
         self.profile = get_profile(p["profile"])
         limits = self.profile.limits()
-        self.expert = policy if policy is not None else make_policies(
-            p["checkpoint"], ("executor",), p["profile"], p["seed"], p["torch_threads"])["executor"]
+        self.expert = policy if policy is not None else load_interruptibly(lambda: make_policies(
+            p["checkpoint"], ("executor",), p["profile"], p["seed"], p["torch_threads"])["executor"], self.context)
         check_cameras(self.expert, p["cameras"])
         self.delay = LatencyInjection(p["expert_delay_ms"], p["expert_delay_jitter_ms"], p["expert_delay_mode"],
                                       p["seed"] + 1)

@@ -22,7 +22,7 @@ from wayvla_core.profiles import get_profile, profile_names
 from wayvla_core.types import Observation, Plan
 from wayvla_msgs.msg import PlanRequest, WaypointPlan
 from wayvla_ros.convert import ConversionError, image_to_rgb, joint_positions, seconds_from_stamp
-from wayvla_ros.fast_exit import main_fast
+from wayvla_ros.fast_exit import load_interruptibly, main_fast
 from wayvla_ros.latency import MODES, LatencyInjection
 from wayvla_ros.params import Param, declare_params
 from wayvla_ros.plan_msgs import plan_to_msg
@@ -58,8 +58,8 @@ class PlannerNode(Node):
         super().__init__(name)
         self.params = p = declare_params(self, PARAMS)
         self.profile = get_profile(p["profile"])
-        self.planner = policy if policy is not None else make_policies(
-            p["checkpoint"], ("planner",), p["profile"], p["seed"], p["torch_threads"])["planner"]
+        self.planner = policy if policy is not None else load_interruptibly(lambda: make_policies(
+            p["checkpoint"], ("planner",), p["profile"], p["seed"], p["torch_threads"])["planner"], self.context)
         if hasattr(self.planner, "temperature"):
             self.planner.temperature = p["temperature"]
         check_cameras(self.planner, p["cameras"])

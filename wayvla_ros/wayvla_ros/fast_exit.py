@@ -4,18 +4,25 @@ Tearing down a process that imported torch takes ~2.5 s on our machines (measure
 clean SIGINT stop look hung. Once `run_node` has destroyed the nodes and shut rclpy down nothing is
 left to release, so the process exits at once with the node's code. An RCLError raised because the
 signal handler shut the context down while the executor was building a wait set is a clean stop too.
+`load_interruptibly` keeps a node that is stopped while its model loads from finishing the load first.
 """
 
 from __future__ import annotations
 
 import os
 import sys
+import threading
 from collections.abc import Callable
+from typing import TypeVar
 
 import rclpy
+from rclpy.context import Context
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from wayvla_ros.run import run_node
+
+T = TypeVar("T")
 
 
 def exit_after(run: Callable[[], int]) -> None:
@@ -28,6 +35,30 @@ def exit_after(run: Callable[[], int]) -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(rc)
+
+
+def load_interruptibly(load: Callable[[], T], context: Context) -> T:
+    """Run `load` (e.g. importing torch and building a model: seconds) on a helper thread while the main
+    thread watches `context`: a SIGINT/SIGTERM (rclpy's handlers shut the context down) raises
+    ExternalShutdownException at once instead of after the load, so a node stopped while it is
+    starting exits promptly (the process then ends, helper thread included)."""
+    box: dict[str, object] = {}
+
+    def target() -> None:
+        try:
+            box["value"] = load()
+        except BaseException as e:  # noqa: BLE001 - handed to the caller's thread
+            box["error"] = e
+
+    t = threading.Thread(target=target, name="load", daemon=True)
+    t.start()
+    while t.is_alive():
+        t.join(0.05)
+        if not context.ok():
+            raise ExternalShutdownException()
+    if "error" in box:
+        raise box["error"]
+    return box["value"]
 
 
 def main_fast(make_node: Callable[[], Node], num_threads: int = 4) -> None:
