@@ -13,8 +13,9 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 . "$root/bringup_scripts/env.sh"
 episodes="${EPISODES:-48}"          # per task; the paper uses ~40 training episodes per task
 seed_start="${SEED_START:-100}"     # training seeds 100.. (the tasks' evaluation seeds are 1000+)
-steps="${STEPS:-1500}"
+steps="${STEPS:-600}"
 batch="${BATCH:-16}"                # planner windows and expert segments per step (paper: 80 + 80)
+lr="${LR:-1e-3}"
 seed="${SEED:-0}"
 variants="${VARIANTS:-token_ar_suffix block_ar_suffix block_ar_ngm}"
 data="${DATA:-$root/data/demos}"
@@ -32,15 +33,18 @@ for task in pepper_banana pepper_swap shelf_placement; do
 done
 wayvla-waypoints stats "$data"
 
-for variant in $variants; do
-  decoder="${variant%_*}"; conditioning="${variant##*_}"
-  out="$runs/$variant"
-  if [ -f "$out/config.json" ] && python - "$out" "$steps" <<'PY'
+finished() {  # finished DIR: a checkpoint written at the last training step
+  [ -f "$1/config.json" ] && python - "$1" "$steps" <<'PY'
 import json, sys
 meta = json.load(open(f"{sys.argv[1]}/config.json")).get("metadata", {})
 sys.exit(0 if meta.get("step") == int(sys.argv[2]) else 1)
 PY
-  then
+}
+
+for variant in $variants; do
+  decoder="${variant%_*}"; conditioning="${variant##*_}"
+  out="$runs/$variant"
+  if finished "$out"; then
     echo "make policy: $variant already trained for $steps steps"
     continue
   fi
@@ -48,10 +52,10 @@ PY
   echo "make policy: training $variant ($decoder + $conditioning, $steps steps, batch $batch+$batch, seed $seed)"
   python -m wayvla_core.train --config small --data "$data" --out "$out" --decoder "$decoder" \
     --conditioning "$conditioning" --steps "$steps" --batch-planner "$batch" --batch-expert "$batch" \
-    --seed "$seed" --save-every 50 --val-every 250 --val-batches 4 --threads 2 "${resume[@]}"
+    --lr "$lr" --seed "$seed" --save-every 25 --val-every 100 --val-batches 4 --threads 1 "${resume[@]}"
 done
 
-if [ -d "$runs/block_ar_ngm" ]; then
+if finished "$runs/block_ar_ngm"; then
   python - "$runs/block_ar_ngm" "$default_ckpt" <<'PY'
 import sys
 from wayvla_core.checkpoint import load_checkpoint, save_checkpoint
@@ -61,5 +65,7 @@ meta = dict(model.checkpoint_metadata, exported_from=src.split("/runs/")[-1], ex
 save_checkpoint(dst, model, fp16=True, metadata=meta)
 print(f"make policy: bundled default checkpoint written to {dst} (fp16)")
 PY
+else
+  echo "make policy: $runs/block_ar_ngm is not trained to $steps steps; the bundled default is unchanged"
 fi
 echo "make policy: done in $(( ($(date +%s) - t0) / 60 )) min"
