@@ -16,11 +16,15 @@ from wayvla_ros.qos import RELIABLE
 
 
 def _ask(rec: Recorder, pub, rid: int) -> WaypointPlan:
-    for _ in range(30):  # the node may still be loading its model
-        pub.publish(PlanRequest(request_id=rid))
-        if rec.wait_for(lambda: any(m.request_id == rid for _, m in rec.plans), timeout=2.0):
-            return next(m for _, m in rec.plans if m.request_id == rid)
-    raise AssertionError(f"no plan for request {rid}")
+    """The first non-empty plan: the node may still be loading its model, and a planner without an
+    observation yet answers with an empty plan."""
+    for attempt in range(30):
+        pub.publish(PlanRequest(request_id=rid + attempt))
+        if rec.wait_for(lambda: any(m.request_id == rid + attempt for _, m in rec.plans), timeout=2.0):
+            plan = next(m for _, m in rec.plans if m.request_id == rid + attempt)
+            if plan.waypoints:
+                return plan
+    raise AssertionError(f"no non-empty plan for requests {rid}..{rid + 29}")
 
 
 @pytest.mark.integration
