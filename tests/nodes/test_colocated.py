@@ -19,9 +19,10 @@ def _ask(rec: Recorder, pub, rid: int) -> WaypointPlan:
     """The first non-empty plan: the node may still be loading its model, and a planner without an
     observation yet answers with an empty plan."""
     for attempt in range(30):
-        pub.publish(PlanRequest(request_id=rid + attempt))
-        if rec.wait_for(lambda: any(m.request_id == rid + attempt for _, m in rec.plans), timeout=2.0):
-            plan = next(m for _, m in rec.plans if m.request_id == rid + attempt)
+        request_id = rid + attempt
+        pub.publish(PlanRequest(request_id=request_id))
+        if rec.wait_for(lambda r=request_id: any(m.request_id == r for _, m in rec.plans), timeout=2.0):
+            plan = next(m for _, m in rec.plans if m.request_id == request_id)
             if plan.waypoints:
                 return plan
     raise AssertionError(f"no non-empty plan for requests {rid}..{rid + 29}")
