@@ -79,6 +79,19 @@ class DecodeResult:
     prefix: PrefixCache | None = None  # the prefill this decode made (the expert can attend to it)
 
 
+@dataclass
+class _Cursor:
+    """Cached decoding state after the prefill: K/V, the flags of every cached position, next RoPE positions and
+    the wall time of every pass so far (prefill first)."""
+
+    cache: PrefixCache
+    kv: list[KV]
+    ar: torch.Tensor  # [B, P + decoded] bool
+    pad: torch.Tensor  # [B, P + decoded] bool
+    pos: torch.Tensor  # [B] int64
+    times: list[float]
+
+
 class PlannerModel(nn.Module):
     def __init__(self, cfg: WayvlaConfig, tokenizer: WaypointTokenizer, text_tokenizer: TextTokenizer | None = None):
         super().__init__()
@@ -220,6 +233,30 @@ class PlannerModel(nn.Module):
             out.append(row)
         return DecodeResult(plans=plans, ids=out, passes=passes, pass_times_s=list(times))
 
+    def _start(self, x: PrefixInputs) -> _Cursor:
+        """Prefill (timed as the first pass) and open a decoding cursor on its cache."""
+        t0 = time.perf_counter()
+        cache = self.prefill(x)
+        dt = time.perf_counter() - t0
+        return _Cursor(cache=cache, kv=cache.kv, ar=cache.ar, pad=cache.pad, pos=cache.next_pos.clone(), times=[dt])
+
+    def _cached_pass(self, cur: _Cursor, emb: torch.Tensor, ar: torch.Tensor) -> torch.Tensor:
+        """One backbone pass over n new inputs emb [B, n, W] (causal flags ar [B, n], no padding) attending to
+        everything cached so far; advances the cursor. -> hidden [B, n, W]."""
+        B, n = ar.shape
+        dev = emb.device
+        cur.ar = torch.cat([cur.ar, ar], 1)
+        cur.pad = torch.cat([cur.pad, torch.zeros(B, n, dtype=torch.bool, device=dev)], 1)
+        p = cur.pos[:, None] + torch.arange(n, device=dev)
+        h, cur.kv = self.backbone(emb, p, masks.cached_mask(cur.ar, cur.pad, n), cur.kv)
+        cur.pos = cur.pos + n
+        return h
+
+    def _finish(self, ids: torch.Tensor, decoder: str, cur: _Cursor, logits: list[torch.Tensor]) -> DecodeResult:
+        res = self._to_plans(ids, decoder, len(cur.times), cur.times)
+        res.logits, res.raw_ids, res.prefix = logits, ids, cur.cache
+        return res
+
     def _check_decoder(self, decoder: str) -> None:
         if decoder not in DECODERS:
             raise ValueError(f"decoder must be one of {DECODERS}, got {decoder!r}")
@@ -238,14 +275,8 @@ class PlannerModel(nn.Module):
         """One prefill, then one pass per value token. ``allow_end=False`` masks the d = 0 code (fixed-horizon
         plans of ``max_blocks`` blocks, e.g. for cost measurements)."""
         M = self._max_blocks(max_blocks)
-        times: list[float] = []
-        t0 = time.perf_counter()
-        cache = self.prefill(x)
-        times.append(time.perf_counter() - t0)
-        B = x.batch
-        dev = cache.pad.device
-        kv, ar_all, pad_all = cache.kv, cache.ar, cache.pad
-        pos = cache.next_pos.clone()
+        cur = self._start(x)
+        B, dev = x.batch, cur.pos.device
         # seq: every plan token so far (decoded and structural); seq[:, fed:] is the next pass's input
         seq = torch.full((B, 1), self.tok.WP_ID, dtype=torch.long, device=dev)
         fed = 0
@@ -261,15 +292,11 @@ class PlannerModel(nn.Module):
                     continue
                 t0 = time.perf_counter()
                 pending = seq[:, fed:]
-                n = pending.shape[1]
-                ar_all = torch.cat([ar_all, torch.ones(B, n, dtype=torch.bool, device=dev)], 1)
-                pad_all = torch.cat([pad_all, torch.zeros(B, n, dtype=torch.bool, device=dev)], 1)
-                p = pos[:, None] + torch.arange(n, device=dev)
-                h, kv = self.backbone(self.backbone.embed(pending), p, masks.cached_mask(ar_all, pad_all, n), kv)
-                pos, fed = pos + n, seq.shape[1]
+                h = self._cached_pass(cur, self.backbone.embed(pending), torch.ones_like(pending, dtype=torch.bool))
+                fed = seq.shape[1]
                 tok = self._pick(h[:, -1], self.families[j], allow_end, temperature, generator)
                 seq = torch.cat([seq, tok[:, None]], 1)
-                times.append(time.perf_counter() - t0)
+                cur.times.append(time.perf_counter() - t0)
                 if keep_logits:  # full-vocabulary logits, for checks
                     logits_kept.append(self.backbone.logits(h[:, -1]))
             done |= seq[:, -1] == end_id
@@ -277,9 +304,7 @@ class PlannerModel(nn.Module):
                 break
             seq = torch.cat([seq, wp], 1)
         K = seq.shape[1] // self.L
-        res = self._to_plans(seq[:, : K * self.L], "token_ar", len(times), times)
-        res.logits, res.raw_ids, res.prefix = logits_kept, seq[:, : K * self.L], cache
-        return res
+        return self._finish(seq[:, : K * self.L], "token_ar", cur, logits_kept)
 
     # --- Block-AR -----------------------------------------------------------------------------------------
     @torch.no_grad()
@@ -295,14 +320,8 @@ class PlannerModel(nn.Module):
         """One prefill, then one pass per block (see ``decode_token_ar`` for the options)."""
         M = self._max_blocks(max_blocks)
         L = self.L
-        times: list[float] = []
-        t0 = time.perf_counter()
-        cache = self.prefill(x)
-        times.append(time.perf_counter() - t0)
-        B = x.batch
-        dev = cache.pad.device
-        kv, ar_all, pad_all = cache.kv, cache.ar, cache.pad
-        pos = cache.next_pos.clone()
+        cur = self._start(x)
+        B, dev = x.batch, cur.pos.device
         block_flags = masks.block_ar(B, 1, L, dev)
         blocks: list[torch.Tensor] = []
         done = torch.zeros(B, dtype=torch.bool, device=dev)
@@ -313,25 +332,19 @@ class PlannerModel(nn.Module):
         for k in range(M):
             t0 = time.perf_counter()
             # input block k: the first-block query, then the previous block (inputs shifted by one block)
-            inp = self.first_block_input(cache.state_ids) if k == 0 else self.backbone.embed(blocks[-1])
-            ar_all = torch.cat([ar_all, block_flags], 1)
-            pad_all = torch.cat([pad_all, torch.zeros(B, L, dtype=torch.bool, device=dev)], 1)
-            p = pos[:, None] + torch.arange(L, device=dev)
-            h, kv = self.backbone(inp, p, masks.cached_mask(ar_all, pad_all, L), kv)
-            pos = pos + L
+            inp = self.first_block_input(cur.cache.state_ids) if k == 0 else self.backbone.embed(blocks[-1])
+            h = self._cached_pass(cur, inp, block_flags)
             ids = skeleton.clone()
             for f, idx in self.readout.items():  # three LM-head calls: configuration, gripper, duration slots
                 ids[:, idx] = self._pick(h[:, idx], f, allow_end, temperature, generator)
-            times.append(time.perf_counter() - t0)
+            cur.times.append(time.perf_counter() - t0)
             if keep_logits:  # full-vocabulary logits of the value slots, for checks
                 logits_kept.append(self.backbone.logits(h[:, self.value_pos]))
             blocks.append(ids)
             done |= ids[:, -1] == end_id
             if bool(done.all()):
                 break
-        res = self._to_plans(torch.cat(blocks, 1), "block_ar", len(times), times)
-        res.logits, res.raw_ids, res.prefix = logits_kept, torch.cat(blocks, 1), cache
-        return res
+        return self._finish(torch.cat(blocks, 1), "block_ar", cur, logits_kept)
 
     def decode(self, x: PrefixInputs, decoder: str = "block_ar", **kw) -> DecodeResult:
         self._check_decoder(decoder)
