@@ -100,3 +100,22 @@ class Listener:
         for s in self.subs:
             self.node.destroy_subscription(s)
         self.exe.remove_node(self.node)
+
+
+def record_stack(node: Node, env: dict[str, str], logs: Path, tag: str, planner: dict[str, object],
+                 executor: dict[str, object], seconds: float) -> Listener:
+    """Start a planner and an executor (parameters `planner`, `executor`; logs `logs/<node>_<tag>.log`), wait
+    until the executor moves, then record `seconds` of the running stack. Returns the closed Listener."""
+    procs = [Proc("wayvla_planner_node", "planner", planner, env, logs / f"planner_{tag}.log"),
+             Proc("wayvla_executor_node", "executor", executor, env, logs / f"executor_{tag}.log")]
+    lis = Listener(node)
+    try:
+        if not lis.spin(120, until=lis.moving):
+            raise SystemExit(f"{tag}: the stack did not start moving; logs in {logs}")
+        lis.reset()
+        lis.spin(seconds)
+    finally:
+        for p in procs:
+            p.stop()
+        lis.close()
+    return lis

@@ -18,24 +18,12 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from _node_stack import Listener, Proc, domain
+from _node_stack import Listener, Proc, domain, record_stack
 
 
 def run_once(node, env, logs: Path, tag: str, a: argparse.Namespace) -> tuple[tuple, float]:
     ck = {"checkpoint": a.checkpoint} if a.checkpoint else {}
-    procs = [Proc("wayvla_planner_node", "planner", ck, env, logs / f"planner{tag}.log"),
-             Proc("wayvla_executor_node", "executor", {**ck, "replan_mode": a.mode}, env,
-                  logs / f"executor{tag}.log")]
-    lis = Listener(node)
-    try:
-        if not lis.spin(120, until=lis.moving):
-            raise SystemExit(f"the stack did not start moving; logs in {logs}")
-        lis.reset()
-        lis.spin(a.seconds)
-    finally:
-        for p in procs:
-            p.stop()
-        lis.close()
+    lis = record_stack(node, env, logs, tag, ck, {**ck, "replan_mode": a.mode}, a.seconds)
     t = np.array([s for s, _ in lis.states])
     jitter = np.abs(np.diff(t) - 1 / 30) * 1000
     stats = (float(np.median(jitter)), float(np.percentile(jitter, 99)), float(jitter.max()))

@@ -17,7 +17,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from _node_stack import Listener, Proc, domain
+from _node_stack import Proc, domain, record_stack
 
 from wayvla_ros.convert import seconds_from_stamp
 
@@ -41,18 +41,7 @@ def run(node, env, logs: Path, decoder: str, mode: str, latency: str, a: argpars
         planner |= {"injected_delay_ms": PAPER_PLANNER_MS[decoder], "injected_delay_mode": "pad"}
         executor |= {"expert_delay_ms": PAPER_EXPERT_MS, "expert_delay_mode": "pad"}
     tag = f"{decoder}_{mode}_{latency}"
-    procs = [Proc("wayvla_planner_node", "planner", planner, env, logs / f"planner_{tag}.log"),
-             Proc("wayvla_executor_node", "executor", executor, env, logs / f"executor_{tag}.log")]
-    lis = Listener(node)
-    try:
-        if not lis.spin(120, until=lis.moving):
-            raise SystemExit(f"{tag}: the stack did not start moving; logs in {logs}")
-        lis.reset()
-        lis.spin(a.seconds)
-    finally:
-        for p in procs:
-            p.stop()
-        lis.close()
+    lis = record_stack(node, env, logs, tag, planner, executor, a.seconds)
     states = lis.states
     duty = float(np.mean([m.phase == "moving" for _, m in states]))
     first_move: dict[int, float] = {}
