@@ -4,58 +4,30 @@ domain and record what the executor says (run inside `. bringup_scripts/env.sh`)
 from __future__ import annotations
 
 import contextlib
-import os
-import signal
-import subprocess
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
-import domain_coordinator
-import rclpy
-from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from wayvla_msgs.msg import ExecutorState, PlanRequest, WaypointPlan
 from wayvla_ros.convert import seconds_from_stamp
+from wayvla_ros.testing import NodeProcess, ros_args, ros_test_node
 
-ROOT = Path(__file__).resolve().parents[1]
-ROS2_RUN = ROOT / "bringup_scripts" / "ros2_run.sh"
 DEEP = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 
 
-@contextlib.contextmanager
-def domain() -> Iterator[tuple[Node, dict[str, str]]]:
-    with domain_coordinator.domain_id() as dom:
-        ctx = Context()
-        rclpy.init(context=ctx, domain_id=dom)
-        node = rclpy.create_node("bench", context=ctx)
-        env = dict(os.environ, ROS_DOMAIN_ID=str(dom), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-        try:
-            yield node, env
-        finally:
-            node.destroy_node()
-            rclpy.shutdown(context=ctx)
+def domain() -> contextlib.AbstractContextManager[tuple[Node, dict[str, str]]]:
+    """A bench node on a private domain; yields (node, env for the node processes)."""
+    return ros_test_node("bench")
 
 
-class Proc:
+class Proc(NodeProcess):
+    """A node process started with {name: value} parameters."""
+
     def __init__(self, package: str, exe: str, params: dict[str, object], env: dict[str, str], log: Path) -> None:
-        args = ["--ros-args"] + [x for k, v in params.items() for x in ("-p", f"{k}:={v}")] if params else []
-        self.log = open(log, "wb")
-        self.proc = subprocess.Popen([str(ROS2_RUN), package, exe, *args], env=env, stdin=subprocess.DEVNULL,
-                                     stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait()
-        self.log.close()
+        super().__init__(package, exe, ros_args(params), env, log)
 
 
 class Listener:
