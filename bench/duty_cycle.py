@@ -23,8 +23,7 @@ from wayvla_ros.convert import seconds_from_stamp
 
 PAPER_PLANNER_MS = {"token_ar": 1094.0, "block_ar": 125.0}
 PAPER_EXPERT_MS = 160.0
-ROOT = Path(__file__).resolve().parents[1]
-SCRIPTED = "python:tests.nodes.standin_policy:make"
+SCRIPTED = "python:wayvla_ros.standin_policy:make"
 MODES = {"wait": ("wait", 0), "overlap": ("overlap", 0), "overlap_lookahead": ("overlap", 6)}
 
 
@@ -82,8 +81,7 @@ def main() -> None:
     logs = Path(tempfile.mkdtemp(prefix="bench_duty_cycle_"))
     results: dict[str, dict[str, float]] = {}
     with domain() as (node, env):
-        env = dict(env, PYTHONPATH=f"{ROOT}{os.pathsep}{env.get('PYTHONPATH', '')}",
-                   WAYVLA_SCRIPTED_DURATION=str(a.scripted_duration))
+        env = dict(env, WAYVLA_SCRIPTED_DURATION=str(a.scripted_duration))
         sim = Proc("wayvla_sim_bridge", "sim_bridge", {"image_size": a.image_size}, env, logs / "sim.log")
         try:
             for latency in a.latencies:

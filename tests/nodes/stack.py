@@ -21,7 +21,7 @@ from wayvla_msgs.msg import ExecutorState, PlanRejection, PlanRequest, WaypointP
 from wayvla_ros.convert import seconds_from_stamp
 from wayvla_ros.qos import RELIABLE, SENSOR
 
-STANDIN = "checkpoint:=python:tests.nodes.standin_policy:make"
+STANDIN = "checkpoint:=python:wayvla_ros.standin_policy:make"
 DEEP = QoSProfile(depth=2000, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 DT = 1 / 30
 

@@ -89,5 +89,5 @@ def test_policy_factory_names_what_is_wrong_with_a_checkpoint(tmp_path: Path) ->
         make_policies("python:no_such_module:make", ("executor",))
     with pytest.raises(PolicyLoadError, match="subset"):
         make_policies("tiny", ("critic",))
-    made = make_policies("python:tests.nodes.standin_policy:make", ("planner", "executor"))
+    made = make_policies("python:wayvla_ros.standin_policy:make", ("planner", "executor"))
     assert set(made) == {"planner", "executor"}

@@ -1,6 +1,8 @@
-"""A deterministic scripted policy with the wayvla_core.policy interface, plugged in through
-`checkpoint:=python:tests.nodes.standin_policy:make` (node tests that must not depend on a model, and the
-duty-cycle bench, where only the timing matters). `WAYVLA_SCRIPTED_DURATION` sets d (default 8 ticks)."""
+"""A deterministic scripted policy with the wayvla_core.policy interface and a controlled latency (it answers at
+once; the nodes' injected_delay_ms / expert_delay_ms pad it to any latency), plugged in through
+`checkpoint:=python:wayvla_ros.standin_policy:make`: for latency and duty-cycle studies (bench/duty_cycle.py),
+where only the timing and the segment lengths matter, and for node tests that must not depend on a model.
+`WAYVLA_SCRIPTED_DURATION` sets the segment length d (default 8 ticks)."""
 
 from __future__ import annotations
 
