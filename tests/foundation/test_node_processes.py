@@ -3,12 +3,15 @@ receives a message, and shuts down cleanly on SIGINT; bad parameters end it with
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import subprocess
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
@@ -26,22 +29,29 @@ NODES = [
 ]
 
 
-@pytest.mark.integration
-@pytest.mark.parametrize(("package", "executable", "name", "topics"), NODES, ids=[n[1] for n in NODES])
-def test_node_starts_serves_and_stops(tmp_path: Path, package: str, executable: str, name: str,
-                                      topics: set[str]) -> None:
+@contextlib.contextmanager
+def _started(tmp_path: Path, package: str, executable: str, name: str) -> Iterator[tuple[Node, NodeProcess]]:
+    """The node's executable as a process on a private domain, once `name` shows on the graph; killed on exit."""
     args = ["--ros-args", "-p", f"output:={tmp_path / 'bag'}"] if executable == "recorder" else []
     with ros_test_node() as (node, env):
         proc = NodeProcess(package, executable, args, env, tmp_path / "node.log")
         try:
             assert spin_until(node, lambda: name in node_names(node), timeout=60), proc.output()
-            assert spin_until(node, lambda: topics <= topic_names(node), timeout=20), (
-                f"missing topics {topics - topic_names(node)}\n{proc.output()}")
-            assert _delivers_a_message(node, executable), proc.output()
-            time.sleep(0.5)
-            rc, seconds = proc.stop()
+            yield node, proc
         finally:
             proc.kill()
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize(("package", "executable", "name", "topics"), NODES, ids=[n[1] for n in NODES])
+def test_node_starts_serves_and_stops(tmp_path: Path, package: str, executable: str, name: str,
+                                      topics: set[str]) -> None:
+    with _started(tmp_path, package, executable, name) as (node, proc):
+        assert spin_until(node, lambda: topics <= topic_names(node), timeout=20), (
+            f"missing topics {topics - topic_names(node)}\n{proc.output()}")
+        assert _delivers_a_message(node, executable), proc.output()
+        time.sleep(0.5)
+        rc, seconds = proc.stop()
     assert rc == 0, proc.output()
     assert seconds < 2.0, f"shutdown took {seconds:.2f} s"
 
@@ -87,14 +97,8 @@ def test_bad_parameter_exits_nonzero_naming_it(package: str, executable: str, pa
 @pytest.mark.parametrize(("package", "executable", "name", "topics"), NODES, ids=[n[1] for n in NODES])
 def test_node_exits_cleanly_on_sigterm(tmp_path: Path, package: str, executable: str, name: str,
                                        topics: set[str]) -> None:
-    args = ["--ros-args", "-p", f"output:={tmp_path / 'bag'}"] if executable == "recorder" else []
-    with ros_test_node() as (node, env):
-        proc = NodeProcess(package, executable, args, env, tmp_path / "node.log")
-        try:
-            assert spin_until(node, lambda: name in node_names(node), timeout=60), proc.output()
-            time.sleep(1.0)  # idle: nothing but the wait set keeps the node's main thread busy
-            rc, seconds = proc.stop(signal.SIGTERM)
-        finally:
-            proc.kill()
+    with _started(tmp_path, package, executable, name) as (_, proc):
+        time.sleep(1.0)  # idle: nothing but the wait set keeps the node's main thread busy
+        rc, seconds = proc.stop(signal.SIGTERM)
     assert rc == 0, proc.output()
     assert seconds < 2.0, f"shutdown took {seconds:.2f} s"
