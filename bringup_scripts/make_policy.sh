@@ -56,12 +56,19 @@ for variant in $variants; do
 done
 
 if finished "$runs/block_ar_ngm"; then
-  python - "$runs/block_ar_ngm" "$default_ckpt" <<'PY'
+  python - "$runs/block_ar_ngm" "$default_ckpt" "$root" "$seed_start" "$episodes" <<'PY'
+import json
 import sys
 from wayvla_core.checkpoint import load_checkpoint, save_checkpoint
-src, dst = sys.argv[1], sys.argv[2]
+src, dst, root, seed_start, episodes = sys.argv[1:6]
 model = load_checkpoint(src)
-meta = dict(model.checkpoint_metadata, exported_from=src.split("/runs/")[-1], exported_by="make policy")
+meta = dict(model.checkpoint_metadata, exported_from=src, exported_by="make policy",
+            demo_seeds=f"{seed_start}..{int(seed_start) + int(episodes) - 1} per task (wayvla-sim-demos)")
+cmd = meta.get("command", "").split()
+if cmd and cmd[0].endswith("train.py"):
+    meta["command"] = " ".join(["wayvla-train", *cmd[1:]])
+# paths relative to the repository: the checkpoint is committed and must not name this machine
+meta = json.loads(json.dumps(meta).replace(root.rstrip("/") + "/", ""))
 save_checkpoint(dst, model, fp16=True, metadata=meta)
 print(f"make policy: bundled default checkpoint written to {dst} (fp16)")
 PY
