@@ -4,15 +4,19 @@
 # stops everything, and prints the bag's telemetry report; the timeline PNG is written beside the bag.
 #
 #   bringup_scripts/demo.sh [--task NAME] [--seed N] [--timeout S] [--mode wait|overlap] [sim_stack args...]
+#
+# Default: receding-horizon `overlap` with a 6-tick expert look-ahead, the setting that keeps the arms moving
+# (bench/duty_cycle.py); `--mode wait` is the paper's robot protocol (arms held while the planner works).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 . "$root/bringup_scripts/env.sh"
-task=pepper_banana seed=1000 timeout=240 extra=()
+task=pepper_banana seed=1000 timeout=240 mode=overlap extra=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --task) task="$2"; shift ;;
     --seed) seed="$2"; shift ;;
     --timeout) timeout="$2"; shift ;;
+    --mode) mode="$2"; shift ;;
     *) extra+=("$1") ;;
   esac
   shift
@@ -20,9 +24,10 @@ done
 run_dir="$root/runs/demo_$(date +%Y%m%d_%H%M%S)"
 mkdir -p "$run_dir/bag"
 ckpt=$(python -c 'from wayvla_ros.policy_factory import default_checkpoint as d; print(d() or "")')
-echo "demo: task $task seed $seed, policy ${ckpt:+${ckpt#"$root"/}}${ckpt:-random-init tiny (no bundled checkpoint)}, run in ${run_dir#"$root"/}"
+echo "demo: task $task seed $seed, replan_mode $mode, policy ${ckpt:+${ckpt#"$root"/}}${ckpt:-random-init tiny (no bundled checkpoint)}, run in ${run_dir#"$root"/}"
 
-"$root/bringup_scripts/sim_stack.sh" --task "$task" --seed "$seed" --record "$run_dir/bag" --logs "$run_dir" \
+[ "$mode" = overlap ] && extra=(--executor-param lookahead_ticks:=6 "${extra[@]}")
+"$root/bringup_scripts/sim_stack.sh" --task "$task" --seed "$seed" --mode "$mode" --record "$run_dir/bag" --logs "$run_dir" \
   "${extra[@]}" > "$run_dir/sim_stack.log" 2>&1 &
 stack=$!
 stop_stack() { kill -TERM "$stack" 2>/dev/null || true; wait "$stack" 2>/dev/null || true; }
