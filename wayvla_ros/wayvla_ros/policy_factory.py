@@ -43,7 +43,7 @@ def default_checkpoint() -> Path | None:
         return None
     for cand in (Path(wayvla_core.__file__).parent / "checkpoints" / "default",):
         if cand.is_dir() and any(cand.iterdir()):
-            return cand
+            return cand.resolve()  # the source tree, not colcon's symlinked build copy
     return None
 
 
