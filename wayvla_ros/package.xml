@@ -15,6 +15,7 @@
   <depend>wayvla_core</depend>
 
 
+  <exec_depend>domain_coordinator</exec_depend>  <!-- wayvla_ros.testing: private DDS domains for tests and benches -->
   <test_depend>python3-pytest</test_depend>
 
   <export>
