@@ -56,6 +56,7 @@ class Recorder:
         self.node = n
         self.states: list[tuple[float, ExecutorState]] = []
         self.commands: list[tuple[float, np.ndarray]] = []
+        self.command_stamps: list[tuple[float, np.ndarray]] = []  # (header stamp s, command)
         self.requests: list[tuple[float, PlanRequest]] = []
         self.plans: list[tuple[float, WaypointPlan]] = []
         self.rejections: list[PlanRejection] = []
@@ -66,7 +67,8 @@ class Recorder:
             return lambda m: box.append((time.monotonic(), m))
 
         n.create_subscription(ExecutorState, "/wayvla/executor_state", stamped(self.states), RELIABLE)
-        n.create_subscription(JointState, "/wayvla/joint_command", self._on_command, RELIABLE)
+        # deep queue: a command dropped by a slow test subscriber would look like a jump between two others
+        n.create_subscription(JointState, "/wayvla/joint_command", self._on_command, DEEP)
         n.create_subscription(PlanRequest, "/wayvla/plan_request", stamped(self.requests), RELIABLE)
         n.create_subscription(WaypointPlan, "/wayvla/plan", stamped(self.plans), RELIABLE)
         n.create_subscription(PlanRejection, "/wayvla/plan_rejected", self.rejections.append, DEEP)
@@ -86,9 +88,15 @@ class Recorder:
             self.violations.append(f"malformed command {q}")
         elif np.any(q < LIMITS.position_lo - 1e-9) or np.any(q > LIMITS.position_hi + 1e-9):
             self.violations.append(f"command beyond position limits {q}")
-        elif self.commands and np.any(np.abs(q - self.commands[-1][1]) > LIMITS.velocity * DT * 1.01 + 1e-9):
-            self.violations.append(f"command step beyond the velocity limit {np.abs(q - self.commands[-1][1]).max()}")
+        elif self.commands:
+            # one tick's velocity limit per control period between the two commands' own tick stamps
+            stamp, (prev_stamp, prev_q) = seconds_from_stamp(msg.header.stamp), self.command_stamps[-1]
+            ticks = max(1, round((stamp - prev_stamp) / DT)) if stamp and prev_stamp else 1
+            step = np.abs(q - prev_q)
+            if np.any(step > LIMITS.velocity * DT * ticks * 1.01 + 1e-9):
+                self.violations.append(f"command step beyond the velocity limit {step.max()} over {ticks} tick(s)")
         self.commands.append((time.monotonic(), q))
+        self.command_stamps.append((seconds_from_stamp(msg.header.stamp), q))
 
     def spin(self, seconds: float) -> None:
         spin_until(self.node, lambda: False, timeout=seconds)

@@ -63,9 +63,10 @@ def test_plans_flow_commands_stream_and_phases_follow_the_protocol(tmp_path: Pat
     assert np.ptp(js[:, :14], axis=0).max() > 0.05
     # protocol, from ExecutorState: a plan's first segment is waypoint 0; a new request follows it
     moving = [(m.request_id, m.waypoint_index) for _, m in window if m.phase == "moving"]
-    first_seen: dict[int, int] = {}
-    for rid, wi in moving:
-        first_seen.setdefault(rid, wi)
+    first_seen: dict[int, int] = {}  # over every state: the plan running at t0 started before the window
+    for _, m in rec.states:
+        if m.phase == "moving":
+            first_seen.setdefault(m.request_id, m.waypoint_index)
     assert all(wi == 0 for wi in first_seen.values()), first_seen
     phases = [m.phase for _, m in window]
     assert set(phases) <= {"moving", "waiting_plan", "waiting_expert", "holding"}
