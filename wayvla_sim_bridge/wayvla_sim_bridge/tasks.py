@@ -11,6 +11,7 @@ Success (checked automatically): each object's centre lies inside its target reg
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
 import mujoco
@@ -74,7 +75,7 @@ def plate_fixture_xml(name: str, radius=0.075) -> str:
 
 
 @dataclass
-class Task:
+class Task(ABC):
     """Base: subclasses define the scene, the seeded layout and the success check."""
 
     name: str = ""
@@ -83,14 +84,17 @@ class Task:
     eval_seeds: tuple[int, ...] = ()
     layout: dict = field(default_factory=dict)  # filled by randomize(): what the expert and checks need
 
+    @abstractmethod
     def objects_xml(self) -> str:
-        raise NotImplementedError
+        """Implemented by every task."""
 
+    @abstractmethod
     def randomize(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
-        raise NotImplementedError
+        """Implemented by every task."""
 
+    @abstractmethod
     def success(self, model: mujoco.MjModel, data: mujoco.MjData) -> bool:
-        raise NotImplementedError
+        """Implemented by every task."""
 
     # --- helpers shared by the tasks -------------------------------------------------------------------------
     @staticmethod
