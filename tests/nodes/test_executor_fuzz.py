@@ -9,10 +9,9 @@ import numpy as np
 import pytest
 
 from tests.nodes.fakes import GRIPPERS, NAMES
-from tests.nodes.stack import STANDIN, Recorder, fake_sim, node, stop_all
+from tests.nodes.stack import DEEP, STANDIN, Recorder, fake_sim, node, stop_all
 from tests.ros_helpers import ros_test_node
 from wayvla_msgs.msg import Waypoint, WaypointPlan
-from wayvla_ros.qos import RELIABLE
 
 N = 1000
 
@@ -66,7 +65,8 @@ def test_malformed_plans_are_rejected_counted_and_never_executed(tmp_path: Path)
         procs = [fake_sim(env, tmp_path / "sim.log"),
                  node("wayvla_executor_node", "executor", [STANDIN, "planner_timeout_s:=600.0"], env,
                       tmp_path / "executor.log")]
-        pub = n.create_publisher(WaypointPlan, "/wayvla/plan", RELIABLE)
+        # deep history: every malformed plan must reach the executor even when it falls behind under load
+        pub = n.create_publisher(WaypointPlan, "/wayvla/plan", DEEP)
         try:
             assert rec.wait_for(lambda: rec.requests and pub.get_subscription_count() > 0, timeout=60), \
                 procs[1].output()
@@ -75,8 +75,10 @@ def test_malformed_plans_are_rejected_counted_and_never_executed(tmp_path: Path)
             t0 = time.monotonic()
             for i in range(N):
                 pub.publish(malformed(rid, i, rng))
-                if i % 5 == 4:
-                    rec.spin(0.02)  # keep within the reliable queue depth
+                if i % 25 == 24:
+                    # flow control: at most ~75 plans in flight, inside the executor's plan queue (depth 100),
+                    # so a loaded machine cannot make DDS drop any of them before the executor sees it
+                    rec.wait_for(lambda n_sent=i + 1: len(rec.rejections) >= n_sent - 50, timeout=20)
             assert rec.wait_for(lambda: rec.states and rec.states[-1][1].plans_rejected >= N, timeout=30), (
                 rec.states[-1][1].plans_rejected if rec.states else None, len(rec.rejections))
             rec.spin(0.5)
@@ -85,8 +87,12 @@ def test_malformed_plans_are_rejected_counted_and_never_executed(tmp_path: Path)
             alive = procs[1].proc.poll() is None
             # then a valid plan answering the newest request is executed: the malformed ones would have been
             # (the newest may be a later one: a hold on a late joint state re-asks)
-            pub.publish(_plan(rec.requests[-1][1].request_id, [[0.1] * 14], [10]))
-            moved = rec.wait_for(lambda: rec.states[-1][1].phase == "moving", timeout=10)
+            moved = False
+            for _ in range(10):  # answer the newest request (a hold may have re-asked meanwhile)
+                pub.publish(_plan(rec.requests[-1][1].request_id, [[0.1] * 14], [10]))
+                if rec.wait_for(lambda: rec.states[-1][1].phase == "moving", timeout=1.5):
+                    moved = True
+                    break
         finally:
             stop_all(procs)
     assert alive

@@ -397,6 +397,7 @@ def train(args: argparse.Namespace) -> Path:
         print(f"wayvla-train: {args.out} already holds step {start} of {args.steps}; nothing to do", flush=True)
     if world > 1:
         check_in_sync(model, world)
+        dist.barrier()  # no rank may tear gloo down while another still talks to it (aborts at exit)
         dist.destroy_process_group()
     if main_proc:
         print(f"wayvla-train: wrote {args.out}", flush=True)
