@@ -224,7 +224,7 @@ def test_sim_clock_real_time_factor_and_camera_subset(tmp_path: Path) -> None:
             assert frames[-1].width == 32
             assert not probe.images["left_wrist"] and not probe.images["right_wrist"]
             rc, seconds = proc.stop(signal.SIGTERM, timeout=10)  # what `kill`, systemd and docker send
-            assert rc == 0 and seconds < 2.0, f"SIGTERM: exit {rc} after {seconds:.2f} s"
+            assert rc == 0 and seconds < 2.0, f"SIGTERM: exit {rc} after {seconds:.2f} s\n{proc.output()}"
         finally:
             proc.kill()
 

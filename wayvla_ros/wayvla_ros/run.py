@@ -37,6 +37,12 @@ def run_node(make_node: Callable[[], Node], num_threads: int = 4, args: list[str
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception as e:
+        if rclpy.ok():
+            raise
+        # The signal handler shut the context down while the executor was building a wait set or a
+        # callback was publishing (an RCLError, an InvalidHandle): that is the stop we were asked for.
+        print(f"[INFO] stopped while spinning ({type(e).__name__}: {e})", file=sys.stderr, flush=True)
     finally:
         close = getattr(node, "close", None)
         if callable(close):
