@@ -24,12 +24,8 @@ default_ckpt="$root/wayvla_core/wayvla_core/checkpoints/default"
 
 t0=$(date +%s)
 for task in pepper_banana pepper_swap shelf_placement; do
-  have=$(ls -d "$data/${task}_"* 2>/dev/null | wc -l)
-  if [ "$have" -ge "$episodes" ]; then
-    echo "make policy: $have $task episodes in ${data#"$root"/} (want $episodes): kept"
-  else
-    wayvla-sim-demos --task "$task" --episodes "$episodes" --seed-start "$seed_start" --out "$data"
-  fi
+  # records only the seeds without a complete bag (an interrupted run picks up where it stopped)
+  wayvla-sim-demos --task "$task" --episodes "$episodes" --seed-start "$seed_start" --out "$data" --skip-existing
 done
 wayvla-waypoints stats "$data"
 

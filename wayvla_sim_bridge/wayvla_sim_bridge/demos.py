@@ -103,6 +103,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--joint-rate", type=float, default=100.0, help="joint states per simulated second")
     ap.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality, 1..100")
     ap.add_argument("--overwrite", action="store_true", help="replace episode directories that exist")
+    ap.add_argument("--skip-existing", action="store_true",
+                    help="keep complete episodes that exist (a bag with metadata.yaml) and record only the others")
     return ap.parse_args(argv)
 
 
@@ -128,8 +130,16 @@ def main(argv: list[str] | None = None) -> int:
     if clash:
         return fail(f"seeds {clash[:5]} are evaluation seeds of {a.task} ({min(eval_seeds)}..{max(eval_seeds)}); "
                     "training on them would leak the benchmark. Pick --seed-start / --episodes outside that range")
+    if a.overwrite and a.skip_existing:
+        return fail("--overwrite and --skip-existing contradict each other; pass one")
+    if a.skip_existing:  # an interrupted recording has no metadata.yaml: it is recorded again
+        kept = [s for s in seeds if (episode_dir(a.out, a.task, s) / "metadata.yaml").exists()]
+        seeds = [s for s in seeds if s not in kept]
+        print(f"{a.task}: {len(kept)} complete episodes kept, {len(seeds)} to record")
+        if not seeds:
+            return 0
     existing = [episode_dir(a.out, a.task, s) for s in seeds if episode_dir(a.out, a.task, s).exists()]
-    if existing and not a.overwrite:
+    if existing and not (a.overwrite or a.skip_existing):
         return fail(f"{len(existing)} episode directories exist already (first: {existing[0]}); "
                     "pass --overwrite to replace them or pick another --out / --seed-start")
     for path in existing:
