@@ -51,6 +51,10 @@ def test_episode_runs_within_limits_and_replans_after_the_plan(policy):
     assert r["prefix_reused"] == r["plans"]  # each plan's first segment reuses the planner's prefill
     states = [s for s, _ in calls]
     assert not np.allclose(states[0], states[1])
+    # progress diagnostics: a random policy in 70 ticks grasps nothing; the TCPs start well away from the objects
+    assert r["stages"] == {"pepper grasped": False, "pepper at target": False,
+                           "banana grasped": False, "banana at target": False}
+    assert all(0.05 < d < 1.0 for d in r["closest_tcp_m"].values()), r["closest_tcp_m"]
 
 
 def test_receding_horizon_and_endpoint_erasure(policy):
@@ -124,6 +128,7 @@ def test_cli_reports_success_rate_and_failures(capsys):
                  "--workers", "1"]) == 0
     text = capsys.readouterr().out
     assert "path: in-process" in text and "success 0/1" in text and text.strip().endswith("%")
+    assert "sub-goals reached: pepper grasped 0/1" in text and "closest TCP (median): pepper " in text
 
 
 def test_bad_arguments_are_explained():

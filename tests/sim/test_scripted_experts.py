@@ -22,19 +22,29 @@ def sim() -> DualArmSim:
 @pytest.mark.parametrize("task", list(TASKS))
 def test_expert_solves_seeds_with_physical_grasps(sim, task):
     for seed in TASKS[task]().eval_seeds[:2]:
-        cmds, held_high = [], set()
+        cmds, held_high, reached, closest = [], set(), {}, {}
 
-        def on_step(i, cmd, cmds=cmds, held_high=held_high):
+        def on_step(i, cmd, cmds=cmds, held_high=held_high, reached=reached, closest=closest):
             assert i == len(cmds) and cmd.shape == (16,)
             cmds.append(cmd.copy())
             t, m, d = sim.task, sim.model, sim.data
             names = OBJECTS[task] or [f"{c}_block" for c in t.layout["active"]]
+            assert sorted(t.targets()) == sorted(names)
+            if i == 0:  # nothing is grasped or in place at the start
+                assert not any(sim.stages().values()), sim.stages()
             for n in names:
                 if t.held(m, d, n) and d.body(n).xpos[2] > 0.12:
                     held_high.add(n)
+            for k, v in sim.stages().items():
+                reached[k] = reached.get(k, False) or v
+            for k, v in sim.tcp_distances().items():
+                closest[k] = min(closest.get(k, np.inf), v)
 
         ok, steps = run_episode(sim, task, seed, on_step=on_step)
         assert ok, f"{task} seed {seed} failed after {steps} steps"
+        # the eval's progress diagnostics see what happened: every object grasped and at its target
+        assert all(reached.values()) and len(reached) == 4, reached
+        assert all(v < 0.05 for v in closest.values()), closest  # a TCP came within 5 cm of each object
         assert steps == len(cmds) <= sim.task.step_budget
         assert len(held_high) == 2  # both objects were lifted while touching the pads: carried by friction
         C = np.array(cmds)

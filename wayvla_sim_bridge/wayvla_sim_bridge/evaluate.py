@@ -10,6 +10,9 @@ once the current plan has been executed (``--replan plan``); ``--replan receding
 segment (the robot protocol). Each segment starts from the measured state; its first d_i actions are streamed one
 per tick. ``--erase-endpoint`` sets q̃_i := s_i for every segment (for U).
 
+Each episode also records which of the task's sub-goals it reached (``<obj> grasped``, ``<obj> at target``) and how
+close a TCP came to each object, so an unsuccessful policy shows where it stops.
+
 Failure kinds of an unsuccessful episode, first that applies: sim_error (physics diverged or raised),
 policy_error (the planner raised), nan_action (the expert gave non-finite actions at least once), invalid_plan
 (a plan failed validation at least once), timeout (the step budget ran out).
@@ -187,6 +190,8 @@ class EpisodeRunner:
         retry_at = -math.inf
         success, failure, last_cmd = False, None, None
         max_step_ratio, out_of_limits, moving_ticks, steps = 0.0, 0, 0, 0
+        reached = dict.fromkeys(sim.stages(), False)  # sub-goals met at any tick: where a failed episode got to
+        closest = dict.fromkeys(sim.tcp_distances(), math.inf)
         try:
             for steps in range(1, budget + 1):
                 clock[0] = (steps - 1) * dt
@@ -224,6 +229,10 @@ class EpisodeRunner:
                 sim.step(spc)
                 if sim.data.warning[BADQACC].number > bad_qacc:
                     raise FloatingPointError("MuJoCo reported an unstable simulation (bad qacc) and reset the state")
+                for k, v in sim.stages().items():
+                    reached[k] |= v
+                for k, v in sim.tcp_distances().items():
+                    closest[k] = min(closest[k], v)
                 if sim.success():
                     success = True
                     break
@@ -240,7 +249,8 @@ class EpisodeRunner:
                 "duty_cycle": moving_ticks / max(steps, 1), "max_command_step_ratio": round(max_step_ratio, 4),
                 "commands_out_of_limits": out_of_limits, "unsafe_commands_refused": ctl.unsafe_commands,
                 "holds": ctl.status.holds, "wall_s": round(time.perf_counter() - t_start, 3),
-                "policy_s": round(self.policy_s, 3), "errors": self.errors[:5]}
+                "policy_s": round(self.policy_s, 3), "stages": reached,
+                "closest_tcp_m": {k: round(v, 4) for k, v in closest.items()}, "errors": self.errors[:5]}
 
 
 # --- many episodes, across processes -------------------------------------------------------------------------
@@ -302,7 +312,11 @@ def evaluate(spec: str, episodes: list[tuple[str, int]], cfg: EvalConfig, worker
 def summarize(results: list[dict]) -> dict:
     out = {"all": success_summary(results)}
     for t in dict.fromkeys(r["task"] for r in results):
-        out[t] = success_summary([r for r in results if r["task"] == t])
+        rs = [r for r in results if r["task"] == t]
+        out[t] = success_summary(rs)
+        out[t]["stages"] = {k: sum(r["stages"][k] for r in rs) for k in rs[0]["stages"]}
+        out[t]["closest_tcp_m_median"] = {k: float(np.median([r["closest_tcp_m"][k] for r in rs]))
+                                          for k in rs[0]["closest_tcp_m"]}
     wall = [r["wall_s"] / max(r["steps"], 1) for r in results]
     out["timing"] = {"wall_s_per_episode_median": float(np.median([r["wall_s"] for r in results])),
                      "wall_ms_per_step_median": 1000 * float(np.median(wall)),
@@ -321,6 +335,10 @@ def format_report(info: PolicyInfo, cfg: EvalConfig, results: list[dict], summar
         lines.append(f"{t}: success {s['successes']}/{s['episodes']} = {100 * s['success_rate']:.1f}% "
                      f"(95% CI {100 * lo:.0f}-{100 * hi:.0f}%), timeouts {s['failures'].get('timeout', 0)}; "
                      f"failures: {fails}")
+        n = s["episodes"]
+        lines.append(f"  {t} sub-goals reached: " + ", ".join(f"{k} {v}/{n}" for k, v in s["stages"].items())
+                     + "; closest TCP (median): " + ", ".join(f"{k} {100 * v:.1f} cm"
+                                                             for k, v in s["closest_tcp_m_median"].items()))
     ev = {k: sum(r[k] for r in results) for k in ("plans", "plans_rejected", "segments", "nan_actions",
                                                   "expert_errors", "clamped_commands", "commands_out_of_limits")}
     lines.append("events: " + ", ".join(f"{k} {v}" for k, v in ev.items())

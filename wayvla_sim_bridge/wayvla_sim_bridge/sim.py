@@ -141,6 +141,16 @@ class DualArmSim:
     def success(self) -> bool:
         return bool(self.task.success(self.model, self.data))
 
+    def stages(self) -> dict[str, bool]:
+        """The task's sub-goals met now (``Task.stages``)."""
+        return self.task.stages(self.model, self.data)
+
+    def tcp_distances(self) -> dict[str, float]:
+        """Per target object: distance from its centre to the nearer TCP, m (how close a grasp came)."""
+        tcps = [self.data.site(f"{s}_tcp").xpos for s in robot.ARM_SIDES]
+        return {obj: float(min(np.linalg.norm(self.data.body(obj).xpos - t) for t in tcps))
+                for obj in self.task.targets()}
+
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()

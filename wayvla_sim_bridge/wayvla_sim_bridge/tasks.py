@@ -12,6 +12,7 @@ Success (checked automatically): each object's centre lies inside its target reg
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import mujoco
@@ -138,6 +139,25 @@ class Task(ABC):
     def placed(self, model, data, name: str) -> bool:
         return self.resting(model, data, name) and not self.held(model, data, name)
 
+    def targets(self) -> dict[str, Callable[[mujoco.MjData], bool]]:
+        """The objects this seed asks to move, each with its "centre inside its target region" check."""
+        return {}
+
+    def stages(self, model, data) -> dict[str, bool]:
+        """Sub-goals met now, for progress diagnostics of failed episodes: per target object, ``<obj> grasped``
+        (held and lifted 3 cm above its resting height) and ``<obj> at target`` (inside its target region)."""
+        out: dict[str, bool] = {}
+        for obj, at_target in self.targets().items():
+            lifted = data.body(obj).xpos[2] > self.layout.get("rest_z", {}).get(obj, np.inf) + 0.03
+            out[f"{obj} grasped"] = bool(lifted and self.held(model, data, obj))
+            out[f"{obj} at target"] = at_target(data)
+        return out
+
+    def remember_rest_heights(self, model, data) -> None:
+        """Called at the end of ``randomize`` once the objects are placed: the heights ``stages`` lifts from."""
+        self.layout["rest_z"] = {obj: float(data.qpos[model.joint(f"{obj}_free").qposadr[0] + 2])
+                                 for obj in self.targets()}
+
 
 def _sample_apart(rng, boxes, n_tries: int = 20000, min_dist: float = 0.09, taken=()) -> list[np.ndarray]:
     """One xy per region box (xlo, xhi, ylo, yhi), at least ``min_dist`` from each other and from ``taken``."""
@@ -183,6 +203,11 @@ class PepperBanana(Task):
                          ("distractor_brick", d3, 0.02)):
             self.place_free(model, data, nm, p, z, rng.uniform(-np.pi, np.pi))
         self.layout = {"left_box": lb, "right_box": rb}
+        self.remember_rest_heights(model, data)
+
+    def targets(self) -> dict[str, Callable[[mujoco.MjData], bool]]:
+        return {"pepper": lambda d: self.in_box(d, "pepper", "left_box"),
+                "banana": lambda d: self.in_box(d, "banana", "right_box")}
 
     def in_box(self, data, obj: str, box: str) -> bool:
         p = data.body(obj).xpos
@@ -224,6 +249,12 @@ class PepperSwap(Task):
         self.layout = {"left_plate": lp, "right_plate": rp,
                        "red_start": "left_plate" if red_left else "right_plate",
                        "green_start": "right_plate" if red_left else "left_plate"}
+        self.remember_rest_heights(model, data)
+
+    def targets(self) -> dict[str, Callable[[mujoco.MjData], bool]]:
+        L = self.layout
+        return {"red_pepper": lambda d: self.on_plate(d, "red_pepper", L["green_start"]),
+                "green_pepper": lambda d: self.on_plate(d, "green_pepper", L["red_start"])}
 
     def on_plate(self, data, obj: str, plate: str) -> bool:
         p = data.body(obj).xpos
@@ -280,6 +311,10 @@ class ShelfPlacement(Task):
         self.layout = {"shelf": shelf, "cells": cells, "active": active, "cell_colors": cell_colors}
         self.instruction = (f"put the {active[0]} block and the {active[1]} block on the shelf compartments "
                             f"of the same color")
+        self.remember_rest_heights(model, data)
+
+    def targets(self) -> dict[str, Callable[[mujoco.MjData], bool]]:
+        return {f"{c}_block": (lambda d, c=c: self.on_cell(d, f"{c}_block", c)) for c in self.layout["active"]}
 
     def on_cell(self, data, obj: str, color: str) -> bool:
         p = data.body(obj).xpos
