@@ -26,7 +26,7 @@ def test_requests_during_a_decode_are_coalesced_to_the_newest_and_timings_are_re
         rec = Recorder(n)
         pub = n.create_publisher(PlanRequest, "/wayvla/plan_request", RELIABLE)
         procs = [fake_sim(env, tmp_path / "sim.log", static=True),
-                 node("wayvla_planner_node", "planner", [STANDIN, "injected_delay_ms:=600.0", "decoder:=token_ar"],
+                 node("wayvla_planner_node", "planner", [STANDIN, "injected_delay_ms:=2000.0", "decoder:=token_ar"],
                       env, tmp_path / "planner.log")]
         try:
             for _ in range(60):  # wait until the planner answers at all
@@ -36,11 +36,12 @@ def test_requests_during_a_decode_are_coalesced_to_the_newest_and_timings_are_re
             rec.wait_for(lambda: False, timeout=1.0)
             rec.plans.clear()
             t_sent = time.time()
-            for rid in (10, 11, 12, 13):  # 10 starts decoding; 11..13 arrive while it runs
+            # 10 starts decoding; 11..13 arrive while it runs (2 s: long enough on a loaded 2-core CI machine)
+            for rid in (10, 11, 12, 13):
                 pub.publish(PlanRequest(request_id=rid))
                 rec.spin(0.05)
-            assert rec.wait_for(lambda: len(rec.plans) >= 2, timeout=10), procs[1].output()
-            rec.spin(1.0)
+            assert rec.wait_for(lambda: len(rec.plans) >= 2, timeout=15), procs[1].output()
+            rec.spin(3.0)  # a third plan (an uncoalesced request) would arrive within this
         finally:
             stop_all(procs)
     ids = [m.request_id for _, m in rec.plans]
@@ -48,9 +49,9 @@ def test_requests_during_a_decode_are_coalesced_to_the_newest_and_timings_are_re
     first = rec.plans[0][1]
     got = seconds_from_stamp
     assert t_sent - 0.5 < got(first.request_received) <= got(first.decode_start) <= got(first.decode_end)
-    assert first.injected_delay_ms == pytest.approx(600.0, abs=1.0)
+    assert first.injected_delay_ms == pytest.approx(2000.0, abs=1.0)
     assert first.decoder == "token_ar" and first.backbone_passes == 1 + 3 * 17
-    assert rec.plans[1][0] - rec.plans[0][0] >= 0.55  # the second decode also waited its injected 600 ms
+    assert rec.plans[1][0] - rec.plans[0][0] >= 1.9  # the second decode also waited its injected 2 s
     assert first.header.stamp.sec > 0  # stamped with the observation (joint state) time
 
 

@@ -107,3 +107,34 @@ def test_bad_dataset_arguments(tmp_path: Path):
         DemoDataset(tmp_path)
     with pytest.raises(ValueError, match="kind must be one of"):
         DemoDataset(tmp_path, kind="both")
+
+
+def _build_cache(args: tuple[str, str]) -> list[int]:
+    demo_dir, cache = args
+    ds = DemoDataset(demo_dir, image_size=16, cache_dir=cache, progress=False)
+    return [int(ds[i]["target_ids"].sum()) for i in range(len(ds))]
+
+
+def test_concurrent_processes_build_one_cache(demo_dir: Path, tmp_path: Path):
+    """Side-by-side training runs (or DDP ranks) on the same data build the cache at once: all of them load,
+    they get the same examples, and one copy per episode remains."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    cache = str(tmp_path / "cache")
+    with ProcessPoolExecutor(4, mp_context=get_context("spawn")) as pool:
+        results = list(pool.map(_build_cache, [(str(demo_dir), cache)] * 4))
+    assert all(r == results[0] for r in results) and results[0]
+    assert sorted(p.name.split("-")[0] for p in Path(cache).iterdir()) == ["pick_0000", "swap_0001"]
+    assert not any(".tmp" in p.name for p in Path(cache).iterdir())
+
+
+def test_a_complete_cache_entry_is_never_removed_under_a_reader(demo_dir: Path, tmp_path: Path):
+    """A process that finishes building an episode another process has built meanwhile keeps the existing copy
+    (which that process may be memory-mapping) and drops its own."""
+    ds = DemoDataset(demo_dir, image_size=16, cache_dir=tmp_path / "cache", progress=False)
+    ep = ds.episodes[0]
+    (ep.dir / "in_use").write_text("mapped by another process")
+    ep._build(P, (16, 16), None)  # as if our existence check ran just before the other process's rename
+    assert (ep.dir / "in_use").exists()
+    assert sorted(p.name for p in (tmp_path / "cache").iterdir() if p.name.startswith("pick")) == [ep.dir.name]

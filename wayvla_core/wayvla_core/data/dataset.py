@@ -106,12 +106,22 @@ class CachedEpisode:
                 "bag": str(self.bag.resolve()), "config": f"{hw}|{cameras}"}
         (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
         for old in self.dir.parent.glob(f"{self.bag.name}-*/meta.json"):  # stale versions (the bag changed)
-            if old.parent == tmp:
+            if old.parent in (tmp, self.dir):  # ours, or this very version built by a concurrent process
                 continue
-            m = json.loads(old.read_text())
+            try:
+                m = json.loads(old.read_text())
+            except (OSError, ValueError):
+                continue  # another process is removing or writing it
             if m.get("bag") == meta["bag"] and m.get("config") == meta["config"]:
                 shutil.rmtree(old.parent, ignore_errors=True)
-        os.replace(tmp, self.dir)
+        try:
+            os.replace(tmp, self.dir)
+        except OSError:
+            # Several training processes (DDP ranks, side-by-side runs) may build the same episode at once:
+            # the first complete copy wins, the others drop theirs.
+            shutil.rmtree(tmp, ignore_errors=True)
+            if not (self.dir / "meta.json").exists():
+                raise
 
     def images_at(self, step: int) -> np.ndarray:
         """(n_cam, H, W, 3) uint8: the latest image per camera at or before ``step``."""
