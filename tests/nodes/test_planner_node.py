@@ -29,15 +29,15 @@ def test_requests_during_a_decode_are_coalesced_to_the_newest_and_timings_are_re
                  node("wayvla_planner_node", "planner", [STANDIN, "injected_delay_ms:=2000.0", "decoder:=token_ar"],
                       env, tmp_path / "planner.log")]
         try:
-            for _ in range(60):  # wait until the planner answers at all
-                pub.publish(PlanRequest(request_id=1))
-                if rec.wait_for(lambda: rec.plans, timeout=1.0):
+            for warm in range(1, 30):  # wait until the planner answers our newest request: nothing is queued then
+                pub.publish(PlanRequest(request_id=warm))
+                if rec.wait_for(lambda warm=warm: any(m.request_id == warm for _, m in rec.plans), timeout=3.0):
                     break
-            rec.wait_for(lambda: False, timeout=1.0)
             rec.plans.clear()
             t_sent = time.time()
-            # 10 starts decoding; 11..13 arrive while it runs (2 s: long enough on a loaded 2-core CI machine)
-            for rid in (10, 11, 12, 13):
+            # the first starts decoding; the other three arrive while it runs (2 s: ample on a loaded 2-core CI)
+            first_id = warm + 10
+            for rid in range(first_id, first_id + 4):
                 pub.publish(PlanRequest(request_id=rid))
                 rec.spin(0.05)
             assert rec.wait_for(lambda: len(rec.plans) >= 2, timeout=15), procs[1].output()
@@ -45,7 +45,7 @@ def test_requests_during_a_decode_are_coalesced_to_the_newest_and_timings_are_re
         finally:
             stop_all(procs)
     ids = [m.request_id for _, m in rec.plans]
-    assert ids == [10, 13]
+    assert ids == [first_id, first_id + 3]
     first = rec.plans[0][1]
     got = seconds_from_stamp
     assert t_sent - 0.5 < got(first.request_received) <= got(first.decode_start) <= got(first.decode_end)
