@@ -1,31 +1,36 @@
 #!/usr/bin/env bash
 # make policy: scripted sim demonstrations -> waypoint extraction (inside the dataset) -> training of the
-# `small` config in the paper's three variants with the same data, initialization, seed and steps ->
+# `small` config (CONFIG=...) in the paper's three variants with the same data, initialization, seed and steps ->
 # the Block-AR + NGM checkpoint exported as the bundled default (fp16 safetensors).
 #
 #   bringup_scripts/make_policy.sh            # everything, with the settings below
 #   EPISODES=48 STEPS=1500 VARIANTS="block_ar_ngm" bringup_scripts/make_policy.sh
+#   PARALLEL=1 bringup_scripts/make_policy.sh   # the variants in turn instead of side by side
 #
 # Every stage skips work that is already done (episodes on disk, finished training runs), and a
 # training run that was interrupted resumes from its last saved state.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 . "$root/bringup_scripts/env.sh"
-episodes="${EPISODES:-48}"          # per task; the paper uses ~40 training episodes per task
+episodes="${EPISODES:-128}"         # per task (the paper: ~40); more layouts generalize better, 2 s each
 seed_start="${SEED_START:-100}"     # training seeds 100.. (the tasks' evaluation seeds are 1000+)
-steps="${STEPS:-600}"
+steps="${STEPS:-2600}"
 batch="${BATCH:-16}"                # planner windows and expert segments per step (paper: 80 + 80)
 lr="${LR:-1e-3}"
 seed="${SEED:-0}"
 variants="${VARIANTS:-token_ar_suffix block_ar_suffix block_ar_ngm}"
+parallel="${PARALLEL:-3}"           # 1: the variants one after another; otherwise all side by side
 data="${DATA:-$root/data/demos}"
 runs="${RUNS:-$root/runs/policy}"
-default_ckpt="$root/wayvla_core/wayvla_core/checkpoints/default"
+config="${CONFIG:-small}"           # model config (tiny: the shortened run of the tests)
+image_size="${IMAGE_SIZE:-224}"     # rendered demo camera size, px (the model resizes to its own)
+export_to="${EXPORT_TO:-$root/wayvla_core/wayvla_core/checkpoints/default}"  # where block_ar_ngm is bundled
 
 t0=$(date +%s)
 for task in pepper_banana pepper_swap shelf_placement; do
   # records only the seeds without a complete bag (an interrupted run picks up where it stopped)
-  wayvla-sim-demos --task "$task" --episodes "$episodes" --seed-start "$seed_start" --out "$data" --skip-existing
+  wayvla-sim-demos --task "$task" --episodes "$episodes" --seed-start "$seed_start" --out "$data" \
+    --image-size "$image_size" --skip-existing
 done
 wayvla-waypoints stats "$data"
 
@@ -37,22 +42,44 @@ sys.exit(0 if meta.get("step") == int(sys.argv[2]) else 1)
 PY
 }
 
-for variant in $variants; do
-  decoder="${variant%_*}"; conditioning="${variant##*_}"
-  out="$runs/$variant"
+train_variant() {  # train_variant VARIANT: train (or resume) one variant to $steps steps
+  local variant="$1" decoder="${1%_*}" conditioning="${1##*_}" out="$runs/$1"
   if finished "$out"; then
     echo "make policy: $variant already trained for $steps steps"
-    continue
+    return 0
   fi
-  resume=(); [ -f "$out/train_state.pt" ] && resume=(--resume)
+  local resume=(); [ -f "$out/train_state.pt" ] && resume=(--resume)
   echo "make policy: training $variant ($decoder + $conditioning, $steps steps, batch $batch+$batch, seed $seed)"
-  python -m wayvla_core.train --config small --data "$data" --out "$out" --decoder "$decoder" \
+  python -m wayvla_core.train --config "$config" --data "$data" --out "$out" --decoder "$decoder" \
     --conditioning "$conditioning" --steps "$steps" --batch-planner "$batch" --batch-expert "$batch" \
     --lr "$lr" --seed "$seed" --save-every 25 --val-every 100 --val-batches 4 --threads 1 "${resume[@]}"
-done
+}
+
+if [ "$parallel" = 1 ]; then
+  for variant in $variants; do train_variant "$variant"; done
+else
+  # side by side, one thread each (on 2 cores three 1-thread runs beat three 2-thread runs in turn)
+  mkdir -p "$runs"
+  pids=()
+  names=()
+  for variant in $variants; do
+    if finished "$runs/$variant"; then
+      echo "make policy: $variant already trained for $steps steps"
+      continue
+    fi
+    train_variant "$variant" > "$runs/$variant.log" 2>&1 &
+    pids+=("$!"); names+=("$variant")
+    echo "make policy: $variant training in the background (log: ${runs#"$root"/}/$variant.log)"
+  done
+  failed=0
+  for i in "${!pids[@]}"; do
+    wait "${pids[$i]}" || { failed=1; echo "make policy: ${names[$i]} failed:" >&2; tail -20 "$runs/${names[$i]}.log" >&2; }
+  done
+  [ "$failed" = 0 ] || { echo "make policy: a training run failed (logs in ${runs#"$root"/}/)" >&2; exit 1; }
+fi
 
 if finished "$runs/block_ar_ngm"; then
-  python - "$runs/block_ar_ngm" "$default_ckpt" "$root" "$seed_start" "$episodes" <<'PY'
+  python - "$runs/block_ar_ngm" "$export_to" "$root" "$seed_start" "$episodes" <<'PY'
 import json
 import sys
 from wayvla_core.checkpoint import load_checkpoint, save_checkpoint

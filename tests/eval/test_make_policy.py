@@ -1,0 +1,48 @@
+"""`make policy`'s script end to end in a shortened form (tiny config, one demo per task, two steps per variant):
+demos -> three side-by-side training runs with the same seed and steps -> the Block-AR + NGM export; a second
+run reuses everything; a failing variant fails the script loudly."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from wayvla_core.checkpoint import read_config
+
+ROOT = Path(__file__).resolve().parents[2]
+SCRIPT = ROOT / "bringup_scripts" / "make_policy.sh"
+VARIANTS = ("token_ar_suffix", "block_ar_suffix", "block_ar_ngm")
+
+
+def make_policy(tmp: Path, **env: str) -> subprocess.CompletedProcess:
+    e = dict(os.environ, CONFIG="tiny", EPISODES="1", STEPS="2", BATCH="2", IMAGE_SIZE="32",
+             DATA=str(tmp / "demos"), RUNS=str(tmp / "runs"), EXPORT_TO=str(tmp / "default"), **env)
+    return subprocess.run(["bash", str(SCRIPT)], env=e, capture_output=True, text=True, timeout=600,
+                          stdin=subprocess.DEVNULL)
+
+
+@pytest.mark.integration
+def test_make_policy_trains_three_variants_and_exports_the_default(tmp_path: Path) -> None:
+    r = make_policy(tmp_path)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert sorted(p.name for p in (tmp_path / "demos").iterdir() if not p.name.startswith(".")) == [
+        "pepper_banana_0100", "pepper_swap_0100", "shelf_placement_0100"]
+    metas = {v: read_config(tmp_path / "runs" / v)["metadata"] for v in VARIANTS}
+    assert {(m["decoder"], m["conditioning"]) for m in metas.values()} == {
+        ("token_ar", "suffix"), ("block_ar", "suffix"), ("block_ar", "ngm")}
+    assert {m["step"] for m in metas.values()} == {2} and len({m["data_seed"] for m in metas.values()}) == 1
+    cfg = read_config(tmp_path / "default")
+    assert cfg["dtype"] == "float16" and cfg["metadata"]["conditioning"] == "ngm"
+    assert cfg["metadata"]["demo_seeds"].startswith("100..100") and cfg["metadata"]["command"].startswith("wayvla-")
+    assert str(ROOT) + "/" not in json.dumps(cfg["metadata"])  # repository-relative: the bundle is committed
+    # everything is done already: kept, not redone
+    again = make_policy(tmp_path)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert again.stdout.count("already trained for 2 steps") == 3
+    # a variant that cannot train fails the whole command, naming it
+    bad = make_policy(tmp_path, VARIANTS="block_ar_ngm block_ar_bogus")
+    assert bad.returncode != 0 and "block_ar_bogus failed" in bad.stderr
