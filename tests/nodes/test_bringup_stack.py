@@ -31,8 +31,11 @@ def test_sim_stack_runs_the_task_and_stops_everything_on_ctrl_c(tmp_path: Path, 
         env = dict(os.environ, ROS_DOMAIN_ID=str(dom))
         args = [str(SCRIPT), "--logs", str(tmp_path), "--task", "pepper_swap", "--seed", "3", "--mode", "overlap",
                 "--sim-param", "image_size:=64"] + (["--colocated"] if colocated else [])
+        # Ctrl-C as a terminal delivers it: a suite started as a background job of a non-interactive shell
+        # inherits SIGINT ignored, and bash cannot trap a signal that was ignored when it started
         proc = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                start_new_session=True)
+                                start_new_session=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         try:
             deadline = time.monotonic() + 120
             exe_log = tmp_path / ("colocated.log" if colocated else "executor.log")
