@@ -14,7 +14,7 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 . "$root/bringup_scripts/env.sh"
 episodes="${EPISODES:-128}"         # per task (the paper: ~40); more layouts generalize better, 2 s each
 seed_start="${SEED_START:-100}"     # training seeds 100.. (the tasks' evaluation seeds are 1000+)
-steps="${STEPS:-2600}"
+steps="${STEPS:-2200}"
 batch="${BATCH:-16}"                # planner windows and expert segments per step (paper: 80 + 80)
 lr="${LR:-1e-3}"
 seed="${SEED:-0}"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -138,3 +139,16 @@ def test_a_complete_cache_entry_is_never_removed_under_a_reader(demo_dir: Path, 
     ep._build(P, (16, 16), None)  # as if our existence check ran just before the other process's rename
     assert (ep.dir / "in_use").exists()
     assert sorted(p.name for p in (tmp_path / "cache").iterdir() if p.name.startswith("pick")) == [ep.dir.name]
+
+
+def test_another_builders_in_progress_copy_is_not_taken_for_a_stale_version(demo_dir: Path, tmp_path: Path):
+    """A builder's clean-up of stale versions leaves alone the half-written copy of the same episode that a
+    concurrent process is building (removing it crashed that process's rename: side-by-side `make policy`)."""
+    ds = DemoDataset(demo_dir, image_size=16, cache_dir=tmp_path / "cache", progress=False)
+    ep = ds.episodes[0]
+    other = ep.dir.with_name(ep.dir.name + ".tmp999999")  # another process, meta.json written, not yet renamed
+    shutil.copytree(ep.dir, other)
+    shutil.rmtree(ep.dir)
+    ep._build(P, (16, 16), None)
+    assert other.is_dir() and (other / "meta.json").exists()
+    assert (ep.dir / "meta.json").exists()
