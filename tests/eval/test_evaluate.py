@@ -138,3 +138,17 @@ def test_bad_arguments_are_explained():
         main(["--checkpoint", "random-tiny", "--task", TASK, "--seeds", "51"])
     with pytest.raises(SystemExit, match="not a checkpoint directory"):
         main(["--checkpoint", "/nonexistent", "--task", TASK, "--seeds", "1"])
+
+
+def test_sub_goals_that_differ_by_seed_are_counted_over_the_episodes_that_have_them(capsys):
+    """shelf_placement picks two of its three blocks per seed: each block's sub-goals are reported out of the
+    episodes that ask for it (a summary keyed by the first episode's blocks crashed the whole evaluation)."""
+    assert main(["--checkpoint", "random-tiny", "--task", "shelf_placement", "--seeds", "6", "--step-budget", "2",
+                 "--workers", "1", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    s = rep["summary"]["shelf_placement"]
+    asked = [k for e in rep["episodes"] for k in e["stages"] if k.endswith(" grasped")]
+    assert len(set(asked)) == 3, asked  # these seeds do not all ask for the same two blocks
+    assert sum(s["stages_of"][k] for k in s["stages_of"] if k.endswith(" grasped")) == 2 * 6
+    assert all(s["stages"][k] <= s["stages_of"][k] for k in s["stages"])
+    assert set(s["closest_tcp_m_median"]) == {k.removesuffix(" grasped") for k in asked}

@@ -314,9 +314,14 @@ def summarize(results: list[dict]) -> dict:
     for t in dict.fromkeys(r["task"] for r in results):
         rs = [r for r in results if r["task"] == t]
         out[t] = success_summary(rs)
-        out[t]["stages"] = {k: sum(r["stages"][k] for r in rs) for k in rs[0]["stages"]}
-        out[t]["closest_tcp_m_median"] = {k: float(np.median([r["closest_tcp_m"][k] for r in rs]))
-                                          for k in rs[0]["closest_tcp_m"]}
+        # a task's sub-goals may differ by seed (shelf_placement picks its blocks): count each over the
+        # episodes that have it
+        keys = list(dict.fromkeys(k for r in rs for k in r["stages"]))
+        out[t]["stages"] = {k: sum(r["stages"][k] for r in rs if k in r["stages"]) for k in keys}
+        out[t]["stages_of"] = {k: sum(k in r["stages"] for r in rs) for k in keys}
+        objs = list(dict.fromkeys(k for r in rs for k in r["closest_tcp_m"]))
+        out[t]["closest_tcp_m_median"] = {k: float(np.median([r["closest_tcp_m"][k] for r in rs
+                                                              if k in r["closest_tcp_m"]])) for k in objs}
     wall = [r["wall_s"] / max(r["steps"], 1) for r in results]
     out["timing"] = {"wall_s_per_episode_median": float(np.median([r["wall_s"] for r in results])),
                      "wall_ms_per_step_median": 1000 * float(np.median(wall)),
@@ -335,8 +340,8 @@ def format_report(info: PolicyInfo, cfg: EvalConfig, results: list[dict], summar
         lines.append(f"{t}: success {s['successes']}/{s['episodes']} = {100 * s['success_rate']:.1f}% "
                      f"(95% CI {100 * lo:.0f}-{100 * hi:.0f}%), timeouts {s['failures'].get('timeout', 0)}; "
                      f"failures: {fails}")
-        n = s["episodes"]
-        lines.append(f"  {t} sub-goals reached: " + ", ".join(f"{k} {v}/{n}" for k, v in s["stages"].items())
+        reached = ", ".join(f"{k} {v}/{s['stages_of'][k]}" for k, v in s["stages"].items())
+        lines.append(f"  {t} sub-goals reached: {reached}"
                      + "; closest TCP (median): " + ", ".join(f"{k} {100 * v:.1f} cm"
                                                              for k, v in s["closest_tcp_m_median"].items()))
     ev = {k: sum(r[k] for r in results) for k in ("plans", "plans_rejected", "segments", "nan_actions",
