@@ -67,7 +67,9 @@ def test_plans_flow_commands_stream_and_phases_follow_the_protocol(tmp_path: Pat
     for _, m in rec.states:
         if m.phase == "moving":
             first_seen.setdefault(m.request_id, m.waypoint_index)
-    assert all(wi == 0 for wi in first_seen.values()), first_seen
+    # the plan moving in the first state we heard may have started before discovery matched our subscription
+    first_seen.pop(next(m.request_id for _, m in rec.states if m.phase == "moving"))
+    assert len(first_seen) >= 2 and all(wi == 0 for wi in first_seen.values()), first_seen
     phases = [m.phase for _, m in window]
     assert set(phases) <= {"moving", "waiting_plan", "waiting_expert", "holding"}
     if mode == "wait":
