@@ -23,7 +23,7 @@ policy: setup
 
 # Every benchmark script, one after another (each prints `name: value unit` lines).
 bench: setup
-	@$(ENV) && for b in bench/*.py; do echo "== $$b"; python $$b; done
+	@$(ENV) && for b in bench/[!_]*.py; do echo "== $$b"; python $$b; done
 
 # Regenerate the lock file from the current .venv.
 lock:

@@ -3,6 +3,7 @@ injected latency are carried on the plan; and the plain pieces (latency injectio
 
 from __future__ import annotations
 
+import itertools
 import time
 from pathlib import Path
 
@@ -49,11 +50,11 @@ def test_requests_during_a_decode_are_coalesced_to_the_newest_and_timings_are_re
     assert ids[0] == first_id and ids[-1] == first_id + 3 and ids == sorted(ids) and len(ids) < 4, ids
     got = seconds_from_stamp
     plans = [m for _, m in rec.plans]
-    for a, b in zip(plans, plans[1:], strict=False):
+    for a, b in itertools.pairwise(plans):
         assert got(b.decode_start) >= got(a.decode_end)  # one decode at a time
     # a request is decoded only if it was the newest when the worker took it (DDS may deliver one of the
     # three late on a loaded machine: it is then answered on its own, and the rest still coalesce)
-    for a, b in zip(plans[1:], plans[2:], strict=False):
+    for a, b in itertools.pairwise(plans[1:]):
         assert got(b.request_received) >= got(a.decode_start) - 0.05, (ids, a, b)
     first = plans[0]
     assert t_sent - 0.5 < got(first.request_received) <= got(first.decode_start) <= got(first.decode_end)

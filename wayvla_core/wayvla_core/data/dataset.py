@@ -106,8 +106,8 @@ class CachedEpisode:
                 "bag": str(self.bag.resolve()), "config": f"{hw}|{cameras}"}
         (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
         for old in self.dir.parent.glob(f"{self.bag.name}-*/meta.json"):  # stale versions (the bag changed)
-            if old.parent.name.startswith(self.dir.name) or ".tmp" in old.parent.name:
-                continue  # this very version (ours or a concurrent builder's), or a copy still being written
+            if old.parent == self.dir or ".tmp" in old.parent.name:
+                continue  # this very version (a concurrent builder's), or a copy still being written (ours too)
             try:
                 m = json.loads(old.read_text())
             except (OSError, ValueError):
