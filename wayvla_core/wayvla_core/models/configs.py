@@ -90,12 +90,13 @@ _VISION = {
 }
 _BACKBONE = {
     "tiny": _gemma(64, 2, 128, 2, 1, 32, OWN_VOCAB),
-    "small": _gemma(256, 4, 512, 4, 1, 64, OWN_VOCAB),  # GeGLU 2x: the prefill + block passes fit ~1 period
+    # GeGLU 1.75x: the prefill + block passes fit ~1 period, and the fp16 checkpoint stays under 8 MiB
+    "small": _gemma(256, 4, 448, 4, 1, 64, OWN_VOCAB),
     "pi05": _gemma(2048, 18, 16384, 8, 1, 256, 257152),  # Gemma-2B
 }
 _EXPERT = {
     "tiny": _gemma(32, 2, 64, 2, 1, 32, OWN_VOCAB),
-    "small": _gemma(128, 4, 512, 2, 1, 64, OWN_VOCAB),
+    "small": _gemma(128, 4, 384, 2, 1, 64, OWN_VOCAB),  # GeGLU 3x: 10 Euler steps inside one 33 ms period
     "pi05": _gemma(1024, 18, 4096, 8, 1, 256, 257152),  # Gemma-300M
 }
 _TEXT_LEN = {"tiny": 16, "small": 72, "pi05": 200}  # bytes for ours (the sim tasks say ~65), tokens for pi05
