@@ -5,7 +5,7 @@
 #
 #   bringup_scripts/make_policy.sh            # everything, with the settings below
 #   EPISODES=48 STEPS=1500 VARIANTS="block_ar_ngm" bringup_scripts/make_policy.sh
-#   PARALLEL=1 bringup_scripts/make_policy.sh   # the variants in turn instead of side by side
+#   PARALLEL=1 bringup_scripts/make_policy.sh   # tasks and variants in turn instead of side by side
 #
 # Every stage skips work that is already done (episodes on disk, finished training runs), and a
 # training run that was interrupted resumes from its last saved state.
@@ -19,7 +19,7 @@ batch="${BATCH:-16}"                # planner windows and expert segments per st
 lr="${LR:-1e-3}"
 seed="${SEED:-0}"
 variants="${VARIANTS:-token_ar_suffix block_ar_suffix block_ar_ngm}"
-parallel="${PARALLEL:-3}"           # 1: the variants one after another; otherwise all side by side
+parallel="${PARALLEL:-3}"           # 1: tasks and variants one after another; otherwise side by side
 data="${DATA:-$root/data/demos}"
 runs="${RUNS:-$root/runs/policy}"
 config="${CONFIG:-small}"           # model config (tiny: the shortened run of the tests)
@@ -27,11 +27,28 @@ image_size="${IMAGE_SIZE:-224}"     # rendered demo camera size, px (the model r
 export_to="${EXPORT_TO:-$root/wayvla_core/wayvla_core/checkpoints/default}"  # where block_ar_ngm is bundled
 
 t0=$(date +%s)
-for task in pepper_banana pepper_swap shelf_placement; do
-  # records only the seeds without a complete bag (an interrupted run picks up where it stopped)
-  wayvla-sim-demos --task "$task" --episodes "$episodes" --seed-start "$seed_start" --out "$data" \
+record_task() {  # record_task TASK: only the seeds without a complete bag (an interrupted run picks up there)
+  wayvla-sim-demos --task "$1" --episodes "$episodes" --seed-start "$seed_start" --out "$data" \
     --image-size "$image_size" --skip-existing
-done
+}
+tasks=(pepper_banana pepper_swap shelf_placement)
+if [ "$parallel" = 1 ]; then
+  for task in "${tasks[@]}"; do record_task "$task"; done
+else
+  # the three tasks side by side (one single-threaded MuJoCo sim each; 128 per task: ~6 min instead of ~16 on 2 cores)
+  mkdir -p "$runs"
+  pids=()
+  for task in "${tasks[@]}"; do
+    record_task "$task" > "$runs/demos_$task.log" 2>&1 &
+    pids+=("$!")
+    echo "make policy: recording $task demonstrations in the background (log: ${runs#"$root"/}/demos_$task.log)"
+  done
+  failed=0
+  for i in "${!pids[@]}"; do
+    wait "${pids[$i]}" || { failed=1; echo "make policy: recording ${tasks[$i]} failed:" >&2; tail -20 "$runs/demos_${tasks[$i]}.log" >&2; }
+  done
+  [ "$failed" = 0 ] || { echo "make policy: recording demonstrations failed (logs in ${runs#"$root"/}/)" >&2; exit 1; }
+fi
 wayvla-waypoints stats "$data"
 
 finished() {  # finished DIR: a checkpoint written at the last training step
