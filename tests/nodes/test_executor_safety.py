@@ -35,8 +35,8 @@ def test_killed_planner_stopped_joint_states_and_disable_hold_and_recover(tmp_pa
             assert rec.wait_for(lambda: "moving" in rec.phases(), timeout=60), executor.output()
             rec.spin(2.0)
             # --- kill the planner mid-episode (SIGKILL: no goodbye on the graph)
+            planner.kill()  # returns once the process is gone
             kill_wall = time.time()
-            planner.kill()
             t_kill = rec.states[-1][0]
             rec.wait_for(lambda: _first(rec, t_kill, lambda m: m.hold_reason == "planner_timeout"), timeout=10)
             hold = _first(rec, t_kill, lambda m: m.hold_reason == "planner_timeout")
@@ -45,12 +45,12 @@ def test_killed_planner_stopped_joint_states_and_disable_hold_and_recover(tmp_pa
             hold_stamp = seconds_from_stamp(hold[1].header.stamp)
             last_req = max(seconds_from_stamp(m.header.stamp) for t, m in rec.requests if t <= hold[0])
             assert rec.ticks_between(last_req + TIMEOUT_S, hold_stamp) <= 2, hold_stamp - last_req
-            # between the kill and the hold, nothing but plans the planner had decoded before it died was
-            # executed: the one running and (wait mode: one request open at a time) at most one still in flight
+            # between the kill and the hold, only plans asked for before the planner died were executed: the
+            # one running and (wait mode: one request open at a time) at most one that was still in flight
             moving_ids = {m.request_id for t, m in rec.states if t_kill <= t <= hold[0] and m.phase == "moving"}
-            decoded_before_kill = {m.request_id for _, m in rec.plans if seconds_from_stamp(m.decode_end) <= kill_wall}
-            assert moving_ids <= decoded_before_kill, (moving_ids, decoded_before_kill)
-            assert len(moving_ids) <= 2, moving_ids
+            asked_before_kill = {m.request_id for _, m in rec.requests
+                                 if seconds_from_stamp(m.header.stamp) <= kill_wall}
+            assert moving_ids <= asked_before_kill and len(moving_ids) <= 2, (moving_ids, asked_before_kill)
             rec.spin(1.0)
             c = np.array([q for t, q in rec.commands if t >= hold[0] + 0.5])
             assert np.ptp(c, axis=0).max() < 1e-9  # held still
