@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -152,3 +159,52 @@ def test_sub_goals_that_differ_by_seed_are_counted_over_the_episodes_that_have_t
     assert sum(s["stages_of"][k] for k in s["stages_of"] if k.endswith(" grasped")) == 2 * 6
     assert all(s["stages"][k] <= s["stages_of"][k] for k in s["stages"])
     assert set(s["closest_tcp_m_median"]) == {k.removesuffix(" grasped") for k in asked}
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    out.append(int(d.name))
+            except (OSError, IndexError, ValueError):
+                pass
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.integration
+def test_workers_end_when_the_evaluation_is_killed(tmp_path):
+    """A killed wayvla-eval (SIGKILL to the parent alone, as `kill` or a job runner does) leaves no worker
+    running episodes on the machine."""
+    proc = subprocess.Popen([sys.executable, "-m", "wayvla_sim_bridge.evaluate", "--checkpoint", "random-tiny",
+                             "--task", TASK, "--seeds", "20", "--workers", "2"], stdin=subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 120
+        while len(workers) < 2 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+            workers = [c for c in _children(proc.pid)
+                       if b"spawn_main" in (Path("/proc") / str(c) / "cmdline").read_bytes()]
+        assert len(workers) >= 2, "the evaluation never started its two workers"
+        time.sleep(3.0)  # the workers are loading the policy or running episodes
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        deadline = time.monotonic() + 15
+        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not any(_alive(w) for w in workers), "workers outlived the killed evaluation"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for w in filter(_alive, workers):  # a failed run must not leave them behind
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(w, signal.SIGKILL)

@@ -25,6 +25,7 @@ import json
 import math
 import os
 import sys
+import threading
 import time
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
@@ -257,10 +258,19 @@ class EpisodeRunner:
 _WORKER: EpisodeRunner | None = None
 
 
-def _init_worker(spec: str, decoder: str | None, cfg: EvalConfig, threads: int) -> None:
+def _exit_with_parent(parent: int, poll_s: float = 0.5) -> None:
+    """A worker whose evaluation was killed (SIGTERM/SIGKILL to it alone) ends too, instead of running on."""
+    while os.getppid() == parent:
+        time.sleep(poll_s)
+    os._exit(1)
+
+
+def _init_worker(spec: str, decoder: str | None, cfg: EvalConfig, threads: int, watch_parent: bool = False) -> None:
     global _WORKER
     import torch
 
+    if watch_parent:
+        threading.Thread(target=_exit_with_parent, args=(os.getppid(),), name="parent-watch", daemon=True).start()
     torch.set_num_threads(threads)
     planner, executor, _ = load_policy(spec, decoder)
     _WORKER = EpisodeRunner(planner, executor, cfg)
@@ -299,7 +309,7 @@ def evaluate(spec: str, episodes: list[tuple[str, int]], cfg: EvalConfig, worker
             bar.set_postfix(success=sum(r["success"] for r in results.values()))
     else:
         with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker,
-                                 initargs=(spec, decoder, cfg, 1)) as pool:
+                                 initargs=(spec, decoder, cfg, 1, True)) as pool:
             futs = {pool.submit(_run_one, t, s): i for i, (t, s) in enumerate(episodes)}
             for f in as_completed(futs):
                 results[futs[f]] = f.result()
