@@ -27,28 +27,33 @@ image_size="${IMAGE_SIZE:-224}"     # rendered demo camera size, px (the model r
 export_to="${EXPORT_TO:-$root/wayvla_core/wayvla_core/checkpoints/default}"  # where block_ar_ngm is bundled
 
 t0=$(date +%s)
+# in_turn_or_side_by_side WHAT FUNC ITEM...: FUNC ITEM for every item, one after another (PARALLEL=1) or all
+# in the background, each logged to $runs/<item>.log; a failing item fails the whole command, naming it
+in_turn_or_side_by_side() {
+  local what="$1" fn="$2" item i failed=0 pids=() items=()
+  shift 2
+  if [ "$parallel" = 1 ]; then
+    for item in "$@"; do "$fn" "$item"; done
+    return
+  fi
+  mkdir -p "$runs"
+  for item in "$@"; do
+    "$fn" "$item" > "$runs/$item.log" 2>&1 &
+    pids+=("$!"); items+=("$item")
+    echo "make policy: $what $item in the background (log: ${runs#"$root"/}/$item.log)"
+  done
+  for i in "${!pids[@]}"; do
+    wait "${pids[$i]}" || { failed=1; echo "make policy: ${items[$i]} failed:" >&2; tail -20 "$runs/${items[$i]}.log" >&2; }
+  done
+  [ "$failed" = 0 ] || { echo "make policy: $what failed (logs in ${runs#"$root"/}/)" >&2; exit 1; }
+}
+
 record_task() {  # record_task TASK: only the seeds without a complete bag (an interrupted run picks up there)
   wayvla-sim-demos --task "$1" --episodes "$episodes" --seed-start "$seed_start" --out "$data" \
     --image-size "$image_size" --skip-existing
 }
-tasks=(pepper_banana pepper_swap shelf_placement)
-if [ "$parallel" = 1 ]; then
-  for task in "${tasks[@]}"; do record_task "$task"; done
-else
-  # the three tasks side by side (one single-threaded MuJoCo sim each; 128 per task: ~6 min instead of ~16 on 2 cores)
-  mkdir -p "$runs"
-  pids=()
-  for task in "${tasks[@]}"; do
-    record_task "$task" > "$runs/demos_$task.log" 2>&1 &
-    pids+=("$!")
-    echo "make policy: recording $task demonstrations in the background (log: ${runs#"$root"/}/demos_$task.log)"
-  done
-  failed=0
-  for i in "${!pids[@]}"; do
-    wait "${pids[$i]}" || { failed=1; echo "make policy: recording ${tasks[$i]} failed:" >&2; tail -20 "$runs/demos_${tasks[$i]}.log" >&2; }
-  done
-  [ "$failed" = 0 ] || { echo "make policy: recording demonstrations failed (logs in ${runs#"$root"/}/)" >&2; exit 1; }
-fi
+# the three tasks side by side: one single-threaded MuJoCo sim each (128 per task: ~6 min instead of ~16 on 2 cores)
+in_turn_or_side_by_side "recording demonstrations of" record_task pepper_banana pepper_swap shelf_placement
 wayvla-waypoints stats "$data"
 
 finished() {  # finished DIR: a checkpoint written at the last training step
@@ -61,10 +66,6 @@ PY
 
 train_variant() {  # train_variant VARIANT: train (or resume) one variant to $steps steps
   local variant="$1" decoder="${1%_*}" conditioning="${1##*_}" out="$runs/$1"
-  if finished "$out"; then
-    echo "make policy: $variant already trained for $steps steps"
-    return 0
-  fi
   local resume=(); [ -f "$out/train_state.pt" ] && resume=(--resume)
   echo "make policy: training $variant ($decoder + $conditioning, $steps steps, batch $batch+$batch, seed $seed)"
   python -m wayvla_core.train --config "$config" --data "$data" --out "$out" --decoder "$decoder" \
@@ -72,28 +73,16 @@ train_variant() {  # train_variant VARIANT: train (or resume) one variant to $st
     --lr "$lr" --seed "$seed" --save-every 25 --val-every 100 --val-batches 4 --threads 1 "${resume[@]}"
 }
 
-if [ "$parallel" = 1 ]; then
-  for variant in $variants; do train_variant "$variant"; done
-else
-  # side by side, one thread each (on 2 cores three 1-thread runs beat three 2-thread runs in turn)
-  mkdir -p "$runs"
-  pids=()
-  names=()
-  for variant in $variants; do
-    if finished "$runs/$variant"; then
-      echo "make policy: $variant already trained for $steps steps"
-      continue
-    fi
-    train_variant "$variant" > "$runs/$variant.log" 2>&1 &
-    pids+=("$!"); names+=("$variant")
-    echo "make policy: $variant training in the background (log: ${runs#"$root"/}/$variant.log)"
-  done
-  failed=0
-  for i in "${!pids[@]}"; do
-    wait "${pids[$i]}" || { failed=1; echo "make policy: ${names[$i]} failed:" >&2; tail -20 "$runs/${names[$i]}.log" >&2; }
-  done
-  [ "$failed" = 0 ] || { echo "make policy: a training run failed (logs in ${runs#"$root"/}/)" >&2; exit 1; }
-fi
+to_train=()
+for variant in $variants; do
+  if finished "$runs/$variant"; then
+    echo "make policy: $variant already trained for $steps steps"
+  else
+    to_train+=("$variant")
+  fi
+done
+# side by side, one thread each (on 2 cores three 1-thread runs beat three 2-thread runs in turn)
+in_turn_or_side_by_side "training" train_variant "${to_train[@]}"
 
 if finished "$runs/block_ar_ngm"; then
   python - "$runs/block_ar_ngm" "$export_to" "$root" "$seed_start" "$episodes" <<'PY'
