@@ -77,8 +77,6 @@ PARAMS = [
     Param("trajectory_include_grippers", False, "include the gripper joints in the JointTrajectory"),
     Param("seed", 0, "seed of a random-init model and of the sampled delays", min=0),
     Param("torch_threads", 1, "torch CPU threads for the expert", min=1, max=64),
-    Param("gil_switch_interval_s", 5e-5, "Python thread switch interval of this process (the control loop's "
-          "threads wait at most this long for the GIL while the expert computes), s", min=1e-6, max=0.1),
 ]
 
 
@@ -103,12 +101,10 @@ class ExecutorNode(Node):
         self.ctl = Controller(cfg, limits, plan_limits, self._submit_expert)
         self.prefix_for = None  # co-located mode: (request_id, state) -> the planner's prefix of that plan
         self._lock = threading.Lock()
-        # GIL hand-off: each executor wake-up (timer, joint state, image) takes the GIL several times, and while
-        # the expert computes on its worker every take waits up to the switch interval. With the `small` expert
-        # on 2 cores (bench/control_loop.py, side by side): 1 ms (5 ms is CPython's default) lost 12 % of the
-        # ticks, p99 jitter 115 ms; 50 us lost none, p99 15 ms. (SCHED_FIFO for the control threads was tried
-        # and made jitter far worse: an RT thread waiting for the GIL held by the normal-priority worker.)
-        sys.setswitchinterval(p["gil_switch_interval_s"])
+        # GIL hand-off: with the expert computing on its worker, the control thread gets the GIL within
+        # 1 ms instead of CPython's default 5 ms switch interval. (SCHED_FIFO for the control threads was
+        # tried and made jitter far worse: an RT thread waiting for the GIL held by the normal-priority worker.)
+        sys.setswitchinterval(0.001)
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="expert")
         self._images: dict[str, Image] = {}
         self.instruction = ""
