@@ -41,10 +41,13 @@ def test_killed_planner_stopped_joint_states_and_disable_hold_and_recover(tmp_pa
             rec.wait_for(lambda: _first(rec, t_kill, lambda m: m.hold_reason == "planner_timeout"), timeout=10)
             hold = _first(rec, t_kill, lambda m: m.hold_reason == "planner_timeout")
             assert hold is not None, executor.output()[-2000:]
-            # the hold starts within 2 ticks of the planner timeout of the last request (executor clock)
+            # within 2 ticks of the planner timeout of the last request (executor clock) the executor holds: for
+            # the timeout, or for a reason that outranks it and masks it meanwhile (stale joint states)
             hold_stamp = seconds_from_stamp(hold[1].header.stamp)
             last_req = max(seconds_from_stamp(m.header.stamp) for t, m in rec.requests if t <= hold[0])
-            assert rec.ticks_between(last_req + TIMEOUT_S, hold_stamp) <= 2, hold_stamp - last_req
+            not_holding = [m for _, m in rec.states if m.phase != "holding"
+                           and last_req + TIMEOUT_S < seconds_from_stamp(m.header.stamp) < hold_stamp]
+            assert len(not_holding) <= 2, (hold_stamp - last_req, [m.phase for m in not_holding][:5])
             # between the kill and the hold, only plans asked for before the planner died were executed: the
             # one running and (wait mode: one request open at a time) at most one that was still in flight
             moving_ids = {m.request_id for t, m in rec.states if t_kill <= t <= hold[0] and m.phase == "moving"}
