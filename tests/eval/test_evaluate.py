@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 
+from tests.ros_helpers import child_pids
 from wayvla_sim_bridge.evaluate import EpisodeRunner, EvalConfig, load_policy, main
 
 torch.set_num_threads(1)
@@ -161,18 +162,6 @@ def test_sub_goals_that_differ_by_seed_are_counted_over_the_episodes_that_have_t
     assert set(s["closest_tcp_m_median"]) == {k.removesuffix(" grasped") for k in asked}
 
 
-def _children(pid: int) -> list[int]:
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
-                    out.append(int(d.name))
-            except (OSError, IndexError, ValueError):
-                pass
-    return out
-
-
 def _alive(pid: int) -> bool:
     try:
         return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
@@ -192,7 +181,7 @@ def test_workers_end_when_the_evaluation_is_killed(tmp_path):
         deadline = time.monotonic() + 120
         while len(workers) < 2 and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.2)
-            workers = [c for c in _children(proc.pid)
+            workers = [c for c in child_pids(proc.pid)
                        if b"spawn_main" in (Path("/proc") / str(c) / "cmdline").read_bytes()]
         assert len(workers) >= 2, "the evaluation never started its two workers"
         time.sleep(3.0)  # the workers are loading the policy or running episodes

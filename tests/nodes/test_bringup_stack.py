@@ -11,15 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from tests.ros_helpers import ROOT
+from tests.ros_helpers import ROOT, child_pids
 
 SCRIPT = ROOT / "bringup_scripts" / "sim_stack.sh"
-
-
-def _children(pid: int) -> set[int]:
-    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True).stdout
-    kids = {int(p) for p in out.split()}
-    return kids | {g for k in kids for g in _children(k)}
 
 
 @pytest.mark.integration
@@ -44,7 +38,7 @@ def test_sim_stack_runs_the_task_and_stops_everything_on_ctrl_c(tmp_path: Path, 
                     break
                 time.sleep(0.5)
             assert proc.poll() is None, proc.stdout.read()
-            kids = _children(proc.pid)
+            kids = child_pids(proc.pid, recursive=True)
             assert len(kids) >= (2 if colocated else 3)
             proc.send_signal(signal.SIGINT)
             out, _ = proc.communicate(timeout=30)
