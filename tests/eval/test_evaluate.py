@@ -78,6 +78,34 @@ def test_receding_horizon_and_endpoint_erasure(policy):
         np.testing.assert_allclose(wp.q, state[:14])
 
 
+@pytest.mark.parametrize("task", ["pepper_banana", "pepper_swap", "shelf_placement"])
+def test_the_oracle_plan_executed_by_interpolation_solves_the_task(policy, task):
+    # Perfect plans (the scripted expert's waypoints) through the executor's controller, ruckig smoother and
+    # plan validation, with each segment a straight line to its waypoint: the execution path itself must be able
+    # to solve every task. (With the old smoother, which lagged the action stream by up to 0.15 rad, this failed.)
+    planner, executor, _ = policy
+    runner = EpisodeRunner(planner, executor, EvalConfig(planner="scripted", executor="interpolate"))
+    calls = recording(executor)
+    try:
+        r = runner.run(task, 1000)
+    finally:
+        del executor.actions
+    assert r["success"] and r["failure"] is None, (r["stages"], r["closest_tcp_m"], r["holds"])
+    assert calls == [] and r["plans_rejected"] == 0 and r["holds"] == 0  # no expert, no hold, every plan valid
+    assert r["commands_out_of_limits"] == 0 and r["max_command_step_ratio"] <= 1.01
+    assert r["mean_backbone_passes"] == 0.0 and r["waypoints"] >= 30
+
+
+def test_the_ablations_are_named_in_the_report(capsys):
+    assert main(["--checkpoint", "random-tiny", "--task", TASK, "--seeds", "1", "--workers", "1", "--step-budget", "20",
+                 "--planner", "scripted", "--executor", "interpolate"]) == 0
+    assert "planner=scripted, executor=interpolate" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="planner must be one of"):
+        EvalConfig(planner="oracle")
+    with pytest.raises(ValueError, match="executor must be one of"):
+        EvalConfig(executor="linear")
+
+
 def test_failure_kinds(policy):
     planner, executor, _ = policy
     runner = EpisodeRunner(planner, executor, EvalConfig(step_budget=40))

@@ -44,6 +44,7 @@ class ControllerConfig:
     dt: float = 1.0 / 30.0
     replan_mode: str = "wait"
     lookahead_ticks: int = 0  # 0 = off
+    smoother_lead_ticks: int = 3  # ruckig is steered to the action this many ticks ahead, to arrive there at rest
     stale_joint_state_s: float = 0.1
     planner_timeout_s: float = 5.0
     resync_threshold: float = 0.3  # rad (or m): measured state this far from the command = robot moved elsewhere
@@ -55,6 +56,8 @@ class ControllerConfig:
             raise ValueError(f"replan_mode {self.replan_mode!r} is unknown; use one of {REPLAN_MODES}")
         if self.lookahead_ticks < 0:
             raise ValueError(f"lookahead_ticks must be >= 0, got {self.lookahead_ticks}")
+        if not 0 <= self.smoother_lead_ticks <= 16:
+            raise ValueError(f"smoother_lead_ticks must be in 0..16, got {self.smoother_lead_ticks}")
 
 
 @dataclass
@@ -102,10 +105,11 @@ class TickOutput:
 class _Segment:
     request_id: int
     index: int
-    actions: np.ndarray  # (d, action_dim)
+    actions: np.ndarray  # (d, action_dim): streamed one per tick
     latency_ms: float
     lookahead: bool
     tick: int = 0
+    horizon: np.ndarray | None = None  # (D, action_dim): all the expert's actions, for the smoother's lead target
 
 
 class Controller:
@@ -242,12 +246,13 @@ class Controller:
             return self._out(self.smoother.hold(), request)
 
         seg = self.segment
-        target = seg.actions[seg.tick]
-        prev = seg.actions[seg.tick - 1] if seg.tick > 0 else None
-        nxt = seg.actions[seg.tick + 1] if seg.tick + 1 < len(seg.actions) else None
-        tv = (nxt - target) / self.cfg.dt if nxt is not None else (target - prev) / self.cfg.dt if prev is not None \
-            else np.zeros_like(target)
-        command = self.smoother.step(target, tv)
+        # The smoother goes for the expert's action a few ticks ahead, to arrive there at rest (ruckig's position
+        # interface, zero target velocity): it follows the stream closely, filters the expert's tick-to-tick
+        # noise and never overshoots it. Aiming at the current action with the stream's velocity instead looks
+        # one tick ahead only: a target too close for that velocity makes ruckig back up first, and the
+        # commands moved the wrong way and lagged the stream by ~0.15 rad (tests/nodes/test_smoothing.py).
+        ahead = seg.horizon if seg.horizon is not None else seg.actions
+        command = self.smoother.step(ahead[min(seg.tick + self.cfg.smoother_lead_ticks, len(ahead) - 1)])
         seg.tick += 1
         st.phase, st.request_id, st.waypoint_index = MOVING, seg.request_id, seg.index
         st.segment_tick, st.expert_latency_ms, st.lookahead = seg.tick, seg.latency_ms, seg.lookahead
@@ -374,7 +379,8 @@ class Controller:
                              f"{job.index} of plan {job.request_id}; not sent")
             self._drop_plan()
             return
-        self.segment = _Segment(job.request_id, job.index, acts[:d].copy(), float(res.latency_ms), job.lookahead)
+        self.segment = _Segment(job.request_id, job.index, acts[:d].copy(), float(res.latency_ms), job.lookahead,
+                                horizon=acts.copy() if np.all(np.isfinite(acts)) else acts[:d].copy())
 
     def _drop_plan(self) -> None:
         self.plan, self.segment, self.job, self.future = None, None, None, None

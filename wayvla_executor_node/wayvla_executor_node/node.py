@@ -60,6 +60,8 @@ PARAMS = [
     Param("replan_mode", "wait", "receding-horizon replanning mode", choices=("wait", "overlap")),
     Param("lookahead_ticks", 0, "start the next segment's expert this many ticks before the segment ends; 0 = off",
           min=0, max=32),
+    Param("smoother_lead_ticks", 3, "ruckig is steered to the expert's action this many ticks ahead (arriving at "
+          "rest): larger follows a fast stream more closely, 0 = the current action", min=0, max=16),
     Param("stale_joint_state_s", 0.1, "joint states older than this make the executor hold", min=0.001, max=10.0),
     Param("planner_timeout_s", 5.0, "no plan this long after a request makes the executor hold",
           min=0.01, max=600.0),
@@ -93,6 +95,7 @@ class ExecutorNode(Node):
                                       p["seed"] + 1)
         self.dt = 1.0 / p["control_rate_hz"]
         cfg = ControllerConfig(dt=self.dt, replan_mode=p["replan_mode"], lookahead_ticks=p["lookahead_ticks"],
+                               smoother_lead_ticks=p["smoother_lead_ticks"],
                                stale_joint_state_s=p["stale_joint_state_s"], planner_timeout_s=p["planner_timeout_s"],
                                resync_threshold=p["resync_threshold"])
         n = self.profile.n_config

@@ -10,6 +10,12 @@ once the current plan has been executed (``--replan plan``); ``--replan receding
 segment (the robot protocol). Each segment starts from the measured state; its first d_i actions are streamed one
 per tick. ``--erase-endpoint`` sets q̃_i := s_i for every segment (for U).
 
+Ablations that tell which half of the policy fails: ``--planner scripted`` replaces the planner by the oracle
+plan (the waypoints extracted, as for training, from the scripted expert's trajectory for the episode's seed,
+served M at a time in order); ``--executor interpolate`` replaces the expert by linear interpolation from s_i
+to q_i over d_i steps with the waypoint's gripper (what a waypoint means without the expert's refinement).
+Both together execute the oracle plan by interpolation (a check of the waypoints and of the controller).
+
 Each episode also records which of the task's sub-goals it reached (``<obj> grasped``, ``<obj> at target``) and how
 close a TCP came to each object, so an unsuccessful policy shows where it stops.
 
@@ -41,6 +47,8 @@ from wayvla_executor_node.controller import Controller, ControllerConfig, Expert
 from wayvla_executor_node.validation import PlanLimits
 
 REPLAN = ("plan", "receding")
+PLANNERS = ("policy", "scripted")  # the checkpoint's planner, or the oracle plan of the scripted expert
+EXECUTORS = ("policy", "interpolate")  # the checkpoint's expert, or linear interpolation to the waypoint
 RETRY_S = 1.0  # a rejected plan is asked for again after this much sim time (arms held meanwhile)
 PREFIX_STATE_TOLERANCE = 1e-3  # as the co-located node: reuse the planner's prefix for the plan's first segment
 PATH = "in-process policy objects + executor controller/smoother/validation, synchronous in sim time"
@@ -91,12 +99,43 @@ class EvalConfig:
     erase_endpoint: bool = False
     step_budget: int | None = None  # None = the task's
     image_size: int = 224  # rendered camera size (the demonstrations' size); the policy resizes
+    planner: str = "policy"  # PLANNERS
+    executor: str = "policy"  # EXECUTORS
 
     def __post_init__(self) -> None:
         if self.replan not in REPLAN:
             raise ValueError(f"replan must be one of {REPLAN}, got {self.replan!r}")
+        if self.planner not in PLANNERS:
+            raise ValueError(f"planner must be one of {PLANNERS}, got {self.planner!r}")
+        if self.executor not in EXECUTORS:
+            raise ValueError(f"executor must be one of {EXECUTORS}, got {self.executor!r}")
         if self.step_budget is not None and self.step_budget < 1:
             raise ValueError(f"step_budget must be >= 1, got {self.step_budget}")
+
+
+def interpolate_actions(state: np.ndarray, waypoint, horizon: int, profile) -> np.ndarray:
+    """(horizon, action_dim): linear from the state's configuration to q_i over d_i steps, then held; the
+    waypoint's gripper throughout (the expert's action format, robot units)."""
+    n = profile.n_config
+    q0 = np.asarray(state, dtype=np.float64)[:n]
+    frac = np.minimum(1.0, np.arange(1, horizon + 1) / max(int(waypoint.duration), 1))[:, None]
+    q = q0 + frac * (np.asarray(waypoint.q, dtype=np.float64) - q0)
+    g = np.broadcast_to(profile.gripper_widths(waypoint.gripper_closed), (horizon, profile.n_gripper))
+    return np.concatenate([q, g], axis=1)
+
+
+def oracle_waypoints(sim, task: str, profile) -> list:
+    """The waypoints of the scripted expert's trajectory from the sim's current (just reset) state, extracted
+    as the training data's are (wayvla_core.data.windows): the plan a perfect planner would decode."""
+    from wayvla_core.waypoints import waypoints_from_episode
+    from wayvla_sim_bridge.scripted import ScriptedExpert
+
+    n = profile.n_config
+    cmds = np.asarray(list(ScriptedExpert(sim, task)), dtype=np.float64)  # plans from the initial poses only
+    traj = np.concatenate([sim.joint_positions()[None, :n], cmds[:, :n]])
+    closed = profile.gripper_closed(cmds[:, n:])
+    grip = np.concatenate([closed[:1], closed])
+    return waypoints_from_episode(traj, grip, profile.eta, profile.max_duration)
 
 
 class EpisodeRunner:
@@ -130,7 +169,10 @@ class EpisodeRunner:
                     and np.max(np.abs(pp[1].state - job.state)) <= PREFIX_STATE_TOLERANCE:
                 kw["prefix"], state = pp[1], pp[1].state
                 self.counts["prefix_reused"] += 1
-            acts = self.executor.actions(self._observation(job.state), self.instruction, state, wp, **kw)
+            if self.cfg.executor == "interpolate":
+                acts = interpolate_actions(job.state, wp, self.executor.horizon, self.profile)
+            else:
+                acts = self.executor.actions(self._observation(job.state), self.instruction, state, wp, **kw)
             if not np.all(np.isfinite(acts[: wp.duration])):
                 self.counts["nan_actions"] += 1
             self.counts["segments"] += 1
@@ -145,7 +187,12 @@ class EpisodeRunner:
     def _deliver(self, ctl: Controller, rid: int) -> bool:
         """Decode a plan from the current observation and hand it to the controller; False if it was rejected."""
         t0 = time.perf_counter()
-        plan: Plan = self.planner.plan(self._observation(self.sim.joint_positions()))
+        if self.cfg.planner == "scripted":
+            m = self.profile.max_blocks
+            wps, self._oracle = self._oracle[:m], self._oracle[m:]
+            plan = Plan(wps, ends=not self._oracle, decoder="scripted", backbone_passes=0)
+        else:
+            plan = self.planner.plan(self._observation(self.sim.joint_positions()))
         self.policy_s += time.perf_counter() - t0
         self.counts["plans"] += 1
         self.counts["waypoints"] += len(plan.waypoints)
@@ -161,7 +208,7 @@ class EpisodeRunner:
             if len(self.errors) < 5:
                 self.errors.append(f"plan rejected: {reason}")
             return False
-        lp = self.planner.last_prefix
+        lp = self.planner.last_prefix if self.cfg.planner == "policy" else None
         self._plan_prefix = (rid, lp) if lp is not None else None
         return True
 
@@ -172,6 +219,7 @@ class EpisodeRunner:
         sim, cfg = self.sim, self.cfg
         t_start = time.perf_counter()
         self.instruction = sim.reset(task, seed)
+        self._oracle = oracle_waypoints(sim, task, self.profile) if cfg.planner == "scripted" else []
         budget = cfg.step_budget or sim.task.step_budget
         self.executor.generator.manual_seed(int(seed))  # the same flow noise for intact and erased runs of a seed
         self.counts = dict(plans=0, plans_rejected=0, waypoints=0, segments=0, prefix_reused=0, nan_actions=0,
@@ -341,7 +389,8 @@ def summarize(results: list[dict]) -> dict:
 
 def format_report(info: PolicyInfo, cfg: EvalConfig, results: list[dict], summary: dict) -> str:
     lines = [f"wayvla-eval: {info.spec} ({info.config}, {info.conditioning} conditioning, {info.decoder})",
-             f"path: {PATH}; replan={cfg.replan}" + ("; endpoint erased (q~ := s)" if cfg.erase_endpoint else "")]
+             f"path: {PATH}; replan={cfg.replan}" + ("; endpoint erased (q~ := s)" if cfg.erase_endpoint else "")
+             + f"; planner={cfg.planner}, executor={cfg.executor}"]
     for t, s in summary.items():
         if t in ("all", "timing"):
             continue
@@ -387,12 +436,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--erase-endpoint", action="store_true", help="q~_i := s_i for every segment (for U)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the text report")
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON report to this file")
+    ap.add_argument("--planner", default="policy", choices=PLANNERS,
+                    help="scripted: the oracle plan from the scripted expert's trajectory (ablation)")
+    ap.add_argument("--executor", default="policy", choices=EXECUTORS,
+                    help="interpolate: linear interpolation to each waypoint instead of the expert (ablation)")
     add_common_args(ap)
     a = ap.parse_args(argv)
     from wayvla_sim_bridge.tasks import TASKS
 
     tasks = list(TASKS) if a.task == ["all"] else a.task
-    cfg = EvalConfig(a.replan, a.erase_endpoint, a.step_budget, a.image_size)
+    cfg = EvalConfig(a.replan, a.erase_endpoint, a.step_budget, a.image_size, a.planner, a.executor)
     episodes = episode_list(tasks, a.seeds)
     _, _, info = load_policy(a.checkpoint, a.decoder)  # fails fast on a bad checkpoint, before any worker starts
     results = evaluate(a.checkpoint, episodes, cfg, a.workers, a.decoder)
