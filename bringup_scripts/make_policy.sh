@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # make policy: scripted sim demonstrations -> waypoint extraction (inside the dataset) -> training of the
 # `small` config (CONFIG=...) in the paper's three variants with the same data, initialization, seed and steps ->
-# the Block-AR + NGM checkpoint exported as the bundled default (fp16 safetensors).
+# the bundled default: the Block-AR + NGM run trained on (DEFAULT_STEPS more steps, on DEFAULT_EPISODES demos
+# per task: the first EPISODES and more), exported as fp16 safetensors. DEFAULT_STEPS=0 exports the variant as is.
 #
 #   bringup_scripts/make_policy.sh            # everything, with the settings below
 #   EPISODES=48 STEPS=1500 VARIANTS="block_ar_ngm" bringup_scripts/make_policy.sh
@@ -25,6 +26,10 @@ runs="${RUNS:-$root/runs/policy}"
 config="${CONFIG:-small}"           # model config (tiny: the shortened run of the tests)
 image_size="${IMAGE_SIZE:-224}"     # rendered demo camera size, px (the model resizes to its own)
 export_to="${EXPORT_TO:-$root/wayvla_core/wayvla_core/checkpoints/default}"  # where block_ar_ngm is bundled
+default_episodes="${DEFAULT_EPISODES:-256}"  # per task, for the default's further training (the first EPISODES + more)
+default_steps="${DEFAULT_STEPS:-3000}"       # further steps of block_ar_ngm for the bundled default; 0 = none
+default_lr="${DEFAULT_LR:-5e-4}"
+default_data="${DEFAULT_DATA:-$root/data/demos$default_episodes}"
 
 t0=$(date +%s)
 # in_turn_or_side_by_side WHAT FUNC ITEM...: FUNC ITEM for every item, one after another (PARALLEL=1) or all
@@ -56,13 +61,14 @@ record_task() {  # record_task TASK: only the seeds without a complete bag (an i
 in_turn_or_side_by_side "recording demonstrations of" record_task pepper_banana pepper_swap shelf_placement
 wayvla-waypoints stats "$data"
 
-finished() {  # finished DIR: a checkpoint written at the last training step
-  [ -f "$1/config.json" ] && python - "$1" "$steps" <<'PY'
+finished_at() {  # finished_at DIR STEPS: a checkpoint written at training step STEPS
+  [ -f "$1/config.json" ] && python - "$1" "$2" <<'PY'
 import json, sys
 meta = json.load(open(f"{sys.argv[1]}/config.json")).get("metadata", {})
 sys.exit(0 if meta.get("step") == int(sys.argv[2]) else 1)
 PY
 }
+finished() { finished_at "$1" "$steps"; }  # finished DIR: trained to the variants' $steps
 
 train_variant() {  # train_variant VARIANT: train (or resume) one variant to $steps steps
   local variant="$1" decoder="${1%_*}" conditioning="${1##*_}" out="$runs/$1"
@@ -84,24 +90,54 @@ done
 # side by side, one thread each (on 2 cores three 1-thread runs beat three 2-thread runs in turn)
 in_turn_or_side_by_side "training" train_variant "${to_train[@]}"
 
-if finished "$runs/block_ar_ngm"; then
-  python - "$runs/block_ar_ngm" "$export_to" "$root" "$seed_start" "$episodes" <<'PY'
+# The bundled default: block_ar_ngm trained further on more layouts (the comparison of the three variants above
+# stays at the same data and steps). Its demos: links to the first EPISODES per task, then the rest recorded.
+export_from="$runs/block_ar_ngm"
+if [ "$default_steps" -gt 0 ] && finished "$runs/block_ar_ngm"; then
+  mkdir -p "$default_data"
+  for bag in "$data"/*/; do
+    bag="${bag%/}"
+    [ -f "$bag/metadata.yaml" ] && [ ! -e "$default_data/$(basename "$bag")" ] && ln -s "$(realpath "$bag")" "$default_data/"
+  done
+  record_default() {
+    wayvla-sim-demos --task "$1" --episodes "$default_episodes" --seed-start "$seed_start" --out "$default_data" \
+      --image-size "$image_size" --skip-existing
+  }
+  in_turn_or_side_by_side "recording the default's demonstrations of" record_default pepper_banana pepper_swap shelf_placement
+  export_from="$runs/block_ar_ngm_default"
+  if finished_at "$export_from" "$default_steps"; then
+    echo "make policy: block_ar_ngm_default already trained for $default_steps steps"
+  else
+    resume=(); [ -f "$export_from/train_state.pt" ] && resume=(--resume)
+    echo "make policy: training the default (block_ar_ngm + $default_steps steps on $default_episodes demos per task)"
+    python -m wayvla_core.train --config "$config" --data "$default_data" --out "$export_from" --init "$runs/block_ar_ngm" \
+      --decoder block_ar --conditioning ngm --steps "$default_steps" --batch-planner "$batch" --batch-expert "$batch" \
+      --lr "$default_lr" --seed "$seed" --save-every 25 --val-every 100 --val-batches 4 "${resume[@]}"
+  fi
+fi
+
+if finished_at "$export_from" "$([ "$export_from" = "$runs/block_ar_ngm" ] && echo "$steps" || echo "$default_steps")"; then
+  python - "$export_from" "$export_to" "$root" "$seed_start" "$episodes" "$default_episodes" "$default_steps" "$steps" <<'PY'
 import json
 import sys
 from wayvla_core.checkpoint import load_checkpoint, save_checkpoint
-src, dst, root, seed_start, episodes = sys.argv[1:6]
+src, dst, root, seed_start, episodes, default_episodes, default_steps, steps = sys.argv[1:9]
 model = load_checkpoint(src)
+further = src.rstrip("/").endswith("_default")
+n = int(default_episodes) if further else int(episodes)
 meta = dict(model.checkpoint_metadata, exported_from=src, exported_by="make policy",
-            demo_seeds=f"{seed_start}..{int(seed_start) + int(episodes) - 1} per task (wayvla-sim-demos)")
+            demo_seeds=f"{seed_start}..{int(seed_start) + n - 1} per task (wayvla-sim-demos)")
+if further:
+    meta["trained_from"] = f"block_ar_ngm after {steps} steps on {episodes} demos per task, then {default_steps} steps"
 cmd = meta.get("command", "").split()
 if cmd and cmd[0].endswith("train.py"):
     meta["command"] = " ".join(["wayvla-train", *cmd[1:]])
 # paths relative to the repository: the checkpoint is committed and must not name this machine
 meta = json.loads(json.dumps(meta).replace(root.rstrip("/") + "/", ""))
 save_checkpoint(dst, model, fp16=True, metadata=meta)
-print(f"make policy: bundled default checkpoint written to {dst} (fp16)")
+print(f"make policy: bundled default checkpoint written to {dst} (fp16, from {src})")
 PY
 else
-  echo "make policy: $runs/block_ar_ngm is not trained to $steps steps; the bundled default is unchanged"
+  echo "make policy: $export_from is not fully trained; the bundled default is unchanged"
 fi
 echo "make policy: done in $(( ($(date +%s) - t0) / 60 )) min"

@@ -1,6 +1,6 @@
 """`make policy`'s script end to end in a shortened form (tiny config, one demo per task, two steps per variant):
-demos -> three side-by-side training runs with the same seed and steps -> the Block-AR + NGM export; a second
-run reuses everything; a failing variant fails the script loudly."""
+demos -> three side-by-side training runs with the same seed and steps -> the default's further training on more
+demos -> the Block-AR + NGM export; a second run reuses everything; a failing variant fails the script loudly."""
 
 from __future__ import annotations
 
@@ -20,7 +20,8 @@ VARIANTS = ("token_ar_suffix", "block_ar_suffix", "block_ar_ngm")
 
 def make_policy(tmp: Path, **env: str) -> subprocess.CompletedProcess:
     e = dict(os.environ, CONFIG="tiny", EPISODES="1", STEPS="2", BATCH="2", IMAGE_SIZE="32",
-             DATA=str(tmp / "demos"), RUNS=str(tmp / "runs"), EXPORT_TO=str(tmp / "default"), **env)
+             DATA=str(tmp / "demos"), RUNS=str(tmp / "runs"), EXPORT_TO=str(tmp / "default"),
+             DEFAULT_EPISODES="2", DEFAULT_STEPS="3", DEFAULT_DATA=str(tmp / "demos2"), **env)
     return subprocess.run(["bash", str(SCRIPT)], env=e, capture_output=True, text=True, timeout=600,
                           stdin=subprocess.DEVNULL)
 
@@ -35,14 +36,21 @@ def test_make_policy_trains_three_variants_and_exports_the_default(tmp_path: Pat
     assert {(m["decoder"], m["conditioning"]) for m in metas.values()} == {
         ("token_ar", "suffix"), ("block_ar", "suffix"), ("block_ar", "ngm")}
     assert {m["step"] for m in metas.values()} == {2} and len({m["data_seed"] for m in metas.values()}) == 1
+    # the default: block_ar_ngm trained 3 steps further on 2 demos per task (the first one linked, one more recorded)
+    demos2 = sorted(p.name for p in (tmp_path / "demos2").iterdir() if not p.name.startswith("."))
+    assert demos2 == [f"{t}_{s:04d}" for t in ("pepper_banana", "pepper_swap", "shelf_placement") for s in (100, 101)]
+    assert (tmp_path / "demos2" / "pepper_banana_0100").is_symlink()
     cfg = read_config(tmp_path / "default")
-    assert cfg["dtype"] == "float16" and cfg["metadata"]["conditioning"] == "ngm"
-    assert cfg["metadata"]["demo_seeds"].startswith("100..100") and cfg["metadata"]["command"].startswith("wayvla-")
+    assert cfg["dtype"] == "float16" and cfg["metadata"]["conditioning"] == "ngm" and cfg["metadata"]["step"] == 3
+    assert cfg["metadata"]["trained_from"].startswith("block_ar_ngm after 2 steps on 1 demos per task")
+    assert "--init" in cfg["metadata"]["command"] and "block_ar_ngm_default" in cfg["metadata"]["exported_from"]
+    assert cfg["metadata"]["demo_seeds"].startswith("100..101") and cfg["metadata"]["command"].startswith("wayvla-")
     assert str(ROOT) + "/" not in json.dumps(cfg["metadata"])  # repository-relative: the bundle is committed
     # everything is done already: kept, not redone
     again = make_policy(tmp_path)
     assert again.returncode == 0, again.stderr[-3000:]
     assert again.stdout.count("already trained for 2 steps") == 3
+    assert "block_ar_ngm_default already trained for 3 steps" in again.stdout
     # a variant that cannot train fails the whole command, naming it
     bad = make_policy(tmp_path, VARIANTS="block_ar_ngm block_ar_bogus")
     assert bad.returncode != 0 and "block_ar_bogus failed" in bad.stderr
