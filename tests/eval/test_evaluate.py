@@ -96,6 +96,20 @@ def test_the_oracle_plan_executed_by_interpolation_solves_the_task(policy, task)
     assert r["mean_backbone_passes"] == 0.0 and r["waypoints"] >= 30
 
 
+def test_the_oracle_goes_on_from_the_first_waypoint_not_executed(policy):
+    # receding horizon runs one segment per plan: the oracle's next plan starts at the following waypoint
+    planner, executor, _ = policy
+    runner = EpisodeRunner(planner, executor, EvalConfig(replan="receding", planner="scripted", executor="interpolate"))
+    ran, submit = [], runner._submit
+    runner._submit = lambda job: (ran.append(job.waypoint), submit(job))[1]
+    r = runner.run(TASK, 1000)
+    assert r["success"], (r["stages"], r["closest_tcp_m"])
+    oracle = runner._oracle
+    assert len(ran) == r["segments"] >= 20 and r["plans"] >= len(ran)
+    for got, want in zip(ran, oracle, strict=False):  # the oracle's waypoints in order, none skipped or repeated
+        assert got.duration == want.duration and np.array_equal(got.q, want.q)
+
+
 def test_the_ablations_are_named_in_the_report(capsys):
     assert main(["--checkpoint", "random-tiny", "--task", TASK, "--seeds", "1", "--workers", "1", "--step-budget", "20",
                  "--planner", "scripted", "--executor", "interpolate"]) == 0

@@ -12,7 +12,7 @@ per tick. ``--erase-endpoint`` sets q̃_i := s_i for every segment (for U).
 
 Ablations that tell which half of the policy fails: ``--planner scripted`` replaces the planner by the oracle
 plan (the waypoints extracted, as for training, from the scripted expert's trajectory for the episode's seed,
-served M at a time in order); ``--executor interpolate`` replaces the expert by linear interpolation from s_i
+served M at a time from the first waypoint not yet executed); ``--executor interpolate`` replaces the expert by linear interpolation from s_i
 to q_i over d_i steps with the waypoint's gripper (what a waypoint means without the expert's refinement).
 Both together execute the oracle plan by interpolation (a check of the waypoints and of the controller).
 
@@ -169,6 +169,8 @@ class EpisodeRunner:
                     and np.max(np.abs(pp[1].state - job.state)) <= PREFIX_STATE_TOLERANCE:
                 kw["prefix"], state = pp[1], pp[1].state
                 self.counts["prefix_reused"] += 1
+            if self.cfg.planner == "scripted" and job.request_id == self._oracle_rid:
+                self._oracle_done = max(self._oracle_done, job.index + 1)  # the oracle goes on after it
             if self.cfg.executor == "interpolate":
                 acts = interpolate_actions(job.state, wp, self.executor.horizon, self.profile)
             else:
@@ -187,10 +189,11 @@ class EpisodeRunner:
     def _deliver(self, ctl: Controller, rid: int) -> bool:
         """Decode a plan from the current observation and hand it to the controller; False if it was rejected."""
         t0 = time.perf_counter()
-        if self.cfg.planner == "scripted":
-            m = self.profile.max_blocks
-            wps, self._oracle = self._oracle[:m], self._oracle[m:]
-            plan = Plan(wps, ends=not self._oracle, decoder="scripted", backbone_passes=0)
+        if self.cfg.planner == "scripted":  # from the first oracle waypoint not executed yet (receding: 1 per plan)
+            start, m = self._oracle_start + self._oracle_done, self.profile.max_blocks
+            self._oracle_start, self._oracle_done, self._oracle_rid = start, 0, rid
+            plan = Plan(self._oracle[start:start + m], ends=start + m >= len(self._oracle), decoder="scripted",
+                        backbone_passes=0)
         else:
             plan = self.planner.plan(self._observation(self.sim.joint_positions()))
         self.policy_s += time.perf_counter() - t0
@@ -220,6 +223,7 @@ class EpisodeRunner:
         t_start = time.perf_counter()
         self.instruction = sim.reset(task, seed)
         self._oracle = oracle_waypoints(sim, task, self.profile) if cfg.planner == "scripted" else []
+        self._oracle_start, self._oracle_done, self._oracle_rid = 0, 0, None
         budget = cfg.step_budget or sim.task.step_budget
         self.executor.generator.manual_seed(int(seed))  # the same flow noise for intact and erased runs of a seed
         self.counts = dict(plans=0, plans_rejected=0, waypoints=0, segments=0, prefix_reused=0, nan_actions=0,
