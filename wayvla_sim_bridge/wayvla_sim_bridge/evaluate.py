@@ -12,8 +12,9 @@ per tick. ``--erase-endpoint`` sets q̃_i := s_i for every segment (for U).
 
 Ablations that tell which half of the policy fails: ``--planner scripted`` replaces the planner by the oracle
 plan (the waypoints extracted, as for training, from the scripted expert's trajectory for the episode's seed,
-served M at a time from the first waypoint not yet executed); ``--executor interpolate`` replaces the expert by linear interpolation from s_i
-to q_i over d_i steps with the waypoint's gripper (what a waypoint means without the expert's refinement).
+served M at a time from the first waypoint not yet executed); ``--executor interpolate`` replaces the expert
+by linear interpolation from s_i to q_i over d_i steps with the waypoint's gripper (what a waypoint means
+without the expert's refinement).
 Both together execute the oracle plan by interpolation (a check of the waypoints and of the controller).
 
 Each episode also records which of the task's sub-goals it reached (``<obj> grasped``, ``<obj> at target``) and how
