@@ -49,6 +49,17 @@ def test_table_with_suffix_reference_and_closed_loop(demos, capsys):
     assert "Block-AR + NGM" in text and "n/a" in text
 
 
+def test_closed_loop_with_the_oracle_plans(demos, capsys):
+    # U of the expert alone: the scripted expert's plans, intact and with every endpoint erased (q~ := s)
+    argv = ["--checkpoint", "random-tiny", "--data", str(demos), "--segments", "2", "--seeds", "1",
+            "--step-budget", "40", "--workers", "1", "--planner", "scripted", "--json"]
+    assert main(argv) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["closed_loop"]["planner"] == "scripted"
+    (row,) = rep["rows"]
+    assert row["closed_loop"]["episodes"] == 1 and row["failures_intact"] == ["timeout"]
+
+
 def test_fixed_noise_makes_the_study_repeatable_and_the_noise_matters(demos):
     _, executor, _ = load_policy("random-tiny:suffix")
     act = make_act(executor)

@@ -27,7 +27,7 @@ import numpy as np
 
 from wayvla_core.metrics import FrozenSegment, faithfulness, retention, utility
 from wayvla_core.types import Observation, Waypoint
-from wayvla_sim_bridge.evaluate import EvalConfig, add_common_args, episode_list, evaluate, load_policy
+from wayvla_sim_bridge.evaluate import PLANNERS, EvalConfig, add_common_args, episode_list, evaluate, load_policy
 
 DECODER_NAMES = {"block_ar": "Block-AR", "token_ar": "Token-AR"}
 CONDITIONING_NAMES = {"suffix": "suffix", "naive": "naive", "ngm": "NGM"}
@@ -115,6 +115,9 @@ def main(argv: list[str] | None = None) -> int:
                                                             "use one each)")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON report to this file")
+    ap.add_argument("--planner", default="policy", choices=PLANNERS,
+                    help="closed loop: the checkpoint's planner, or the oracle plans (scripted: U of the expert alone, "
+                         "when the planner does not succeed)")
     add_common_args(ap)
     a = ap.parse_args(argv)
     if a.segments < 1:
@@ -173,10 +176,10 @@ def main(argv: list[str] | None = None) -> int:
                "per_segment": f.per_segment, "retention": None, "SR_intact": None, "U_pp": None, "closed_loop": None}
         if episodes:
             kw = dict(workers=a.workers, decoder=info.decoder)
-            intact = evaluate(info.spec, episodes, EvalConfig(a.replan, False, a.step_budget, a.image_size), **kw,
-                              desc=f"{label}: intact")
-            erased = evaluate(info.spec, episodes, EvalConfig(a.replan, True, a.step_budget, a.image_size), **kw,
-                              desc=f"{label}: erased")
+            intact = evaluate(info.spec, episodes, EvalConfig(a.replan, False, a.step_budget, a.image_size, a.planner),
+                              **kw, desc=f"{label}: intact")
+            erased = evaluate(info.spec, episodes, EvalConfig(a.replan, True, a.step_budget, a.image_size, a.planner),
+                              **kw, desc=f"{label}: erased")
             u = utility(intact, erased)
             row.update(SR_intact=u["SR_intact"], U_pp=u["U_pp"], closed_loop=u,
                        failures_intact=[r["failure"] for r in intact], failures_erased=[r["failure"] for r in erased])
@@ -189,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
               "segment_keys": [[s.episode, s.step] for s in frozen_segments(ds0, picks)] if a.json else None,
               "units": f"normalized actions (/(q99-q01)/2 of {infos[0].spec})", "noise_seed": a.noise_seed,
               "closed_loop": {"tasks": tasks, "seeds_per_task": a.seeds, "replan": a.replan,
-                              "step_budget": a.step_budget, "path": "in-process (wayvla-eval)"},
+                              "step_budget": a.step_budget, "planner": a.planner, "path": "in-process (wayvla-eval)"},
               "retention_reference": ref["system"] if ref else None, "rows": rows,
               "wall_s": round(time.perf_counter() - t0, 1)}
     if a.out:
@@ -200,7 +203,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"wayvla-faithfulness: {len(picks)} frozen segments ({source}), fixed flow noise (seed {a.noise_seed}); "
           f"{report['units']}")
-    cl = f"{a.seeds} seeds x {', '.join(tasks)}, replan={a.replan}, in-process" if a.seeds else "skipped (--seeds 0)"
+    cl = f"{a.seeds} seeds x {', '.join(tasks)}, replan={a.replan}, planner={a.planner}, in-process" if a.seeds \
+        else "skipped (--seeds 0)"
     print(f"closed loop: {cl}; retention relative to {report['retention_reference'] or 'n/a (no suffix model given)'}")
     print(format_table(rows))
     print(f"wall_time: {report['wall_s']:.1f} s")
