@@ -24,7 +24,9 @@ done
 run_dir="$root/runs/demo_$(date +%Y%m%d_%H%M%S)"
 mkdir -p "$run_dir/bag"
 ckpt=$(python -c 'from wayvla_ros.policy_factory import default_checkpoint as d; print(d() or "")')
-echo "demo: task $task seed $seed, replan_mode $mode, policy ${ckpt:+${ckpt#"$root"/}}${ckpt:-random-init tiny (no bundled checkpoint)}, run in ${run_dir#"$root"/}"
+policy="${ckpt#"$root"/}"
+[ -n "$ckpt" ] || policy="random-init tiny (no bundled checkpoint)"
+echo "demo: task $task seed $seed, replan_mode $mode, policy $policy, run in ${run_dir#"$root"/}"
 
 [ "$mode" = overlap ] && extra=(--executor-param lookahead_ticks:=6 "${extra[@]}")
 "$root/bringup_scripts/sim_stack.sh" --task "$task" --seed "$seed" --mode "$mode" --record "$run_dir/bag" --logs "$run_dir" \
