@@ -1,8 +1,9 @@
 """Jerk-limited command smoothing with ruckig's online trajectory generation (no ROS).
 
-Every control tick the smoother is told where the expert wants the robot next (the current action
-target, with the velocity the action stream implies) and ruckig's `update()` advances one period
-toward it within the profile's velocity / acceleration / jerk limits. Only the community `update()`
+Every control tick the smoother is told where the expert wants the robot (the executor passes the
+action `smoother_lead_ticks` ahead, to be reached at rest; an optional target velocity is honoured) and
+ruckig's `update()` advances one period toward it within the profile's velocity / acceleration / jerk
+limits. Only the community `update()`
 is used: ruckig's intermediate-waypoint feature calls a cloud service and is never touched.
 
 Holding is the same call with the target set to "stop": zero target velocity through the velocity
