@@ -125,7 +125,6 @@ class ExecutorNode(Node):
         self.command_pub = self.create_publisher(JointState, p["command_topic"], RELIABLE)
         self.trajectory_pubs = self._trajectory_publishers(p["trajectory_topic"])
         self.request_pub = self.create_publisher(PlanRequest, "/wayvla/plan_request", RELIABLE)
-        self.unsent_request: PlanRequest | None = None  # the newest request, until a planner is there to take it
         self.state_pub = self.create_publisher(ExecutorState, "/wayvla/executor_state", RELIABLE)
         self.reject_pub = self.create_publisher(PlanRejection, "/wayvla/plan_rejected", PLAN_QOS)
         self.create_service(SetBool, "~/enable", self._on_enable)
@@ -214,13 +213,9 @@ class ExecutorNode(Node):
             for _, pub, idx in self.trajectory_pubs:
                 pub.publish(self._trajectory(out.command, idx))
         if out.request_id is not None:
-            self.unsent_request = PlanRequest(request_id=out.request_id, instruction="")
-            self.unsent_request.header.stamp = now
-        # Sent once a planner subscribes: a request published to nobody (the executor came up first) is lost for
-        # good on a volatile topic, and the executor would hold for planner_timeout_s before asking again.
-        if self.unsent_request is not None and self.request_pub.get_subscription_count() > 0:
-            self.request_pub.publish(self.unsent_request)
-            self.unsent_request = None
+            req = PlanRequest(request_id=out.request_id, instruction="")
+            req.header.stamp = now
+            self.request_pub.publish(req)
         s = out.status
         st = ExecutorState(phase=s.phase, hold_reason=s.hold_reason, request_id=s.request_id,
                            waypoint_index=s.waypoint_index, segment_tick=s.segment_tick,
