@@ -125,6 +125,8 @@ class ExecutorNode(Node):
         self.command_pub = self.create_publisher(JointState, p["command_topic"], RELIABLE)
         self.trajectory_pubs = self._trajectory_publishers(p["trajectory_topic"])
         self.request_pub = self.create_publisher(PlanRequest, "/wayvla/plan_request", RELIABLE)
+        self.last_request: PlanRequest | None = None
+        self.request_subscribers = 0  # matched subscriptions of the request topic at the last tick
         self.state_pub = self.create_publisher(ExecutorState, "/wayvla/executor_state", RELIABLE)
         self.reject_pub = self.create_publisher(PlanRejection, "/wayvla/plan_rejected", PLAN_QOS)
         self.create_service(SetBool, "~/enable", self._on_enable)
@@ -213,9 +215,17 @@ class ExecutorNode(Node):
             for _, pub, idx in self.trajectory_pubs:
                 pub.publish(self._trajectory(out.command, idx))
         if out.request_id is not None:
-            req = PlanRequest(request_id=out.request_id, instruction="")
-            req.header.stamp = now
-            self.request_pub.publish(req)
+            self.last_request = PlanRequest(request_id=out.request_id, instruction="")
+            self.last_request.header.stamp = now
+            self.request_pub.publish(self.last_request)
+        # A request published before the planner subscribed reached no one (a volatile topic) and the executor
+        # would hold for planner_timeout_s before asking again: when a subscriber joins, the open request goes
+        # out once more (a planner answers by id; a second answer to the same id is ignored).
+        subscribers = self.request_pub.get_subscription_count()
+        if subscribers > self.request_subscribers and self.last_request is not None \
+                and self.last_request.request_id in self.ctl.sent_ids:
+            self.request_pub.publish(self.last_request)
+        self.request_subscribers = subscribers
         s = out.status
         st = ExecutorState(phase=s.phase, hold_reason=s.hold_reason, request_id=s.request_id,
                            waypoint_index=s.waypoint_index, segment_tick=s.segment_tick,
