@@ -39,6 +39,7 @@ class FrozenSegment:
     action_mask: np.ndarray | None = None  # (D,) bool: steps inside the demonstration (None = all)
     episode: str = ""
     step: int = 0
+    gripper_closed: np.ndarray | None = None  # (n_gripper,) commanded gripper state at s_i (None = from state)
 
 
 ActFn = Callable[[FrozenSegment, Waypoint, dict[str, np.ndarray], np.ndarray], np.ndarray]

@@ -75,8 +75,15 @@ class _PolicyBase:
                              f"{self.profile.action_dim} ({', '.join(self.profile.joint_names)})")
         if not np.all(np.isfinite(s)):
             raise ValueError("state must be finite")
+        closed = observation.gripper_closed
+        if closed is not None:
+            closed = np.asarray(closed).reshape(-1)
+            if closed.shape[0] != self.profile.n_gripper or closed.dtype.kind not in "bui":
+                raise ValueError(f"gripper_closed must hold {self.profile.n_gripper} booleans (the commanded "
+                                 f"gripper state), got {closed!r}")
+            closed = closed.astype(bool)
         return Observation(images=self._images(observation.images), state=s, instruction=text,
-                           stamp_s=observation.stamp_s)
+                           stamp_s=observation.stamp_s, gripper_closed=closed)
 
     def _images(self, images: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """The model's cameras, resized to its input size the way the training cache was built (cv2 INTER_AREA

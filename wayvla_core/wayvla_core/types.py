@@ -35,3 +35,7 @@ class Observation:
     state: np.ndarray  # (n_config + n_gripper,) measured joints then gripper commands/values
     instruction: str
     stamp_s: float = 0.0  # observation time, s
+    # (n_gripper,) bool, the *commanded* gripper state (True = closed), as training reads it (data.windows).
+    # None: thresholded from the measured widths in ``state``, which reads a gripper closed on an object (held
+    # open by it) as open, so only right while nothing is held (e.g. at the start of an episode).
+    gripper_closed: np.ndarray | None = None

@@ -71,6 +71,9 @@ class ExpertJob:
     lookahead: bool
     plan: Plan
     submitted_s: float = 0.0
+    # (action_dim,) the command in force when the segment starts (None before the first): its gripper part is
+    # the commanded gripper state the policy reads (a gripper closed on an object measures wider than closed)
+    command: np.ndarray | None = None
 
 
 @dataclass
@@ -345,7 +348,8 @@ class Controller:
         if index >= len(plan.waypoints):
             return
         # The segment has not ended yet, so its start state is the one it is commanded to reach.
-        self._submit(ExpertJob(rid, index, seg.actions[-1].copy(), plan.waypoints[index], lookahead, plan), now)
+        end = seg.actions[-1].copy()
+        self._submit(ExpertJob(rid, index, end, plan.waypoints[index], lookahead, plan, command=end.copy()), now)
 
     def _submit(self, job: ExpertJob, now: float) -> None:
         job.submitted_s = now
@@ -358,7 +362,8 @@ class Controller:
             self.job, self.future = None, None
         if self.job is None:
             wp = self.plan.waypoints[self.wp_index]
-            self._submit(ExpertJob(self.plan_id, self.wp_index, self.measured.copy(), wp, False, self.plan), now)
+            self._submit(ExpertJob(self.plan_id, self.wp_index, self.measured.copy(), wp, False, self.plan,
+                                   command=None if self.last_command is None else self.last_command.copy()), now)
         if not self.future.done():
             return
         job, fut = self.job, self.future
@@ -406,7 +411,8 @@ class Controller:
             self._maybe_switch_plan()
             if self.plan is not None and self.wp_index < len(self.plan.waypoints):
                 wp = self.plan.waypoints[self.wp_index]
-                self._submit(ExpertJob(self.plan_id, self.wp_index, self.measured.copy(), wp, False, self.plan), now)
+                self._submit(ExpertJob(self.plan_id, self.wp_index, self.measured.copy(), wp, False, self.plan,
+                                       command=None if self.last_command is None else self.last_command.copy()), now)
         return request
 
     def _out(self, command: np.ndarray | None, request: int | None) -> TickOutput:

@@ -183,8 +183,9 @@ class ExecutorNode(Node):
         missing = [c for c in self.params["cameras"] if c not in images]
         if missing:
             raise RuntimeError(f"no image yet from cameras {missing}")
+        closed = None if job.command is None else self.profile.gripper_closed(job.command[self.profile.n_config:])
         obs = Observation(images={c: image_to_rgb(images[c]) for c in self.params["cameras"]}, state=job.state,
-                          instruction=instruction, stamp_s=time.time())
+                          instruction=instruction, stamp_s=time.time(), gripper_closed=closed)
         kwargs, state = {}, job.state
         if job.index == 0 and not job.lookahead and callable(self.prefix_for):
             prefix = self.prefix_for(job.request_id, job.state)  # co-located: the planner's prefix K/V

@@ -13,6 +13,7 @@ import threading
 import time
 from typing import Any
 
+import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
@@ -50,12 +51,14 @@ PARAMS = [
           choices=MODES),
     Param("seed", 0, "seed of a random-init model and of the sampled delays", min=0),
     Param("torch_threads", 1, "torch CPU threads for decoding", min=1, max=64),
+    Param("command_topic", "/wayvla/joint_command", "the executor's sensor_msgs/JointState commands: the planner "
+          "reads the commanded gripper state from them (a gripper closed on an object measures open)"),
 ]
 
 
 class PlannerNode(Node):
-    def __init__(self, policy: Any | None = None, name: str = "planner") -> None:
-        super().__init__(name)
+    def __init__(self, policy: Any | None = None, name: str = "planner", context: Any | None = None) -> None:
+        super().__init__(name, context=context)
         self.params = p = declare_params(self, PARAMS)
         self.profile = get_profile(p["profile"])
         self.planner = policy if policy is not None else load_interruptibly(lambda: make_policies(
@@ -72,6 +75,7 @@ class PlannerNode(Node):
         self._images: dict[str, Image] = {}
         self._joint_state: JointState | None = None
         self._joint_state_recv = 0.0
+        self._command: JointState | None = None
         self.instruction = ""
         self._stop = False
         sensors = MutuallyExclusiveCallbackGroup()
@@ -80,6 +84,7 @@ class PlannerNode(Node):
                                      lambda msg, cam=cam: self._images.__setitem__(cam, msg), SENSOR,
                                      callback_group=sensors)
         self.create_subscription(JointState, "/joint_states", self._on_joint_state, SENSOR, callback_group=sensors)
+        self.create_subscription(JointState, p["command_topic"], self._on_command, RELIABLE, callback_group=sensors)
         self.create_subscription(String, "/wayvla/instruction", self._on_instruction, LATCHED)
         self.create_subscription(PlanRequest, "/wayvla/plan_request", self._on_request, RELIABLE)
         self.plan_pub = self.create_publisher(WaypointPlan, "/wayvla/plan", RELIABLE)
@@ -94,6 +99,9 @@ class PlannerNode(Node):
     # ------------------------------------------------------------------ callbacks (never block)
     def _on_joint_state(self, msg: JointState) -> None:
         self._joint_state, self._joint_state_recv = msg, time.time()
+
+    def _on_command(self, msg: JointState) -> None:
+        self._command = msg
 
     def _on_instruction(self, msg: String) -> None:
         self.instruction = msg.data
@@ -141,7 +149,27 @@ class PlannerNode(Node):
             except ConversionError as e:
                 return None, f"image from {cam} unusable: {e}"
         stamp = seconds_from_stamp(js.header.stamp) or self._joint_state_recv
-        return Observation(images=images, state=state, instruction=instruction, stamp_s=stamp), ""
+        return Observation(images=images, state=state, instruction=instruction, stamp_s=stamp,
+                           gripper_closed=self.commanded_gripper()), ""
+
+    def commanded_gripper(self) -> np.ndarray | None:
+        """Closed flags of the last command's grippers; None (the measured widths decide) before any command or
+        when the command lacks a gripper."""
+        cmd = self._command
+        if cmd is None:
+            return None
+        names = list(cmd.name)
+        try:
+            idx = [names.index(g) for g in self.profile.gripper_names]
+            widths = np.asarray([cmd.position[i] for i in idx], dtype=np.float64)
+        except (ValueError, IndexError):
+            self.get_logger().warning(f"commands on {self.params['command_topic']} name no grippers "
+                                      f"{list(self.profile.gripper_names)}; the measured widths decide the gripper "
+                                      "state", throttle_duration_sec=30.0)
+            return None
+        if not np.all(np.isfinite(widths)):
+            return None
+        return self.profile.gripper_closed(widths)
 
     def _answer(self, req: PlanRequest, received: float) -> None:
         instruction = req.instruction or self.instruction

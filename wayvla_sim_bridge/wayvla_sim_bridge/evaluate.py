@@ -155,8 +155,12 @@ class EpisodeRunner:
                                       self.limits.position_lo[:n], self.limits.position_hi[:n],
                                       self.profile.max_duration, self.profile.max_blocks)
 
-    def _observation(self, state: np.ndarray) -> Observation:
-        return Observation({c: self.sim.render(c) for c in self.cameras}, state, self.instruction, self.sim.time)
+    def _observation(self, state: np.ndarray, command: np.ndarray | None) -> Observation:
+        """The cameras now, ``state``, and the gripper state of ``command`` (the one in force; None = measured)."""
+        n = self.profile.n_config
+        closed = None if command is None else self.profile.gripper_closed(np.asarray(command)[n:])
+        return Observation({c: self.sim.render(c) for c in self.cameras}, state, self.instruction, self.sim.time,
+                           gripper_closed=closed)
 
     def _submit(self, job: ExpertJob) -> Future:
         """The expert, synchronously: the returned future is already done (the controller starts the segment now)."""
@@ -175,7 +179,8 @@ class EpisodeRunner:
             if self.cfg.executor == "interpolate":
                 acts = interpolate_actions(job.state, wp, self.executor.horizon, self.profile)
             else:
-                acts = self.executor.actions(self._observation(job.state), self.instruction, state, wp, **kw)
+                acts = self.executor.actions(self._observation(job.state, job.command), self.instruction, state, wp,
+                                             **kw)
             if not np.all(np.isfinite(acts[: wp.duration])):
                 self.counts["nan_actions"] += 1
             self.counts["segments"] += 1
@@ -196,7 +201,7 @@ class EpisodeRunner:
             plan = Plan(self._oracle[start:start + m], ends=start + m >= len(self._oracle), decoder="scripted",
                         backbone_passes=0)
         else:
-            plan = self.planner.plan(self._observation(self.sim.joint_positions()))
+            plan = self.planner.plan(self._observation(self.sim.joint_positions(), ctl.last_command))
         self.policy_s += time.perf_counter() - t0
         self.counts["plans"] += 1
         self.counts["waypoints"] += len(plan.waypoints)

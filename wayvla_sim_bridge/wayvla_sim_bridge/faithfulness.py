@@ -55,7 +55,8 @@ def frozen_segments(ds, picks: list[int]) -> list[FrozenSegment]:
         wp = Waypoint(q=np.asarray(ex["waypoint_q"], np.float64),
                       gripper_closed=np.asarray(ex["waypoint_gripper"]) > 0.5, duration=int(ex["duration"]))
         out.append(FrozenSegment(imgs, ex["instruction"], np.asarray(ex["state"], np.float64), wp,
-                                 np.asarray(ex["action_mask"], bool), ex["episode"], int(ex["step"])))
+                                 np.asarray(ex["action_mask"], bool), ex["episode"], int(ex["step"]),
+                                 np.asarray(ex["gripper_closed"], bool)))
     return out
 
 
@@ -65,7 +66,7 @@ def make_act(executor):
     cache: dict[int, object] = {}
 
     def act(seg: FrozenSegment, wp: Waypoint, images: dict, noise: np.ndarray) -> np.ndarray:
-        obs = Observation(images, seg.state, seg.instruction)
+        obs = Observation(images, seg.state, seg.instruction, gripper_closed=seg.gripper_closed)
         prefix = None
         if images is seg.images:
             if id(seg) not in cache:

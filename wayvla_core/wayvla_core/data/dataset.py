@@ -36,7 +36,6 @@ from tqdm import tqdm
 
 from wayvla_core.data.episode import Episode, find_episodes, load_episode
 from wayvla_core.data.windows import (
-    current_gripper,
     episode_waypoint_frames,
     expert_segment,
     expert_segments,
@@ -221,6 +220,7 @@ class DemoDataset(Dataset):
             return {
                 "kind": "planner", "episode": ep.name, "step": w.step, "images": ce.images_at(w.step),
                 "instruction": ep.instruction, "state": w.state.astype(np.float32),
+                "gripper_closed": w.gripper_closed.astype(bool),
                 "state_ids": np.asarray(tok.state_block(w.state, w.gripper_closed), dtype=np.int64),
                 "target_ids": blocks, "target_mask": np.arange(p.max_blocks) < n_blocks,
                 "n_waypoints": len(w.targets), "ends": w.ends, "shift": w.shift,
@@ -229,7 +229,8 @@ class DemoDataset(Dataset):
         return {
             "kind": "expert", "episode": ep.name, "step": s.step, "images": ce.images_at(s.step),
             "instruction": ep.instruction, "state": s.start_state.astype(np.float32),
-            "state_ids": np.asarray(tok.state_block(s.start_state, current_gripper(ep, p, s.step)), dtype=np.int64),
+            "gripper_closed": s.gripper_closed_now.astype(bool),
+            "state_ids": np.asarray(tok.state_block(s.start_state, s.gripper_closed_now), dtype=np.int64),
             "waypoint_q": s.waypoint.q.astype(np.float32),
             "waypoint_gripper": s.waypoint.gripper_closed.astype(np.float32),
             "duration": s.waypoint.duration, "actions": s.actions.astype(np.float32), "action_mask": s.action_mask,

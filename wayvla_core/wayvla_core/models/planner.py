@@ -150,7 +150,11 @@ class PlannerModel(nn.Module):
             s = np.asarray(o.state, dtype=np.float64).reshape(-1)
             if s.shape[0] != p.action_dim:
                 raise ValueError(f"state has {s.shape[0]} entries; profile {p.name!r} needs {p.action_dim}")
-            closed = p.gripper_closed(s[p.n_config :])
+            closed = p.gripper_closed(s[p.n_config :]) if o.gripper_closed is None else \
+                np.asarray(o.gripper_closed, dtype=bool).reshape(-1)
+            if closed.shape[0] != p.n_gripper:
+                raise ValueError(f"gripper_closed has {closed.shape[0]} entries; profile {p.name!r} has "
+                                 f"{p.n_gripper} grippers")
             state.append(torch.tensor(self.tok.state_block(s, closed)))
         images = torch.stack(imgs)
         return PrefixInputs(
