@@ -54,6 +54,22 @@ def test_short_run_lowers_losses_and_writes_a_usable_checkpoint(demo_root: Path,
         assert Executor.sharing(planner).actions(obs, None, obs.state, plan.waypoints[0]).shape == (32, 16)
 
 
+def test_first_window_share_of_the_planner_batch(demo_root: Path):
+    args = train_mod.parse_args([*FAST, "--data", str(demo_root), "--out", "unused", "--first-window-frac", "0.5"])
+    cfg = train_mod.get_config(args.config)
+    data = train_mod.Data(args, cfg, show=False)
+    assert data.first_windows and all(data.planner.index[data.train["planner"].indices[j]][1] == 0
+                                      for j in data.first_windows)
+    firsts = set(data.first_windows)
+    for step in range(5):
+        idx = train_mod.planner_batch(data, args, step, 0, 1)
+        assert len(idx) == 6 and sum(i in firsts for i in idx[:3]) == 3
+        assert idx == train_mod.planner_batch(data, args, step, 0, 1)  # the same batch on a resumed run
+    args.first_window_frac = 0.0
+    assert train_mod.planner_batch(data, args, 0, 0, 1) == train_mod.batch_indices(
+        len(data.train["planner"]), 6, 0, args.seed, 0, 1)
+
+
 def test_interrupted_run_resumes_to_the_same_weights(demo_root: Path, tmp_path: Path, monkeypatch):
     args = ["--steps", "12", "--save-every", "6", "--conditioning", "ngm", "--lr", "1e-3"]
     assert run(demo_root, tmp_path / "straight", *args) == 0

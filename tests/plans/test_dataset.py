@@ -152,3 +152,24 @@ def test_another_builders_in_progress_copy_is_not_taken_for_a_stale_version(demo
     ep._build(P, (16, 16), None)
     assert other.is_dir() and (other / "meta.json").exists()
     assert (ep.dir / "meta.json").exists()
+
+
+def test_state_noise_perturbs_only_the_state_block_within_its_bins(demo_dir: Path):
+    clean = DemoDataset(demo_dir, image_size=8, seed=3, progress=False)
+    noisy = DemoDataset(demo_dir, image_size=8, seed=3, state_noise_prob=1.0, state_noise_bins=5, progress=False,
+                        tokenizer=clean.tokenizer)
+    p, tok = clean.profile, clean.tokenizer
+    values = slice(1, 1 + p.n_config)
+    moved = 0
+    for idx in range(len(clean)):
+        a, b = clean[idx], noisy[idx]
+        assert np.array_equal(a["target_ids"], b["target_ids"]) and np.array_equal(a["state"], b["state"])
+        assert np.array_equal(a["state_ids"][values.stop:], b["state_ids"][values.stop:])  # grippers, duration code
+        off = b["state_ids"][values] - a["state_ids"][values]
+        assert np.all(np.abs(off) <= 5) and np.all((b["state_ids"][values] >= tok.base)
+                                                    & (b["state_ids"][values] < tok.base + tok.n_bins))
+        moved += int(np.any(off != 0))
+    assert moved >= len(clean) - 1
+    assert all(np.array_equal(noisy[i]["state_ids"], noisy[i]["state_ids"]) for i in range(len(noisy)))  # seeded
+    with pytest.raises(ValueError, match="state noise"):
+        DemoDataset(demo_dir, image_size=8, state_noise_prob=1.5, progress=False)

@@ -76,10 +76,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
     ap.add_argument("--shift-prob", type=float, default=0.1, help="±1-step observation shift of planner windows")
+    ap.add_argument("--state-noise-prob", type=float, default=0.0,
+                    help="share of planner windows whose state block is perturbed (targets kept)")
+    ap.add_argument("--state-noise-bins", type=int, default=0, help="largest per-joint offset of that noise, bins")
+    ap.add_argument("--first-window-frac", type=float, default=0.0,
+                    help="share of each planner batch drawn from the episodes' first windows (the plan from the "
+                         "start, the one that must come from the images)")
     a = ap.parse_args(argv)
     for name in ("steps", "batch_planner", "batch_expert", "val_every", "save_every"):
         if getattr(a, name) < 1:
             ap.error(f"--{name.replace('_', '-')} must be >= 1")
+    if not 0.0 <= a.state_noise_prob <= 1.0 or a.state_noise_bins < 0:
+        ap.error("--state-noise-prob must be in [0, 1] and --state-noise-bins >= 0")
+    if not 0.0 <= a.first_window_frac <= 1.0:
+        ap.error("--first-window-frac must be in [0, 1]")
     if a.lora_rank is not None and a.lora_rank < 0:
         ap.error("--lora-rank must be >= 0")
     if not a.data.is_dir():
@@ -158,7 +168,8 @@ class Data:
 
         kw = dict(profile=args.profile, image_size=cfg.image_size, cameras=cfg.cameras,
                   vocab_size=cfg.backbone.vocab_size, seed=args.seed, progress=show)
-        self.planner = DemoDataset(args.data, kind="planner", shift_prob=args.shift_prob, **kw)
+        self.planner = DemoDataset(args.data, kind="planner", shift_prob=args.shift_prob,
+                                   state_noise_prob=args.state_noise_prob, state_noise_bins=args.state_noise_bins, **kw)
         if tuple(self.planner.camera_names) != tuple(cfg.cameras):
             raise ValueError(f"episodes under {args.data} carry cameras {self.planner.camera_names}; "
                              f"config {cfg.name!r} needs {cfg.cameras}")
@@ -182,6 +193,8 @@ class Data:
             return Subset(ds, [i for i, (k, _) in enumerate(ds.index) if (k in self.val_eps) == keep])
 
         self.train = {"planner": split(self.planner, False), "expert": split(self.expert, False)}
+        # positions in train["planner"] of the episodes' first windows (i = 0: the plan from the start)
+        self.first_windows = [j for j, i in enumerate(self.train["planner"].indices) if self.planner.index[i][1] == 0]
         self.val = {"planner": split(self.planner, True), "expert": split(self.expert, True)}
         self.episode_names = [e.episode.name for e in eps]
 
@@ -198,6 +211,17 @@ def batch_indices(n: int, batch: int, step: int, seed: int, rank: int, world: in
         take = min(per_rank - len(out), n - off)
         out += perm[off : off + take].tolist()
     return out
+
+
+def planner_batch(data: Data, args: argparse.Namespace, step: int, rank: int, world: int) -> list[int]:
+    """This rank's planner windows of ``step``: the epoch permutation, with ``--first-window-frac`` of them
+    replaced by first windows drawn with a seeded generator (the same on a resumed run)."""
+    idx = batch_indices(len(data.train["planner"]), args.batch_planner, step, args.seed, rank, world)
+    n_first = round(args.first_window_frac * len(idx))
+    if n_first and data.first_windows:
+        rng = np.random.default_rng((args.seed, step, rank, 11))
+        idx[:n_first] = rng.choice(data.first_windows, size=n_first).tolist()
+    return idx
 
 
 def collate_subset(ds, idx: list[int]) -> dict:
@@ -367,8 +391,7 @@ def train(args: argparse.Namespace) -> Path:
     t0 = time.perf_counter()
     for step in bar:
         data.planner.set_epoch(step)  # reseeds the ±1 observation shifts
-        bp = collate_subset(data.train["planner"], batch_indices(len(data.train["planner"]), args.batch_planner,
-                                                                 step, args.seed, rank, world))
+        bp = collate_subset(data.train["planner"], planner_batch(data, args, step, rank, world))
         be = collate_subset(data.train["expert"], batch_indices(len(data.train["expert"]), args.batch_expert,
                                                                 step, args.seed + 1, rank, world))
         out = net(bp, be, args.decoder)

@@ -146,6 +146,8 @@ class DemoDataset(Dataset):
         tokenizer: WaypointTokenizer | None = None,
         vocab_size: int = 257152,
         shift_prob: float = 0.0,
+        state_noise_prob: float = 0.0,
+        state_noise_bins: int = 0,
         seed: int = 0,
         eta: float | None = None,
         progress: bool = True,
@@ -154,12 +156,16 @@ class DemoDataset(Dataset):
             raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
         if not 0.0 <= shift_prob <= 1.0:
             raise ValueError(f"shift_prob must be in [0, 1], got {shift_prob}")
+        if not 0.0 <= state_noise_prob <= 1.0 or state_noise_bins < 0:
+            raise ValueError(f"state noise needs a probability in [0, 1] and bins >= 0, got {state_noise_prob}, "
+                             f"{state_noise_bins}")
         self.root = Path(root)
         self.profile = get_profile(profile) if isinstance(profile, str) else profile
         self.kind = kind
         self.hw = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
         self.cache_dir = Path(cache_dir) if cache_dir is not None else self.root / ".wayvla_cache"
         self.shift_prob, self.seed, self.epoch = shift_prob, seed, 0
+        self.state_noise_prob, self.state_noise_bins = float(state_noise_prob), int(state_noise_bins)
         bags = find_episodes(self.root)
         if not bags:
             raise FileNotFoundError(f"no episode bags (directories with metadata.yaml) under {self.root}")
@@ -207,12 +213,32 @@ class DemoDataset(Dataset):
             return 0
         return int(rng.choice(options))
 
+    def _state_noise(self, idx: int) -> np.ndarray | None:
+        """Per-joint bin offsets for a planner window's state block, or None (deterministic per seed, epoch, idx).
+
+        The state block is where the planner takes the shortcut: on the expert's trajectory the arm's own
+        configuration already says where the object is (it is on its way there), so the images were never
+        needed except at the start, and a state off that trajectory was never seen. With the state perturbed and
+        the targets kept, the object must come from the images, and the targets say how to get back."""
+        if self.state_noise_prob == 0.0 or self.state_noise_bins == 0:
+            return None
+        rng = np.random.default_rng((self.seed, self.epoch, idx, 7))
+        if rng.random() >= self.state_noise_prob:
+            return None
+        k = self.state_noise_bins
+        return rng.integers(-k, k + 1, size=self.profile.n_config)
+
     def __getitem__(self, idx: int) -> dict:
         k, i = self.index[idx]
         ce, frames, p, tok = self.episodes[k], self.frames[k], self.profile, self.tokenizer
         ep = ce.episode
         if self.kind == "planner":
             w = planner_window(ep, p, frames, i, self._shift(idx, frames, i, ep.n_steps))
+            seen = w.state
+            noise = self._state_noise(idx)
+            if noise is not None:
+                bins = np.clip(tok.encode_values(w.state[: p.n_config]) + noise, 0, tok.n_bins - 1)
+                seen = np.concatenate([tok.decode_values(bins), w.state[p.n_config :]])
             blocks = np.zeros((p.max_blocks, p.block_len), dtype=np.int64)
             ids = np.asarray(tok.encode_plan(w.targets, w.ends, allow_33_first=True), dtype=np.int64)
             n_blocks = len(ids) // p.block_len
@@ -221,7 +247,7 @@ class DemoDataset(Dataset):
                 "kind": "planner", "episode": ep.name, "step": w.step, "images": ce.images_at(w.step),
                 "instruction": ep.instruction, "state": w.state.astype(np.float32),
                 "gripper_closed": w.gripper_closed.astype(bool),
-                "state_ids": np.asarray(tok.state_block(w.state, w.gripper_closed), dtype=np.int64),
+                "state_ids": np.asarray(tok.state_block(seen, w.gripper_closed), dtype=np.int64),
                 "target_ids": blocks, "target_mask": np.arange(p.max_blocks) < n_blocks,
                 "n_waypoints": len(w.targets), "ends": w.ends, "shift": w.shift,
             }
