@@ -202,3 +202,24 @@ def test_a_sample_decodes_the_same_alone_and_in_a_padded_batch():
         both = m.decode(m.prepare([a, b]), dec, max_blocks=2, keep_logits=True)
         assert both.ids[0] == alone.ids[0]
         assert torch.allclose(torch.stack(both.logits)[:, 0], torch.stack(alone.logits)[:, 0], atol=1e-4)
+
+
+def test_the_loss_reads_the_given_teacher_forced_inputs():
+    """Perturbed inputs (plan noise) change the loss of the same targets; the inputs must match their shape."""
+    from wayvla_core.policy import random_init
+
+    model = random_init("tiny", "dual_arm")
+    pm = model.planner
+    obs = Observation({c: np.zeros((56, 56, 3), np.uint8) for c in model.cfg.cameras},
+                      np.zeros(model.profile.action_dim), "pick up the pepper")
+    x = pm.prepare([obs])
+    ids = torch.as_tensor(pm.decode_block_ar(x, max_blocks=3, allow_end=False).raw_ids)
+    pad = torch.zeros_like(ids, dtype=torch.bool)
+    moved = ids.clone()
+    moved[:, 1:8] = torch.clamp(moved[:, 1:8] + 5, max=int(pm.tok.base) + 299)
+    for decoder in ("block_ar", "token_ar"):
+        same = pm.loss(x, ids, pad, decoder, input_ids=ids)
+        assert torch.allclose(same, pm.loss(x, ids, pad, decoder))
+        assert not torch.allclose(same, pm.loss(x, ids, pad, decoder, input_ids=moved))
+    with pytest.raises(ValueError, match="input_ids"):
+        pm.loss(x, ids, pad, "block_ar", input_ids=ids[:, :-1])

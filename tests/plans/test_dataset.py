@@ -173,3 +173,25 @@ def test_state_noise_perturbs_only_the_state_block_within_its_bins(demo_dir: Pat
     assert all(np.array_equal(noisy[i]["state_ids"], noisy[i]["state_ids"]) for i in range(len(noisy)))  # seeded
     with pytest.raises(ValueError, match="state noise"):
         DemoDataset(demo_dir, image_size=8, state_noise_prob=1.5, progress=False)
+
+
+def test_plan_noise_perturbs_the_teacher_forced_inputs_not_the_targets(demo_dir: Path):
+    clean = DemoDataset(demo_dir, image_size=8, seed=3, progress=False)
+    noisy = DemoDataset(demo_dir, image_size=8, seed=3, plan_noise_prob=1.0, plan_noise_bins=4, progress=False,
+                        tokenizer=clean.tokenizer)
+    tok, n = clean.tokenizer, clean.profile.n_config
+    changed = 0
+    for idx in range(len(clean)):
+        a, b = clean[idx], noisy[idx]
+        assert np.array_equal(a["input_ids"], a["target_ids"])  # no noise: the inputs are the targets
+        assert np.array_equal(a["target_ids"], b["target_ids"]) and np.array_equal(a["state_ids"], b["state_ids"])
+        diff = b["input_ids"].astype(int) - b["target_ids"].astype(int)
+        assert np.all(diff[:, 0] == 0) and np.all(diff[:, 1 + n :] == 0)  # markers, grippers, durations kept
+        assert np.all(np.abs(diff) <= 4)
+        vals = b["input_ids"][:, 1 : 1 + n]
+        wp = b["target_ids"][:, 0] == tok.WP_ID
+        assert np.all((vals[wp] >= tok.base) & (vals[wp] < tok.base + tok.n_bins))
+        changed += int(np.any(diff != 0))
+    assert changed >= len(clean) - 1
+    with pytest.raises(ValueError, match="plan noise"):
+        DemoDataset(demo_dir, image_size=8, plan_noise_bins=-1, progress=False)

@@ -79,6 +79,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--state-noise-prob", type=float, default=0.0,
                     help="share of planner windows whose state block is perturbed (targets kept)")
     ap.add_argument("--state-noise-bins", type=int, default=0, help="largest per-joint offset of that noise, bins")
+    ap.add_argument("--plan-noise-prob", type=float, default=0.0,
+                    help="share of teacher-forced plan blocks whose values are perturbed as inputs (targets kept)")
+    ap.add_argument("--plan-noise-bins", type=int, default=0, help="largest per-joint offset of that noise, bins")
     ap.add_argument("--first-window-frac", type=float, default=0.0,
                     help="share of each planner batch drawn from the episodes' first windows (the plan from the "
                          "start, the one that must come from the images)")
@@ -88,6 +91,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             ap.error(f"--{name.replace('_', '-')} must be >= 1")
     if not 0.0 <= a.state_noise_prob <= 1.0 or a.state_noise_bins < 0:
         ap.error("--state-noise-prob must be in [0, 1] and --state-noise-bins >= 0")
+    if not 0.0 <= a.plan_noise_prob <= 1.0 or a.plan_noise_bins < 0:
+        ap.error("--plan-noise-prob must be in [0, 1] and --plan-noise-bins >= 0")
     if not 0.0 <= a.first_window_frac <= 1.0:
         ap.error("--first-window-frac must be in [0, 1]")
     if a.lora_rank is not None and a.lora_rank < 0:
@@ -169,7 +174,8 @@ class Data:
         kw = dict(profile=args.profile, image_size=cfg.image_size, cameras=cfg.cameras,
                   vocab_size=cfg.backbone.vocab_size, seed=args.seed, progress=show)
         self.planner = DemoDataset(args.data, kind="planner", shift_prob=args.shift_prob,
-                                   state_noise_prob=args.state_noise_prob, state_noise_bins=args.state_noise_bins, **kw)
+                                   state_noise_prob=args.state_noise_prob, state_noise_bins=args.state_noise_bins,
+                                   plan_noise_prob=args.plan_noise_prob, plan_noise_bins=args.plan_noise_bins, **kw)
         if tuple(self.planner.camera_names) != tuple(cfg.cameras):
             raise ValueError(f"episodes under {args.data} carry cameras {self.planner.camera_names}; "
                              f"config {cfg.name!r} needs {cfg.cameras}")

@@ -148,6 +148,8 @@ class DemoDataset(Dataset):
         shift_prob: float = 0.0,
         state_noise_prob: float = 0.0,
         state_noise_bins: int = 0,
+        plan_noise_prob: float = 0.0,
+        plan_noise_bins: int = 0,
         seed: int = 0,
         eta: float | None = None,
         progress: bool = True,
@@ -156,6 +158,9 @@ class DemoDataset(Dataset):
             raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
         if not 0.0 <= shift_prob <= 1.0:
             raise ValueError(f"shift_prob must be in [0, 1], got {shift_prob}")
+        if not 0.0 <= plan_noise_prob <= 1.0 or plan_noise_bins < 0:
+            raise ValueError(f"plan noise needs a probability in [0, 1] and bins >= 0, got {plan_noise_prob}, "
+                             f"{plan_noise_bins}")
         if not 0.0 <= state_noise_prob <= 1.0 or state_noise_bins < 0:
             raise ValueError(f"state noise needs a probability in [0, 1] and bins >= 0, got {state_noise_prob}, "
                              f"{state_noise_bins}")
@@ -166,6 +171,7 @@ class DemoDataset(Dataset):
         self.cache_dir = Path(cache_dir) if cache_dir is not None else self.root / ".wayvla_cache"
         self.shift_prob, self.seed, self.epoch = shift_prob, seed, 0
         self.state_noise_prob, self.state_noise_bins = float(state_noise_prob), int(state_noise_bins)
+        self.plan_noise_prob, self.plan_noise_bins = float(plan_noise_prob), int(plan_noise_bins)
         bags = find_episodes(self.root)
         if not bags:
             raise FileNotFoundError(f"no episode bags (directories with metadata.yaml) under {self.root}")
@@ -228,6 +234,24 @@ class DemoDataset(Dataset):
         k = self.state_noise_bins
         return rng.integers(-k, k + 1, size=self.profile.n_config)
 
+    def _plan_inputs(self, idx: int, blocks: np.ndarray, n_blocks: int) -> np.ndarray:
+        """The teacher-forced inputs: the target blocks, each with probability ``plan_noise_prob`` with its value
+        bins moved by up to ``plan_noise_bins``. Exact previous waypoints were a shortcut: their values told
+        the planner which demonstration it was in, so it learned to continue them instead of looking at the
+        images, and its own (inexact) waypoints then led it to one layout-blind plan for every scene."""
+        inp = blocks.copy()
+        if self.plan_noise_prob == 0.0 or self.plan_noise_bins == 0:
+            return inp
+        rng = np.random.default_rng((self.seed, self.epoch, idx, 13))
+        tok, n = self.tokenizer, self.profile.n_config
+        k = self.plan_noise_bins
+        for b in range(n_blocks):
+            if rng.random() < self.plan_noise_prob and inp[b, 0] == tok.WP_ID:
+                vals = inp[b, 1 : 1 + n] - tok.base
+                if np.all((vals >= 0) & (vals < tok.n_bins)):
+                    inp[b, 1 : 1 + n] = tok.base + np.clip(vals + rng.integers(-k, k + 1, size=n), 0, tok.n_bins - 1)
+        return inp
+
     def __getitem__(self, idx: int) -> dict:
         k, i = self.index[idx]
         ce, frames, p, tok = self.episodes[k], self.frames[k], self.profile, self.tokenizer
@@ -249,6 +273,7 @@ class DemoDataset(Dataset):
                 "gripper_closed": w.gripper_closed.astype(bool),
                 "state_ids": np.asarray(tok.state_block(seen, w.gripper_closed), dtype=np.int64),
                 "target_ids": blocks, "target_mask": np.arange(p.max_blocks) < n_blocks,
+                "input_ids": self._plan_inputs(idx, blocks, n_blocks),
                 "n_waypoints": len(w.targets), "ends": w.ends, "shift": w.shift,
             }
         s = expert_segment(ep, p, frames, i)

@@ -381,19 +381,24 @@ class PlannerModel(nn.Module):
         in_pad = torch.cat([torch.zeros_like(plan_pad[:, :L]), plan_pad[:, : T - L]], 1)
         return self._full_forward(x, emb, masks.block_ar(B, T // L, L, plan_ids.device), in_pad)
 
-    def loss(self, x: PrefixInputs, plan_ids: torch.Tensor, plan_pad: torch.Tensor, decoder: str) -> torch.Tensor:
+    def loss(self, x: PrefixInputs, plan_ids: torch.Tensor, plan_pad: torch.Tensor, decoder: str,
+             input_ids: torch.Tensor | None = None) -> torch.Tensor:
         """Cross-entropy over the value slots (config, gripper, duration) of the targets, logits masked to each
         slot's family. Both decoders take the same targets: plan_ids [B, K*L] whole blocks, plan_pad True where
-        a sample has fewer blocks."""
+        a sample has fewer blocks. ``input_ids`` (same shape; default plan_ids) are the teacher-forced inputs,
+        e.g. with perturbed values (the targets stay exact)."""
         self._check_decoder(decoder)
         B, T = plan_ids.shape
         L = self.L
+        inp = plan_ids if input_ids is None else input_ids
+        if inp.shape != plan_ids.shape:
+            raise ValueError(f"input_ids {tuple(inp.shape)} must have the targets' shape {tuple(plan_ids.shape)}")
         slot = torch.arange(T, device=plan_ids.device) % L  # block position of every target
         if decoder == "token_ar":
-            h = self.token_ar_hidden(x, plan_ids, plan_pad)[:, :-1]  # position t predicts t + 1
+            h = self.token_ar_hidden(x, inp, plan_pad)[:, :-1]  # position t predicts t + 1
             tgt, tslot, tpad = plan_ids[:, 1:], slot[1:], plan_pad[:, 1:]
         else:
-            h = self.block_ar_hidden(x, plan_ids, plan_pad)
+            h = self.block_ar_hidden(x, inp, plan_pad)
             tgt, tslot, tpad = plan_ids, slot, plan_pad
         keep = self.value_slot[tslot][None, :] & ~tpad  # [B, T']
         logits = self.backbone.logits(h[keep]).float() + self.slot_bias[tslot.expand(B, -1)[keep]]

@@ -123,7 +123,10 @@ class WayvlaModel(nn.Module):
         n_max = int(mask.sum(1).max())
         ids = ids[:, :n_max].reshape(ids.shape[0], -1)
         pad = (~mask[:, :n_max])[:, :, None].expand(-1, -1, L).reshape(ids.shape[0], -1)
-        return self.planner.loss(self.prefix_inputs(batch), ids, pad, decoder)
+        inp = batch.get("input_ids")
+        if inp is not None:
+            inp = inp.to(self.device)[:, :n_max].reshape(ids.shape[0], -1)
+        return self.planner.loss(self.prefix_inputs(batch), ids, pad, decoder, input_ids=inp)
 
     def expert_inputs(self, batch: dict) -> dict[str, torch.Tensor]:
         """Robot units -> the expert's normalized state, goal, gripper command and duration."""
