@@ -24,7 +24,8 @@ setup(
             'sim_bridge = wayvla_sim_bridge.node:main',
             'wayvla-sim-demos = wayvla_sim_bridge.demos:main',
             'wayvla-eval = wayvla_sim_bridge.evaluate:main',
-            'wayvla-faithfulness = wayvla_sim_bridge.faithfulness:main'
+            'wayvla-faithfulness = wayvla_sim_bridge.faithfulness:main',
+            'wayvla-plan-accuracy = wayvla_sim_bridge.plan_accuracy:main'
         ],
     },
 )

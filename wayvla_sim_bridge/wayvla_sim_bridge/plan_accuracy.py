@@ -1,0 +1,103 @@
+"""wayvla-plan-accuracy: does the planner read the scene? Its first plan for each evaluation seed (decoded from the
+initial observation, as wayvla-eval decodes it) against the oracle plan, block by block, as TCP position error,
+beside a layout-blind baseline: the oracle plans' mean over the seeds, block by block. And its layout
+sensitivity: how far the plan moves when the same state comes with the images of another seed's scene.
+
+A planner that uses the images beats the blind baseline and moves with the layout; one that continues its own
+previous waypoints instead (the teacher-forcing shortcut) decodes one plan for every scene: sensitivity ~0.
+Prints one ``name: value unit`` line per figure, the headline (error / blind, over blocks 1..) last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+from tqdm import tqdm
+
+from wayvla_core.types import Observation
+from wayvla_sim_bridge.evaluate import episode_list, load_policy, oracle_waypoints
+
+
+def tcp_positions(kin, waypoints, n_blocks: int) -> np.ndarray:
+    """(n_blocks, 2, 3) TCP positions (left, right) of the first n_blocks waypoints; the last one repeats."""
+    out = [np.stack([kin.fk(np.asarray(w.q), s).translation for s in ("left", "right")]) for w in waypoints[:n_blocks]]
+    while len(out) < n_blocks:
+        out.append(out[-1])
+    return np.asarray(out)
+
+
+def first_plans(spec: str, episodes: list[tuple[str, int]], image_size: int = 224, progress: bool = True) -> dict:
+    """Per episode: the oracle's, the policy's and the swapped-images plan's TCP positions, (E, M, 2, 3) each."""
+    from wayvla_sim_bridge.scripted import kinematics
+    from wayvla_sim_bridge.sim import DualArmSim
+
+    planner, _, info = load_policy(spec)
+    cams = tuple(planner.model.cfg.cameras)
+    M, kin = planner.profile.max_blocks, kinematics()
+    sim = DualArmSim(image_size, cameras=cams)
+    scenes = []
+    for task, seed in tqdm(episodes, desc="scenes", disable=not progress):
+        instruction = sim.reset(task, seed)
+        images = {c: sim.render(c) for c in cams}
+        scenes.append((task, instruction, images, sim.joint_positions(), oracle_waypoints(sim, task, planner.profile)))
+    oracle, policy, swapped = [], [], []
+    for k, (task, instruction, images, state, wps) in enumerate(tqdm(scenes, desc="plans", disable=not progress)):
+        other = next((s for s in scenes[k + 1:] + scenes[:k] if s[0] == task), None)
+        plan = planner.plan(Observation(images, state, instruction))
+        oracle.append(tcp_positions(kin, wps, M))
+        policy.append(tcp_positions(kin, plan.waypoints or [_Hold(state)], M))
+        if other is not None:
+            alt = planner.plan(Observation(other[2], state, instruction))
+            swapped.append(tcp_positions(kin, alt.waypoints or [_Hold(state)], M))
+    return {"oracle": np.asarray(oracle), "policy": np.asarray(policy), "swapped": np.asarray(swapped),
+            "info": info, "tasks": [s[0] for s in scenes]}
+
+
+class _Hold:  # an empty plan: the arm stays where it is
+    def __init__(self, state: np.ndarray) -> None:
+        self.q = np.asarray(state)[:14]
+
+
+def accuracy(res: dict) -> dict:
+    """Per-block median errors (m), the blind baseline's, layout sensitivity (m) and the headline ratio."""
+    oracle, policy, tasks = res["oracle"], res["policy"], np.asarray(res["tasks"])
+    blind = np.empty_like(oracle)
+    for t in set(tasks.tolist()):  # the blind plan: the mean oracle plan of the task
+        blind[tasks == t] = oracle[tasks == t].mean(0, keepdims=True)
+    err = np.linalg.norm(policy - oracle, axis=-1).max(-1)  # (E, M): the worse arm
+    err_blind = np.linalg.norm(blind - oracle, axis=-1).max(-1)
+    out = {"error_m": np.median(err, 0), "blind_m": np.median(err_blind, 0),
+           "ratio": float(np.median(err[:, 1:]) / max(np.median(err_blind[:, 1:]), 1e-9))}
+    if len(res["swapped"]) == len(policy):
+        out["sensitivity_m"] = float(np.median(np.linalg.norm(res["swapped"] - policy, axis=-1).max(-1)[:, 1:]))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="wayvla-plan-accuracy", description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", required=True, help="checkpoint directory, or random-tiny[:suffix|naive|ngm]")
+    ap.add_argument("--task", nargs="+", default=["pepper_banana"], help="task name(s), or 'all'")
+    ap.add_argument("--seeds", type=int, default=20, help="the first N of each task's evaluation seeds (>= 2)")
+    ap.add_argument("--image-size", type=int, default=224, help="rendered camera size, px (the demos' size)")
+    a = ap.parse_args(argv)
+    if a.seeds < 2:
+        ap.error("--seeds must be >= 2: the baselines compare scenes")
+    from wayvla_sim_bridge.tasks import TASKS
+
+    tasks = list(TASKS) if a.task == ["all"] else a.task
+    res = first_plans(a.checkpoint, episode_list(tasks, a.seeds), a.image_size, progress=sys.stderr.isatty())
+    acc = accuracy(res)
+    print(f"wayvla-plan-accuracy: {a.checkpoint} ({res['info'].config}, {res['info'].decoder}); first plans of "
+          f"{len(res['policy'])} scenes ({', '.join(tasks)}) against the oracle plans")
+    for k, (e, b) in enumerate(zip(acc["error_m"], acc["blind_m"], strict=True)):
+        print(f"block {k} TCP error: {100 * e:.1f} cm (layout-blind mean plan: {100 * b:.1f} cm)")
+    if "sensitivity_m" in acc:
+        print(f"layout sensitivity (plan moved by another scene's images): {100 * acc['sensitivity_m']:.1f} cm")
+    print(f"first plan error / layout-blind error: {acc['ratio']:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
