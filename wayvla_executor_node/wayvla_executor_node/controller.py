@@ -351,6 +351,9 @@ class Controller:
         end = seg.actions[-1].copy()
         self._submit(ExpertJob(rid, index, end, plan.waypoints[index], lookahead, plan, command=end.copy()), now)
 
+    def _command_in_force(self) -> np.ndarray | None:
+        return None if self.last_command is None else self.last_command.copy()
+
     def _submit(self, job: ExpertJob, now: float) -> None:
         job.submitted_s = now
         self.job, self.future = job, self.submit(job)
@@ -363,7 +366,7 @@ class Controller:
         if self.job is None:
             wp = self.plan.waypoints[self.wp_index]
             self._submit(ExpertJob(self.plan_id, self.wp_index, self.measured.copy(), wp, False, self.plan,
-                                   command=None if self.last_command is None else self.last_command.copy()), now)
+                                   command=self._command_in_force()), now)
         if not self.future.done():
             return
         job, fut = self.job, self.future
@@ -412,7 +415,7 @@ class Controller:
             if self.plan is not None and self.wp_index < len(self.plan.waypoints):
                 wp = self.plan.waypoints[self.wp_index]
                 self._submit(ExpertJob(self.plan_id, self.wp_index, self.measured.copy(), wp, False, self.plan,
-                                       command=None if self.last_command is None else self.last_command.copy()), now)
+                                       command=self._command_in_force()), now)
         return request
 
     def _out(self, command: np.ndarray | None, request: int | None) -> TickOutput:

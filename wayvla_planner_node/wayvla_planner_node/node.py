@@ -84,7 +84,8 @@ class PlannerNode(Node):
                                      lambda msg, cam=cam: self._images.__setitem__(cam, msg), SENSOR,
                                      callback_group=sensors)
         self.create_subscription(JointState, "/joint_states", self._on_joint_state, SENSOR, callback_group=sensors)
-        self.create_subscription(JointState, p["command_topic"], self._on_command, RELIABLE, callback_group=sensors)
+        # only the newest command matters (the gripper state it holds): best effort, like a sensor stream
+        self.create_subscription(JointState, p["command_topic"], self._on_command, SENSOR, callback_group=sensors)
         self.create_subscription(String, "/wayvla/instruction", self._on_instruction, LATCHED)
         self.create_subscription(PlanRequest, "/wayvla/plan_request", self._on_request, RELIABLE)
         self.plan_pub = self.create_publisher(WaypointPlan, "/wayvla/plan", RELIABLE)
@@ -154,20 +155,15 @@ class PlannerNode(Node):
 
     def commanded_gripper(self) -> np.ndarray | None:
         """Closed flags of the last command's grippers; None (the measured widths decide) before any command or
-        when the command lacks a gripper."""
+        when the command is unusable."""
         cmd = self._command
         if cmd is None:
             return None
-        names = list(cmd.name)
         try:
-            idx = [names.index(g) for g in self.profile.gripper_names]
-            widths = np.asarray([cmd.position[i] for i in idx], dtype=np.float64)
-        except (ValueError, IndexError):
-            self.get_logger().warning(f"commands on {self.params['command_topic']} name no grippers "
-                                      f"{list(self.profile.gripper_names)}; the measured widths decide the gripper "
-                                      "state", throttle_duration_sec=30.0)
-            return None
-        if not np.all(np.isfinite(widths)):
+            widths = joint_positions(cmd, self.profile.joint_names)[self.profile.n_config :]
+        except ConversionError as e:
+            self.get_logger().warning(f"command on {self.params['command_topic']} unusable ({e}); the measured "
+                                      "widths decide the gripper state", throttle_duration_sec=30.0)
             return None
         return self.profile.gripper_closed(widths)
 
