@@ -70,6 +70,25 @@ def test_first_window_share_of_the_planner_batch(demo_root: Path):
         len(data.train["planner"]), 6, 0, args.seed, 0, 1)
 
 
+def test_object_loss_needs_labels_trains_and_is_not_saved(demo_root: Path, tmp_path: Path, capsys):
+    import shutil
+
+    assert run(demo_root, tmp_path / "none", "--steps", "1", "--object-weight", "1.0") == 2
+    assert "wayvla-sim-demos --annotate" in capsys.readouterr().err
+    data = tmp_path / "data"
+    shutil.copytree(demo_root, data, ignore=shutil.ignore_patterns(".wayvla_cache"))
+    for k, ep in enumerate(sorted(p for p in data.iterdir() if (p / "episode.json").exists())):
+        (ep / "objects.json").write_text(json.dumps({"initial_positions_m": {"a": [0.1 * k, -0.1, 0.02],
+                                                                             "b": [-0.2, 0.05 * k, 0.02]}}))
+    out = tmp_path / "ck"
+    assert run(data, out, "--steps", "30", "--lr", "3e-3", "--warmup", "3", "--object-weight", "1.0") == 0
+    log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    obj = [r["obj"] for r in log if "obj" in r]
+    assert len(obj) == 30 and np.mean(obj[-5:]) < 0.5 * np.mean(obj[:5])
+    model = load_checkpoint(out)  # the head is training-only: the checkpoint loads into a plain model
+    assert model.object_head is None and not any(k.startswith("object_head.") for k in model.state_dict())
+
+
 def test_interrupted_run_resumes_to_the_same_weights(demo_root: Path, tmp_path: Path, monkeypatch):
     args = ["--steps", "12", "--save-every", "6", "--conditioning", "ngm", "--lr", "1e-3"]
     assert run(demo_root, tmp_path / "straight", *args) == 0

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -101,3 +102,33 @@ def test_cli_refuses_eval_seeds_existing_episodes_and_unknown_tasks(tmp_path: Pa
     assert "--overwrite" in capsys.readouterr().err
     assert demos.main(["--task", "stack_cups", "--episodes", "1", "--out", str(tmp_path)]) == 2
     assert "pepper_banana" in capsys.readouterr().err
+
+
+def test_objects_json_holds_the_targets_initial_positions_and_annotate_backfills_it(episode: Path,
+                                                                                      tmp_path: Path) -> None:
+    """The auxiliary localization labels: the task's target objects where the reset put them; `--annotate`
+    writes the same for an episode recorded without them, and the dataset reads them until the first grasp."""
+    from wayvla_core.data.dataset import MAX_OBJECTS, DemoDataset, load_object_labels
+    from wayvla_sim_bridge.sim import DualArmSim
+
+    written = json.loads((episode / "objects.json").read_text())["initial_positions_m"]
+    sim = DualArmSim(image_size=16, cameras=())
+    sim.reset("pepper_banana", 3)
+    assert list(written) == list(sim.task.targets()) == ["pepper", "banana"]
+    for name, pos in written.items():
+        assert np.allclose(pos, sim.data.body(name).xpos, atol=1e-9)
+    copy = tmp_path / "demos" / episode.name
+    copy.parent.mkdir()
+    shutil.copytree(episode, copy)
+    (copy / "objects.json").unlink()
+    assert demos.main(["--annotate", "--out", str(copy.parent)]) == 0
+    assert json.loads((copy / "objects.json").read_text())["initial_positions_m"] == written
+    xy, valid = load_object_labels(copy)
+    assert valid.tolist() == [True, True] + [False] * (MAX_OBJECTS - 2)
+    ds = DemoDataset(copy.parent, image_size=8, progress=False)
+    first_grasp = ds.first_grasp[0]
+    for j in range(len(ds)):
+        ex = ds[j]
+        assert ex["objects_valid"][:2].tolist() == [ex["step"] < first_grasp] * 2
+        assert np.allclose(ex["objects"][:2], [written["pepper"][:2], written["banana"][:2]], atol=1e-6)
+    assert 0 < first_grasp < ds.episodes[0].episode.n_steps

@@ -71,6 +71,7 @@ def save_checkpoint(path: Path | str, model, fp16: bool = False, metadata: dict 
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     sd = state_dict if state_dict is not None else model.state_dict()
+    sd = {k: v for k, v in sd.items() if not k.startswith("object_head.")}  # a training-only head
     dtype = torch.float16 if fp16 else None
     tensors = {k: (v.detach().to("cpu", dtype) if dtype and v.is_floating_point() else v.detach().cpu()).contiguous()
                for k, v in sd.items()}

@@ -17,6 +17,7 @@ On a real robot, record the same five topics (`/joint_states`, the three
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import sys
 from pathlib import Path
@@ -50,6 +51,7 @@ class RecordingSim:
 
     def reset(self, task: str, seed: int) -> str:
         self.instruction = self._sim.reset(task, seed)
+        self.objects = object_layout(self._sim)
         self._t0 = self._sim.time
         self._joints = Schedule(1.0 / self._joint_hz)
         self._frames = Schedule(1.0 / self._camera_hz)
@@ -74,6 +76,30 @@ class RecordingSim:
         self._bag.write_command(self.now(), command)
 
 
+def object_layout(sim: object) -> dict[str, list[float]]:
+    """World positions (m) of the task's target objects now: labels of training's auxiliary localization loss
+    (``objects.json`` beside an episode's bag; the objects stay where they are until the first grasp)."""
+    return {name: [float(v) for v in sim.data.body(name).xpos] for name in sim.task.targets()}
+
+
+def write_objects_json(path: Path, objects: dict[str, list[float]]) -> None:
+    (path / "objects.json").write_text(json.dumps({"initial_positions_m": objects}, indent=1) + "\n")
+
+
+def annotate_objects(sim: object, out: Path) -> int:
+    """Write ``objects.json`` for every episode under ``out`` that lacks one (its task and seed from
+    episode.json, the layout from a reset of the sim); returns how many were written."""
+    n = 0
+    for meta in sorted(out.glob("*/episode.json")):
+        if (meta.parent / "objects.json").exists():
+            continue
+        info = json.loads(meta.read_text())
+        sim.reset(info["task"], int(info["seed"]))
+        write_objects_json(meta.parent, object_layout(sim))
+        n += 1
+    return n
+
+
 def record_episode(sim: object, task: str, seed: int, out: Path, joint_hz: float = 100.0,
                    camera_hz: float = 10.0, jpeg_quality: int = 90) -> EpisodeInfo:
     """Run the scripted expert on (task, seed) and write `<out>/<task>_<seed:04d>/`; returns its metadata."""
@@ -87,14 +113,18 @@ def record_episode(sim: object, task: str, seed: int, out: Path, joint_hz: float
     info = EpisodeInfo(task=task, seed=seed, success=bool(success), instruction=rec.instruction,
                        control_hz=CONTROL_HZ, steps=int(steps))
     write_episode_json(path, info)
+    write_objects_json(path, rec.objects)
     return info
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="wayvla-sim-demos", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--task", required=True, help="task name")
-    ap.add_argument("--episodes", type=int, required=True, help="number of episodes (consecutive seeds)")
+    ap.add_argument("--task", help="task name")
+    ap.add_argument("--episodes", type=int, help="number of episodes (consecutive seeds)")
+    ap.add_argument("--annotate", action="store_true",
+                    help="record nothing: write the objects.json (target objects' initial positions) of every "
+                         "episode under --out that lacks one")
     ap.add_argument("--out", type=Path, required=True, help="output directory (one sub-directory per episode)")
     ap.add_argument("--seed-start", type=int, default=0,
                     help="first seed (default 0); seeds must avoid the task's evaluation seeds (refused if not)")
@@ -116,6 +146,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wayvla-sim-demos: error: {msg}", file=sys.stderr)
         return 2
 
+    if a.annotate:
+        if not a.out.is_dir():
+            return fail(f"--out {a.out} is not a directory of episodes")
+        n = annotate_objects(DualArmSim(image_size=16, cameras=()), a.out)
+        print(f"wayvla-sim-demos: wrote objects.json for {n} episode(s) under {a.out}")
+        return 0
+    if a.task is None or a.episodes is None:
+        return fail("--task and --episodes are needed to record (or pass --annotate)")
     if a.task not in TASKS:
         return fail(f"unknown task {a.task!r}; choose one of {list(TASKS)}")
     if a.episodes < 1 or a.seed_start < 0:

@@ -48,10 +48,27 @@ from wayvla_core.tokenizer import NormStats, WaypointTokenizer
 
 CACHE_VERSION = 1
 KINDS = ("planner", "expert")
+OBJECTS_FILE = "objects.json"  # beside a bag: the target objects' initial positions (wayvla-sim-demos)
+MAX_OBJECTS = 3
+
+
+def load_object_labels(bag: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(MAX_OBJECTS, 2) initial xy (m) of an episode's target objects, in the task's order, and which exist
+    (none without an objects.json)."""
+    xy, valid = np.zeros((MAX_OBJECTS, 2), np.float32), np.zeros(MAX_OBJECTS, bool)
+    f = bag / OBJECTS_FILE
+    if f.exists():
+        try:
+            pos = list(json.loads(f.read_text())["initial_positions_m"].values())[:MAX_OBJECTS]
+            for i, v in enumerate(pos):
+                xy[i], valid[i] = np.asarray(v, np.float32)[:2], True
+        except (ValueError, KeyError, TypeError, IndexError) as e:
+            raise ValueError(f"{f}: expected {{'initial_positions_m': {{name: [x, y, z]}}}} ({e!r})") from None
+    return xy, valid
 
 
 def _cache_key(bag: Path, hw: tuple[int, int], cameras: tuple[str, ...] | None) -> str:
-    files = sorted(p for p in bag.iterdir() if p.is_file())
+    files = sorted(p for p in bag.iterdir() if p.is_file() and p.name != OBJECTS_FILE)  # labels, not cached data
     stamp = ";".join(f"{p.name}:{p.stat().st_mtime_ns}:{p.stat().st_size}" for p in files)
     raw = f"v{CACHE_VERSION}|{bag.resolve()}|{stamp}|{hw[0]}x{hw[1]}|{cameras}"
     return hashlib.sha1(raw.encode()).hexdigest()[:16]
@@ -182,6 +199,11 @@ class DemoDataset(Dataset):
             raise ValueError(f"episodes under {self.root} have different cameras: {sorted(cams)}")
         self.camera_names = cams.pop()
         self.frames = [episode_waypoint_frames(e.episode, self.profile, eta) for e in self.episodes]
+        # object labels hold until the first grasp (the objects have not moved yet)
+        self.object_labels = [load_object_labels(e.bag) for e in self.episodes]
+        self.first_grasp = [int(np.flatnonzero(g.any(1))[0]) if g.any() else e.episode.n_steps
+                            for e in self.episodes for g in [np.asarray(e.episode.gripper_closed).reshape(
+                                e.episode.n_steps, -1)]]
         self.index = [(k, i) for k, f in enumerate(self.frames) for i in range(len(f))]
         # Quantile stats over the whole action vector (the expert normalizes actions with them); the tokenizer
         # bins only the configuration part. A given tokenizer keeps its own (checkpointed) statistics.
@@ -274,6 +296,8 @@ class DemoDataset(Dataset):
                 "state_ids": np.asarray(tok.state_block(seen, w.gripper_closed), dtype=np.int64),
                 "target_ids": blocks, "target_mask": np.arange(p.max_blocks) < n_blocks,
                 "input_ids": self._plan_inputs(idx, blocks, n_blocks),
+                "objects": self.object_labels[k][0],
+                "objects_valid": self.object_labels[k][1] & (w.step < self.first_grasp[k]),
                 "n_waypoints": len(w.targets), "ends": w.ends, "shift": w.shift,
             }
         s = expert_segment(ep, p, frames, i)

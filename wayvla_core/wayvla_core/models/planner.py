@@ -382,7 +382,7 @@ class PlannerModel(nn.Module):
         return self._full_forward(x, emb, masks.block_ar(B, T // L, L, plan_ids.device), in_pad)
 
     def loss(self, x: PrefixInputs, plan_ids: torch.Tensor, plan_pad: torch.Tensor, decoder: str,
-             input_ids: torch.Tensor | None = None) -> torch.Tensor:
+             input_ids: torch.Tensor | None = None, return_hidden: bool = False):
         """Cross-entropy over the value slots (config, gripper, duration) of the targets, logits masked to each
         slot's family. Both decoders take the same targets: plan_ids [B, K*L] whole blocks, plan_pad True where
         a sample has fewer blocks. ``input_ids`` (same shape; default plan_ids) are the teacher-forced inputs,
@@ -402,7 +402,8 @@ class PlannerModel(nn.Module):
             tgt, tslot, tpad = plan_ids, slot, plan_pad
         keep = self.value_slot[tslot][None, :] & ~tpad  # [B, T']
         logits = self.backbone.logits(h[keep]).float() + self.slot_bias[tslot.expand(B, -1)[keep]]
-        return F.cross_entropy(logits, tgt[keep])
+        ce = F.cross_entropy(logits, tgt[keep])
+        return (ce, h, tpad) if return_hidden else ce  # hidden [B, T', W] of the positions, tpad True = padding
 
     # --- targets ------------------------------------------------------------------------------------------
     def targets(self, plans: Sequence[Sequence[int]]) -> tuple[torch.Tensor, torch.Tensor]:

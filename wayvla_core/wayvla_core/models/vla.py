@@ -76,6 +76,8 @@ class WayvlaModel(nn.Module):
         self.planner = PlannerModel(cfg, tok, text_tokenizer)
         self.expert = ActionExpert(cfg.expert, p.n_config, p.n_gripper, cfg.action_horizon, cfg.conditioning)
         self.fm_weight, self.knowledge_insulation = fm_weight, knowledge_insulation
+        self.object_head: nn.Linear | None = None  # training only (add_object_head); never saved
+        self.object_weight = 0.0
         if sigma_delta is not None:
             self.set_sigma_delta(sigma_delta)
 
@@ -118,6 +120,10 @@ class WayvlaModel(nn.Module):
         )
 
     def planner_loss(self, batch: dict, decoder: str = "block_ar") -> torch.Tensor:
+        return self.planner_terms(batch, decoder)[0]
+
+    def planner_terms(self, batch: dict, decoder: str = "block_ar") -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(plan cross-entropy, auxiliary object loss or None when there is no object head)."""
         L = self.profile.block_len
         ids, mask = batch["target_ids"].to(self.device), batch["target_mask"].to(self.device)
         n_max = int(mask.sum(1).max())
@@ -126,7 +132,28 @@ class WayvlaModel(nn.Module):
         inp = batch.get("input_ids")
         if inp is not None:
             inp = inp.to(self.device)[:, :n_max].reshape(ids.shape[0], -1)
-        return self.planner.loss(self.prefix_inputs(batch), ids, pad, decoder, input_ids=inp)
+        if self.object_head is None or "objects" not in batch:
+            return self.planner.loss(self.prefix_inputs(batch), ids, pad, decoder, input_ids=inp), None
+        ce, h, hpad = self.planner.loss(self.prefix_inputs(batch), ids, pad, decoder, input_ids=inp,
+                                        return_hidden=True)
+        return ce, self.object_loss(h, hpad, batch)
+
+    def add_object_head(self, n_objects: int, weight: float) -> None:
+        """Auxiliary localization (training only): every plan position's hidden state predicts the target
+        objects' xy. Exact previous waypoints and the arm's own state let the planner continue a demonstration
+        without looking at the scene; this loss makes the positions that decode the plan carry the scene."""
+        self.object_head = nn.Linear(self.cfg.backbone.width, 2 * n_objects).to(self.device)
+        self.object_weight = float(weight)
+
+    def object_loss(self, h: torch.Tensor, hpad: torch.Tensor, batch: dict) -> torch.Tensor:
+        """MSE in decimetres over the valid objects of the windows that have them, at every unpadded position."""
+        xy = batch["objects"].to(self.device).float() * 10.0  # [B, K, 2] dm
+        valid = batch["objects_valid"].to(self.device)  # [B, K]
+        pred = self.object_head(h).view(*h.shape[:2], -1, 2)  # [B, T, K, 2]
+        w = (~hpad)[:, :, None] & valid[:, None, :]  # [B, T, K]
+        if not bool(w.any()):
+            return h.sum() * 0.0
+        return ((pred - xy[:, None]) ** 2).sum(-1)[w].mean()
 
     def expert_inputs(self, batch: dict) -> dict[str, torch.Tensor]:
         """Robot units -> the expert's normalized state, goal, gripper command and duration."""
@@ -156,9 +183,13 @@ class WayvlaModel(nn.Module):
     def forward(self, planner_batch: dict | None, expert_batch: dict | None, decoder: str = "block_ar") -> dict:
         """The joint loss: {'loss', 'ce', 'fm'} (a missing batch contributes 0)."""
         zero = torch.zeros((), device=self.device)
-        ce = self.planner_loss(planner_batch, decoder) if planner_batch is not None else zero
+        ce, obj = self.planner_terms(planner_batch, decoder) if planner_batch is not None else (zero, None)
+        obj = zero if obj is None else obj
         fm = self.expert_loss(expert_batch) if expert_batch is not None else zero
-        return {"loss": ce + self.fm_weight * fm, "ce": ce.detach(), "fm": fm.detach()}
+        out = {"loss": ce + self.fm_weight * fm + self.object_weight * obj, "ce": ce.detach(), "fm": fm.detach()}
+        if self.object_head is not None:
+            out["obj"] = obj.detach()
+        return out
 
     # --- inference -----------------------------------------------------------------------------------------
     @torch.no_grad()
