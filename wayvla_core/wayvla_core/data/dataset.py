@@ -52,6 +52,12 @@ OBJECTS_FILE = "objects.json"  # beside a bag: the target objects' initial posit
 MAX_OBJECTS = 3
 
 
+def first_grasp_step(ep: Episode) -> int:
+    """The first step at which any gripper is commanded closed (n_steps if none is)."""
+    closed = np.asarray(ep.gripper_closed).reshape(ep.n_steps, -1).any(axis=1)
+    return int(np.argmax(closed)) if closed.any() else ep.n_steps
+
+
 def load_object_labels(bag: Path) -> tuple[np.ndarray, np.ndarray]:
     """(MAX_OBJECTS, 2) initial xy (m) of an episode's target objects, in the task's order, and which exist
     (none without an objects.json)."""
@@ -201,9 +207,7 @@ class DemoDataset(Dataset):
         self.frames = [episode_waypoint_frames(e.episode, self.profile, eta) for e in self.episodes]
         # object labels hold until the first grasp (the objects have not moved yet)
         self.object_labels = [load_object_labels(e.bag) for e in self.episodes]
-        self.first_grasp = [int(np.flatnonzero(g.any(1))[0]) if g.any() else e.episode.n_steps
-                            for e in self.episodes for g in [np.asarray(e.episode.gripper_closed).reshape(
-                                e.episode.n_steps, -1)]]
+        self.first_grasp = [first_grasp_step(e.episode) for e in self.episodes]
         self.index = [(k, i) for k, f in enumerate(self.frames) for i in range(len(f))]
         # Quantile stats over the whole action vector (the expert normalizes actions with them); the tokenizer
         # bins only the configuration part. A given tokenizer keeps its own (checkpointed) statistics.
