@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from wayvla_core.data.episode import OBJECTS_FILE
 from wayvla_sim_bridge.bagio import CAMERAS, EpisodeBagWriter, EpisodeInfo, episode_dir, write_episode_json
 from wayvla_sim_bridge.realtime import CONTROL_HZ, Schedule
 
@@ -83,7 +84,7 @@ def object_layout(sim: object) -> dict[str, list[float]]:
 
 
 def write_objects_json(path: Path, objects: dict[str, list[float]]) -> None:
-    (path / "objects.json").write_text(json.dumps({"initial_positions_m": objects}, indent=1) + "\n")
+    (path / OBJECTS_FILE).write_text(json.dumps({"initial_positions_m": objects}, indent=1) + "\n")
 
 
 def annotate_objects(sim: object, out: Path) -> int:
@@ -91,7 +92,7 @@ def annotate_objects(sim: object, out: Path) -> int:
     episode.json, the layout from a reset of the sim); returns how many were written."""
     n = 0
     for meta in sorted(out.glob("*/episode.json")):
-        if (meta.parent / "objects.json").exists():
+        if (meta.parent / OBJECTS_FILE).exists():
             continue
         info = json.loads(meta.read_text())
         sim.reset(info["task"], int(info["seed"]))

@@ -16,7 +16,7 @@ import sys
 import numpy as np
 from tqdm import tqdm
 
-from wayvla_core.types import Observation
+from wayvla_core.types import Observation, Waypoint
 from wayvla_sim_bridge.evaluate import episode_list, load_policy, oracle_waypoints
 
 
@@ -35,7 +35,7 @@ def first_plans(spec: str, episodes: list[tuple[str, int]], image_size: int = 22
 
     planner, _, info = load_policy(spec)
     cams = tuple(planner.model.cfg.cameras)
-    M, kin = planner.profile.max_blocks, kinematics()
+    M, n, kin = planner.profile.max_blocks, planner.profile.n_config, kinematics()
     sim = DualArmSim(image_size, cameras=cams)
     scenes = []
     for task, seed in tqdm(episodes, desc="scenes", disable=not progress):
@@ -47,17 +47,13 @@ def first_plans(spec: str, episodes: list[tuple[str, int]], image_size: int = 22
         other = next((s for s in scenes[k + 1:] + scenes[:k] if s[0] == task), None)
         plan = planner.plan(Observation(images, state, instruction))
         oracle.append(tcp_positions(kin, wps, M))
-        policy.append(tcp_positions(kin, plan.waypoints or [_Hold(state)], M))
+        hold = [Waypoint(state[:n], np.zeros(planner.profile.n_gripper, bool), 1)]  # an empty plan: stay put
+        policy.append(tcp_positions(kin, plan.waypoints or hold, M))
         if other is not None:
             alt = planner.plan(Observation(other[2], state, instruction))
-            swapped.append(tcp_positions(kin, alt.waypoints or [_Hold(state)], M))
+            swapped.append(tcp_positions(kin, alt.waypoints or hold, M))
     return {"oracle": np.asarray(oracle), "policy": np.asarray(policy), "swapped": np.asarray(swapped),
             "info": info, "tasks": [s[0] for s in scenes]}
-
-
-class _Hold:  # an empty plan: the arm stays where it is
-    def __init__(self, state: np.ndarray) -> None:
-        self.q = np.asarray(state)[:14]
 
 
 def accuracy(res: dict) -> dict:

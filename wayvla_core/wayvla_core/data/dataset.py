@@ -34,7 +34,7 @@ import torch
 from torch.utils.data import Dataset
 from tqdm import tqdm
 
-from wayvla_core.data.episode import Episode, find_episodes, load_episode
+from wayvla_core.data.episode import OBJECTS_FILE, Episode, find_episodes, load_episode
 from wayvla_core.data.windows import (
     episode_waypoint_frames,
     expert_segment,
@@ -48,7 +48,6 @@ from wayvla_core.tokenizer import NormStats, WaypointTokenizer
 
 CACHE_VERSION = 1
 KINDS = ("planner", "expert")
-OBJECTS_FILE = "objects.json"  # beside a bag: the target objects' initial positions (wayvla-sim-demos)
 MAX_OBJECTS = 3
 
 

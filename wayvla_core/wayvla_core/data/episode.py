@@ -17,6 +17,8 @@ import numpy as np
 
 from wayvla_core.profiles import RobotProfile, get_profile
 
+OBJECTS_FILE = "objects.json"  # beside a bag: the target objects' initial positions (wayvla-sim-demos)
+
 JOINT_STATES = "/joint_states"
 JOINT_COMMAND = "/wayvla/joint_command"
 INSTRUCTION = "/wayvla/instruction"
