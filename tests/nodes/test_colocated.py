@@ -30,7 +30,11 @@ def _ask(rec: Recorder, pub, rid: int) -> WaypointPlan:
 
 @pytest.mark.integration
 def test_colocated_plans_equal_separate_process_plans(tmp_path: Path) -> None:
-    params = ["checkpoint:=tiny", "seed:=0"]
+    # The planner's observation includes the commanded gripper state (from the executor's commands). Here the
+    # two planners must see the same observation, but only the co-located one has an executor that commands
+    # (it may close a gripper before it is disabled): both planners read a command topic nobody publishes on,
+    # so the measured widths decide for both.
+    params = ["checkpoint:=tiny", "seed:=0", "planner:command_topic:=/test/no_commands"]
     with ros_test_node() as (n, env):
         rec = Recorder(n)
         pub = n.create_publisher(PlanRequest, "/wayvla/plan_request", RELIABLE)
