@@ -53,10 +53,17 @@ def test_plans_flow_commands_stream_and_phases_follow_the_protocol(tmp_path: Pat
     assert abs(period - 1 / 30) < 0.002, period
     n_cmds = sum(1 for t, _ in rec.commands if t >= t0)
     assert abs(n_cmds - len(window)) <= 0.05 * len(window) + 2, (n_cmds, len(window))
-    # plans answer requests: every plan carries an id that was requested, decoded by block_ar in <= 8 passes
+    # plans answer requests: every plan carries an id that was requested, decoded by block_ar in <= 8 passes,
+    # and every request of the window older than 3 s was answered (by its plan or a newer one). How many plans
+    # fit in the window depends on the random model's waypoint durations (a request per plan, sent when its
+    # first segment ends, the switch at the next boundary: 32-tick waypoints make a cycle over 2 s), not a rate.
     asked = {m.request_id for _, m in rec.requests}
     answered = [m for t, m in rec.plans if t >= t0]
-    assert len(answered) >= 3 and all(m.request_id in asked for m in answered)
+    assert len(answered) >= 2 and all(m.request_id in asked for m in answered), (len(answered), asked)
+    t_end = rec.states[-1][0]
+    newest_answer = max(m.request_id for _, m in rec.plans)
+    due = [m.request_id for t, m in rec.requests if t0 <= t <= t_end - 3.0]
+    assert due and max(due) <= newest_answer, (due, sorted(m.request_id for _, m in rec.plans))
     assert all(m.decoder == "block_ar" and 1 <= m.backbone_passes <= 8 for m in answered)
     # the robot moves
     js = np.array([q for t, q in rec.joint_states if t >= t0])
