@@ -16,7 +16,9 @@ OWN_VOCAB = TEXT_VOCAB + N_RESERVED  # byte-level instruction ids + specials, th
 @dataclass(frozen=True)
 class VisionConfig:
     """SigLIP-style ViT: patch embedding, learned positions, pre-LN blocks, final LN; optional average pooling
-    of the patch grid (``pool`` x ``pool``) before the linear projector to the backbone width."""
+    of the patch grid (``pool`` x ``pool``) before the linear projector to the backbone width; optional
+    ``summary`` token per camera: one linear map of the whole patch grid (a weight per patch position), so that
+    where something is in the image is in one token rather than spread over the grid for attention to find."""
 
     image_size: int
     patch_size: int
@@ -26,6 +28,7 @@ class VisionConfig:
     mlp_dim: int
     pool: int = 1
     norm_eps: float = 1e-6
+    summary: bool = False
 
     def __post_init__(self) -> None:
         if self.image_size % self.patch_size:
@@ -41,8 +44,8 @@ class VisionConfig:
 
     @property
     def num_tokens(self) -> int:
-        """Image tokens per camera after pooling."""
-        return (self.grid // self.pool) ** 2
+        """Image tokens per camera after pooling (and the summary token)."""
+        return (self.grid // self.pool) ** 2 + int(self.summary)
 
 
 @dataclass(frozen=True)
