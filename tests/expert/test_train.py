@@ -188,21 +188,3 @@ def test_init_from_an_openpi_layout_checkpoint(tmp_path: Path):
         assert torch.equal(a[k], b[k]), k
     assert not torch.equal(a["expert.state_in.weight"], b["expert.state_in.weight"])  # ours: keeps its own init
     assert dst.expert.gate_offset.item() == 0.0 and dst.expert.blocks[0].input_layernorm.gate_offset == 0.0
-
-
-def test_vision_summary_fine_tunes_from_a_checkpoint_without_it(demo_root: Path, tmp_path: Path):
-    plain, summary = tmp_path / "plain", tmp_path / "summary"
-    assert run(demo_root, plain, "--steps", "2") == 0
-    assert run(demo_root, summary, "--steps", "6", "--lr", "3e-3", "--warmup", "1", "--init", str(plain),
-               "--vision-summary") == 0
-    model = load_checkpoint(summary)
-    assert model.cfg.vision.summary and model.cfg.vision.num_tokens == model.cfg.vision.grid ** 2 + 1
-    w = model.state_dict()["planner.vision.summary.weight"]
-    assert w.abs().max() > 0  # started at zero, trained
-    base = load_checkpoint(plain).state_dict()
-    kept = [k for k in base if k.startswith("planner.vision.vision_model.")]
-    assert kept and not all(torch.equal(base[k], model.state_dict()[k]) for k in kept)  # the rest fine-tuned
-    planner = Planner.from_checkpoint(summary)
-    obs = Observation({c: np.zeros((48, 64, 3), np.uint8) for c in ("external", "left_wrist")},
-                      planner.model.norm_stats.q01 * 0.5 + planner.model.norm_stats.q99 * 0.5, "pick up the pepper")
-    planner.plan(obs)  # decodes with the extra token per camera (a wrong prefix length would fail the masks)

@@ -88,9 +88,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--first-window-frac", type=float, default=0.0,
                     help="share of each planner batch drawn from the episodes' first windows (the plan from the "
                          "start, the one that must come from the images)")
-    ap.add_argument("--vision-summary", action="store_true",
-                    help="one more image token per camera: a linear map of the whole patch grid (VisionConfig."
-                         "summary); with --init from a checkpoint without it, it starts at zero")
     a = ap.parse_args(argv)
     for name in ("steps", "batch_planner", "batch_expert", "val_every", "save_every"):
         if getattr(a, name) < 1:
@@ -322,8 +319,6 @@ def train(args: argparse.Namespace) -> Path:
     cfg = get_config(args.config, args.profile)
     if args.conditioning:
         cfg = replace(cfg, conditioning=args.conditioning)
-    if args.vision_summary:
-        cfg = replace(cfg, vision=replace(cfg.vision, summary=True))
     if world > 1 and not main_proc:
         dist.barrier()  # rank 0 builds the episode cache first; concurrent builds of one cache entry collide
     data = Data(args, cfg, show=main_proc)
@@ -343,8 +338,7 @@ def train(args: argparse.Namespace) -> Path:
             print(f"wayvla-train: {msg}", flush=True)
     if args.init is not None:
         init = load_checkpoint(args.init)
-        load_into(model, init.state_dict(), source=str(args.init),
-                  may_lack=("expert.ngm.", "expert.null_", "planner.vision.summary."))
+        load_into(model, init.state_dict(), source=str(args.init), may_lack=("expert.ngm.", "expert.null_"))
         model.set_sigma_delta(data.sigma_delta)
     if args.object_weight > 0:
         from wayvla_core.data.dataset import MAX_OBJECTS

@@ -16,9 +16,7 @@ OWN_VOCAB = TEXT_VOCAB + N_RESERVED  # byte-level instruction ids + specials, th
 @dataclass(frozen=True)
 class VisionConfig:
     """SigLIP-style ViT: patch embedding, learned positions, pre-LN blocks, final LN; optional average pooling
-    of the patch grid (``pool`` x ``pool``) before the linear projector to the backbone width; optional
-    ``summary`` token per camera: one linear map of the whole patch grid (a weight per patch position), so that
-    where something is in the image is in one token rather than spread over the grid for attention to find."""
+    of the patch grid (``pool`` x ``pool``) before the linear projector to the backbone width."""
 
     image_size: int
     patch_size: int
@@ -28,7 +26,6 @@ class VisionConfig:
     mlp_dim: int
     pool: int = 1
     norm_eps: float = 1e-6
-    summary: bool = False
 
     def __post_init__(self) -> None:
         if self.image_size % self.patch_size:
@@ -44,8 +41,8 @@ class VisionConfig:
 
     @property
     def num_tokens(self) -> int:
-        """Image tokens per camera after pooling (and the summary token)."""
-        return (self.grid // self.pool) ** 2 + int(self.summary)
+        """Image tokens per camera after pooling."""
+        return (self.grid // self.pool) ** 2
 
 
 @dataclass(frozen=True)

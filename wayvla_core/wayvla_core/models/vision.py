@@ -91,30 +91,22 @@ class VisionEncoder(nn.Module):
         self.cfg = cfg
         self.vision_model = SiglipVisionModel(cfg)
         self.projector = nn.Linear(cfg.width, out_width)  # PaliGemma multi_modal_projector.linear
-        # the summary token: [grid^2 * width] -> out_width (not in PaliGemma; our small config's option)
-        self.summary = nn.Linear(cfg.grid**2 * cfg.width, out_width) if cfg.summary else None
         for m in self.modules():
             if isinstance(m, nn.Linear):
                 nn.init.normal_(m.weight, std=0.02)
                 nn.init.zeros_(m.bias)
         nn.init.normal_(self.vision_model.embeddings.position_embedding.weight, std=0.02)
-        if self.summary is not None:  # a zero token at first: a checkpoint without it fine-tunes from close by
-            nn.init.zeros_(self.summary.weight)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         c = self.cfg
         if images.shape[-3:] != (3, c.image_size, c.image_size):
             raise ValueError(f"images must be [B, 3, {c.image_size}, {c.image_size}], got {tuple(images.shape)}")
-        x = self.vision_model(images)  # [B, grid^2, width]
-        patches = x
+        x = self.vision_model(images)
         if c.pool > 1:
             g = c.grid
             x = x.transpose(1, 2).reshape(x.shape[0], c.width, g, g)
             x = F.avg_pool2d(x, c.pool).flatten(2).transpose(1, 2)
-        tokens = self.projector(x)
-        if self.summary is None:
-            return tokens
-        return torch.cat([tokens, self.summary(patches.flatten(1))[:, None]], dim=1)  # [B, num_tokens, out]
+        return self.projector(x)
 
 
 def preprocess_image(image: np.ndarray, size: int) -> torch.Tensor:
