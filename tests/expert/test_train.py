@@ -87,6 +87,13 @@ def test_object_loss_needs_labels_trains_and_is_not_saved(demo_root: Path, tmp_p
     assert len(obj) == 30 and np.mean(obj[-5:]) < 0.5 * np.mean(obj[:5])
     model = load_checkpoint(out)  # the head is training-only: the checkpoint loads into a plain model
     assert model.object_head is None and not any(k.startswith("object_head.") for k in model.state_dict())
+    # the read-out on the vision encoder's tokens alone: it trains (and is not saved either)
+    out_vis = tmp_path / "ck_vis"
+    assert run(data, out_vis, "--steps", "30", "--lr", "3e-3", "--warmup", "3", "--object-vision-weight", "1.0") == 0
+    log = [json.loads(line) for line in (out_vis / "train_log.jsonl").read_text().splitlines()]
+    vis = [r["obj_vision"] for r in log if "obj_vision" in r]
+    assert len(vis) == 30 and np.mean(vis[-5:]) < 0.5 * np.mean(vis[:5])
+    assert not any(k.startswith("object_head.") for k in load_checkpoint(out_vis).state_dict())
 
 
 def test_interrupted_run_resumes_to_the_same_weights(demo_root: Path, tmp_path: Path, monkeypatch):

@@ -85,6 +85,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--object-weight", type=float, default=0.0,
                     help="weight of the auxiliary localization loss (target objects' xy from every plan position; "
                          "needs the episodes' objects.json, wayvla-sim-demos --annotate); 0 = off")
+    ap.add_argument("--object-vision-weight", type=float, default=0.0,
+                    help="weight of the localization loss on the vision encoder's tokens (the same objects' xy "
+                         "from the first camera's image tokens, a training-only head; needs objects.json); 0 = off")
     ap.add_argument("--first-window-frac", type=float, default=0.0,
                     help="share of each planner batch drawn from the episodes' first windows (the plan from the "
                          "start, the one that must come from the images)")
@@ -96,8 +99,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         ap.error("--state-noise-prob must be in [0, 1] and --state-noise-bins >= 0")
     if not 0.0 <= a.plan_noise_prob <= 1.0 or a.plan_noise_bins < 0:
         ap.error("--plan-noise-prob must be in [0, 1] and --plan-noise-bins >= 0")
-    if a.object_weight < 0:
-        ap.error("--object-weight must be >= 0")
+    if a.object_weight < 0 or a.object_vision_weight < 0:
+        ap.error("--object-weight and --object-vision-weight must be >= 0")
     if not 0.0 <= a.first_window_frac <= 1.0:
         ap.error("--first-window-frac must be in [0, 1]")
     if a.lora_rank is not None and a.lora_rank < 0:
@@ -340,13 +343,13 @@ def train(args: argparse.Namespace) -> Path:
         init = load_checkpoint(args.init)
         load_into(model, init.state_dict(), source=str(args.init), may_lack=("expert.ngm.", "expert.null_"))
         model.set_sigma_delta(data.sigma_delta)
-    if args.object_weight > 0:
+    if args.object_weight > 0 or args.object_vision_weight > 0:
         from wayvla_core.data.dataset import MAX_OBJECTS
 
         if not any(v.any() for _, v in data.planner.object_labels):
-            raise ValueError(f"--object-weight: no episode under {args.data} has an objects.json; write them with "
-                             f"`wayvla-sim-demos --annotate --out {args.data}`")
-        model.add_object_head(MAX_OBJECTS, args.object_weight)
+            raise ValueError(f"--object-weight / --object-vision-weight: no episode under {args.data} has an "
+                             f"objects.json; write them with `wayvla-sim-demos --annotate --out {args.data}`")
+        model.add_object_head(MAX_OBJECTS, args.object_weight, args.object_vision_weight)
     lora = args.lora_rank if args.lora_rank is not None else (16 if args.config == "pi05" else 0)
     if lora:
         apply_lora(model, lora)
@@ -421,7 +424,7 @@ def train(args: argparse.Namespace) -> Path:
         rec = {"step": step + 1, "loss": out["loss"].item(), "ce": out["ce"].item(), "fm": out["fm"].item(),
                "lr": sched.get_last_lr()[0], "grad_norm": float(gnorm), "time_s": time.perf_counter() - t0}
         if "obj" in out:
-            rec["obj"] = out["obj"].item()
+            rec["obj"], rec["obj_vision"] = out["obj"].item(), out["obj_vision"].item()
         if world > 1:  # report the mean over ranks
             t = torch.tensor([rec["loss"], rec["ce"], rec["fm"]], device=device)
             dist.all_reduce(t)
@@ -434,7 +437,7 @@ def train(args: argparse.Namespace) -> Path:
                 if main_proc:
                     tqdm.write(f"step {step + 1}: val_ce {v['val_ce']:.4f} val_fm {v['val_fm']:.4f}")
         bar.set_postfix(ce=f"{rec['ce']:.3f}", fm=f"{rec['fm']:.3f}", lr=f"{rec['lr']:.1e}",
-                        **({"obj": f"{rec['obj']:.3f}"} if "obj" in rec else {}))
+                        **({"obj": f"{rec['obj']:.3f}", "obj_vis": f"{rec['obj_vision']:.3f}"} if "obj" in rec else {}))
         if (step + 1) % args.save_every == 0 or step + 1 == args.steps:
             save(step + 1)
     if start >= args.steps and main_proc:

@@ -52,6 +52,16 @@ def default_norm_stats(profile_name: str) -> NormStats:
         return NormStats(-np.ones(p.action_dim), np.ones(p.action_dim))
 
 
+class ObjectHeads(nn.Module):
+    """The training-only localization read-outs: target objects' xy (K x 2) from a plan position's hidden state
+    (``plan``) and from one camera's image tokens flattened, a weight per token position (``vision``)."""
+
+    def __init__(self, width: int, image_tokens: int, n_objects: int):
+        super().__init__()
+        self.plan = nn.Linear(width, 2 * n_objects)
+        self.vision = nn.Linear(image_tokens * width, 2 * n_objects)
+
+
 class WayvlaModel(nn.Module):
     def __init__(
         self,
@@ -76,8 +86,8 @@ class WayvlaModel(nn.Module):
         self.planner = PlannerModel(cfg, tok, text_tokenizer)
         self.expert = ActionExpert(cfg.expert, p.n_config, p.n_gripper, cfg.action_horizon, cfg.conditioning)
         self.fm_weight, self.knowledge_insulation = fm_weight, knowledge_insulation
-        self.object_head: nn.Linear | None = None  # training only (add_object_head); never saved
-        self.object_weight = 0.0
+        self.object_head: ObjectHeads | None = None  # training only (add_object_head); never saved
+        self.object_weight = self.object_vision_weight = 0.0
         if sigma_delta is not None:
             self.set_sigma_delta(sigma_delta)
 
@@ -122,8 +132,10 @@ class WayvlaModel(nn.Module):
     def planner_loss(self, batch: dict, decoder: str = "block_ar") -> torch.Tensor:
         return self.planner_terms(batch, decoder)[0]
 
-    def planner_terms(self, batch: dict, decoder: str = "block_ar") -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(plan cross-entropy, auxiliary object loss or None when there is no object head)."""
+    def planner_terms(self, batch: dict, decoder: str = "block_ar"
+                      ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """(plan cross-entropy, the two auxiliary object losses (plan positions, image tokens) or None when there
+        is no object head)."""
         L = self.profile.block_len
         ids, mask = batch["target_ids"].to(self.device), batch["target_mask"].to(self.device)
         n_max = int(mask.sum(1).max())
@@ -132,25 +144,33 @@ class WayvlaModel(nn.Module):
         inp = batch.get("input_ids")
         if inp is not None:
             inp = inp.to(self.device)[:, :n_max].reshape(ids.shape[0], -1)
+        x = self.prefix_inputs(batch)
         if self.object_head is None or "objects" not in batch:
-            return self.planner.loss(self.prefix_inputs(batch), ids, pad, decoder, input_ids=inp), None
-        ce, h, hpad = self.planner.loss(self.prefix_inputs(batch), ids, pad, decoder, input_ids=inp,
-                                        return_hidden=True)
-        return ce, self.object_loss(h, hpad, batch)
+            return self.planner.loss(x, ids, pad, decoder, input_ids=inp), None, None
+        ce, h, hpad = self.planner.loss(x, ids, pad, decoder, input_ids=inp, return_hidden=True)
+        tokens = self.planner.vision(x.images[:, 0])  # [B, N, W]: the first camera's (the external one)
+        return ce, self.object_loss(h, hpad, batch), self.object_loss(tokens.flatten(1)[:, None], None, batch,
+                                                                      self.object_head.vision)
 
-    def add_object_head(self, n_objects: int, weight: float) -> None:
-        """Auxiliary localization (training only): every plan position's hidden state predicts the target
-        objects' xy. Exact previous waypoints and the arm's own state let the planner continue a demonstration
-        without looking at the scene; this loss makes the positions that decode the plan carry the scene."""
-        self.object_head = nn.Linear(self.cfg.backbone.width, 2 * n_objects).to(self.device)
-        self.object_weight = float(weight)
+    def add_object_head(self, n_objects: int, weight: float, vision_weight: float = 0.0) -> None:
+        """Auxiliary localization (training only, never saved): the target objects' xy from every plan position's
+        hidden state (weight ``weight``) and from the first camera's image tokens (``vision_weight``). Exact
+        previous waypoints and the arm's own state let the planner continue a demonstration without looking at
+        the scene; the first loss asks the positions that decode the plan to carry the scene, the second makes
+        the vision encoder bring the objects out of its tokens, where the plan's loss alone reaches it ~1,000
+        times weaker than the backbone (the objects are a few pixels; see the README's results)."""
+        self.object_head = ObjectHeads(self.cfg.backbone.width, self.cfg.vision.num_tokens, n_objects).to(self.device)
+        self.object_weight, self.object_vision_weight = float(weight), float(vision_weight)
 
-    def object_loss(self, h: torch.Tensor, hpad: torch.Tensor, batch: dict) -> torch.Tensor:
-        """MSE in decimetres over the valid objects of the windows that have them, at every unpadded position."""
+    def object_loss(self, h: torch.Tensor, hpad: torch.Tensor | None, batch: dict,
+                    head: nn.Linear | None = None) -> torch.Tensor:
+        """MSE in decimetres over the valid objects of the windows that have them, at every unpadded position of
+        h [B, T, D] (read out by ``head``, default the plan positions' one)."""
         xy = batch["objects"].to(self.device).float() * 10.0  # [B, K, 2] dm
         valid = batch["objects_valid"].to(self.device)  # [B, K]
-        pred = self.object_head(h).view(*h.shape[:2], -1, 2)  # [B, T, K, 2]
-        w = (~hpad)[:, :, None] & valid[:, None, :]  # [B, T, K]
+        pred = (head or self.object_head.plan)(h).view(*h.shape[:2], -1, 2)  # [B, T, K, 2]
+        keep = torch.ones(h.shape[:2], dtype=torch.bool, device=h.device) if hpad is None else ~hpad
+        w = keep[:, :, None] & valid[:, None, :]  # [B, T, K]
         if not bool(w.any()):
             return h.sum() * 0.0
         return ((pred - xy[:, None]) ** 2).sum(-1)[w].mean()
@@ -183,12 +203,15 @@ class WayvlaModel(nn.Module):
     def forward(self, planner_batch: dict | None, expert_batch: dict | None, decoder: str = "block_ar") -> dict:
         """The joint loss: {'loss', 'ce', 'fm'} (a missing batch contributes 0)."""
         zero = torch.zeros((), device=self.device)
-        ce, obj = self.planner_terms(planner_batch, decoder) if planner_batch is not None else (zero, None)
+        ce, obj, obj_vision = (self.planner_terms(planner_batch, decoder) if planner_batch is not None
+                               else (zero, None, None))
         obj = zero if obj is None else obj
+        obj_vision = zero if obj_vision is None else obj_vision
         fm = self.expert_loss(expert_batch) if expert_batch is not None else zero
-        out = {"loss": ce + self.fm_weight * fm + self.object_weight * obj, "ce": ce.detach(), "fm": fm.detach()}
+        loss = ce + self.fm_weight * fm + self.object_weight * obj + self.object_vision_weight * obj_vision
+        out = {"loss": loss, "ce": ce.detach(), "fm": fm.detach()}
         if self.object_head is not None:
-            out["obj"] = obj.detach()
+            out["obj"], out["obj_vision"] = obj.detach(), obj_vision.detach()
         return out
 
     # --- inference -----------------------------------------------------------------------------------------
