@@ -423,8 +423,7 @@ def train(args: argparse.Namespace) -> Path:
         sched.step()
         rec = {"step": step + 1, "loss": out["loss"].item(), "ce": out["ce"].item(), "fm": out["fm"].item(),
                "lr": sched.get_last_lr()[0], "grad_norm": float(gnorm), "time_s": time.perf_counter() - t0}
-        if "obj" in out:
-            rec["obj"], rec["obj_vision"] = out["obj"].item(), out["obj_vision"].item()
+        rec |= {k: out[k].item() for k in ("obj", "obj_vision") if k in out}
         if world > 1:  # report the mean over ranks
             t = torch.tensor([rec["loss"], rec["ce"], rec["fm"]], device=device)
             dist.all_reduce(t)
@@ -437,7 +436,7 @@ def train(args: argparse.Namespace) -> Path:
                 if main_proc:
                     tqdm.write(f"step {step + 1}: val_ce {v['val_ce']:.4f} val_fm {v['val_fm']:.4f}")
         bar.set_postfix(ce=f"{rec['ce']:.3f}", fm=f"{rec['fm']:.3f}", lr=f"{rec['lr']:.1e}",
-                        **({"obj": f"{rec['obj']:.3f}", "obj_vis": f"{rec['obj_vision']:.3f}"} if "obj" in rec else {}))
+                        **{k: f"{rec[k]:.3f}" for k in ("obj", "obj_vision") if k in rec})
         if (step + 1) % args.save_every == 0 or step + 1 == args.steps:
             save(step + 1)
     if start >= args.steps and main_proc:

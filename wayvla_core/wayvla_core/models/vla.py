@@ -148,6 +148,8 @@ class WayvlaModel(nn.Module):
         if self.object_head is None or "objects" not in batch:
             return self.planner.loss(x, ids, pad, decoder, input_ids=inp), None, None
         ce, h, hpad = self.planner.loss(x, ids, pad, decoder, input_ids=inp, return_hidden=True)
+        if not self.object_vision_weight:  # no second ViT pass for a read-out that does not count
+            return ce, self.object_loss(h, hpad, batch), None
         tokens = self.planner.vision(x.images[:, 0])  # [B, N, W]: the first camera's (the external one)
         return ce, self.object_loss(h, hpad, batch), self.object_loss(tokens.flatten(1)[:, None], None, batch,
                                                                       self.object_head.vision)
@@ -211,7 +213,9 @@ class WayvlaModel(nn.Module):
         loss = ce + self.fm_weight * fm + self.object_weight * obj + self.object_vision_weight * obj_vision
         out = {"loss": loss, "ce": ce.detach(), "fm": fm.detach()}
         if self.object_head is not None:
-            out["obj"], out["obj_vision"] = obj.detach(), obj_vision.detach()
+            out["obj"] = obj.detach()
+            if self.object_vision_weight:
+                out["obj_vision"] = obj_vision.detach()
         return out
 
     # --- inference -----------------------------------------------------------------------------------------
