@@ -170,7 +170,7 @@ class WayvlaModel(nn.Module):
         h [B, T, D] (read out by ``head``, default the plan positions' one)."""
         xy = batch["objects"].to(self.device).float() * 10.0  # [B, K, 2] dm
         valid = batch["objects_valid"].to(self.device)  # [B, K]
-        pred = (head or self.object_head.plan)(h).view(*h.shape[:2], -1, 2)  # [B, T, K, 2]
+        pred = (head if head is not None else self.object_head.plan)(h).view(*h.shape[:2], -1, 2)  # [B, T, K, 2]
         keep = torch.ones(h.shape[:2], dtype=torch.bool, device=h.device) if hpad is None else ~hpad
         w = keep[:, :, None] & valid[:, None, :]  # [B, T, K]
         if not bool(w.any()):
