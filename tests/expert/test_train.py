@@ -15,6 +15,7 @@ import torch
 
 from wayvla_core import train as train_mod
 from wayvla_core.checkpoint import load_checkpoint
+from wayvla_core.models.vla import WayvlaModel
 from wayvla_core.policy import Executor, Planner, random_init
 from wayvla_core.types import Observation
 
@@ -70,7 +71,7 @@ def test_first_window_share_of_the_planner_batch(demo_root: Path):
         len(data.train["planner"]), 6, 0, args.seed, 0, 1)
 
 
-def test_object_loss_needs_labels_trains_and_is_not_saved(demo_root: Path, tmp_path: Path, capsys):
+def test_object_loss_needs_labels_trains_and_is_not_saved(demo_root: Path, tmp_path: Path, capsys, monkeypatch):
     import shutil
 
     assert run(demo_root, tmp_path / "none", "--steps", "1", "--object-weight", "1.0") == 2
@@ -94,6 +95,22 @@ def test_object_loss_needs_labels_trains_and_is_not_saved(demo_root: Path, tmp_p
     vis = [r["obj_vision"] for r in log if "obj_vision" in r]
     assert len(vis) == 30 and np.mean(vis[-5:]) < 0.5 * np.mean(vis[:5])
     assert not any(k.startswith("object_head.") for k in load_checkpoint(out_vis).state_dict())
+    # --object-first-block: the plan read-out sees the first block's positions only, every step
+    seen: list[int] = []
+    real = WayvlaModel.object_loss
+
+    def spy(self, h, hpad, batch, head=None):
+        if head is None:
+            seen.append(h.shape[1])
+        return real(self, h, hpad, batch, head)
+
+    monkeypatch.setattr(WayvlaModel, "object_loss", spy)
+    assert run(data, tmp_path / "ck_all", "--steps", "2", "--object-weight", "1.0") == 0
+    block_len = model.profile.block_len
+    assert max(seen) > block_len  # by default every plan position
+    seen.clear()
+    assert run(data, tmp_path / "ck_first", "--steps", "2", "--object-weight", "1.0", "--object-first-block") == 0
+    assert len(seen) >= 2 and set(seen) == {block_len}
 
 
 def test_interrupted_run_resumes_to_the_same_weights(demo_root: Path, tmp_path: Path, monkeypatch):

@@ -88,6 +88,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--object-vision-weight", type=float, default=0.0,
                     help="weight of the localization loss on the vision encoder's tokens (the same objects' xy "
                          "from the first camera's image tokens, a training-only head; needs objects.json); 0 = off")
+    ap.add_argument("--object-first-block", action="store_true",
+                    help="the plan-position localization loss on the first plan block only (its positions see the "
+                         "prefix, no teacher-forced waypoint that gives the objects away)")
     ap.add_argument("--first-window-frac", type=float, default=0.0,
                     help="share of each planner batch drawn from the episodes' first windows (the plan from the "
                          "start, the one that must come from the images)")
@@ -349,7 +352,7 @@ def train(args: argparse.Namespace) -> Path:
         if not any(v.any() for _, v in data.planner.object_labels):
             raise ValueError(f"--object-weight / --object-vision-weight: no episode under {args.data} has an "
                              f"objects.json; write them with `wayvla-sim-demos --annotate --out {args.data}`")
-        model.add_object_head(MAX_OBJECTS, args.object_weight, args.object_vision_weight)
+        model.add_object_head(MAX_OBJECTS, args.object_weight, args.object_vision_weight, args.object_first_block)
     lora = args.lora_rank if args.lora_rank is not None else (16 if args.config == "pi05" else 0)
     if lora:
         apply_lora(model, lora)

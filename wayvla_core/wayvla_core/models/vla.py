@@ -88,6 +88,7 @@ class WayvlaModel(nn.Module):
         self.fm_weight, self.knowledge_insulation = fm_weight, knowledge_insulation
         self.object_head: ObjectHeads | None = None  # training only (add_object_head); never saved
         self.object_weight = self.object_vision_weight = 0.0
+        self.object_first_block = False
         if sigma_delta is not None:
             self.set_sigma_delta(sigma_delta)
 
@@ -148,21 +149,27 @@ class WayvlaModel(nn.Module):
         if self.object_head is None or "objects" not in batch:
             return self.planner.loss(x, ids, pad, decoder, input_ids=inp), None, None
         ce, h, hpad = self.planner.loss(x, ids, pad, decoder, input_ids=inp, return_hidden=True)
+        if self.object_first_block:  # positions that see the prefix only: no teacher-forced waypoint to copy
+            h, hpad = h[:, :L], hpad[:, :L]
         if not self.object_vision_weight:  # no second ViT pass for a read-out that does not count
             return ce, self.object_loss(h, hpad, batch), None
         tokens = self.planner.vision(x.images[:, 0])  # [B, N, W]: the first camera's (the external one)
         return ce, self.object_loss(h, hpad, batch), self.object_loss(tokens.flatten(1)[:, None], None, batch,
                                                                       self.object_head.vision)
 
-    def add_object_head(self, n_objects: int, weight: float, vision_weight: float = 0.0) -> None:
+    def add_object_head(self, n_objects: int, weight: float, vision_weight: float = 0.0,
+                        first_block: bool = False) -> None:
         """Auxiliary localization (training only, never saved): the target objects' xy from every plan position's
         hidden state (weight ``weight``) and from the first camera's image tokens (``vision_weight``). Exact
         previous waypoints and the arm's own state let the planner continue a demonstration without looking at
         the scene; the first loss asks the positions that decode the plan to carry the scene, the second makes
         the vision encoder bring the objects out of its tokens, where the plan's loss alone reaches it ~1,000
-        times weaker than the backbone (the objects are a few pixels; see the README's results)."""
+        times weaker than the backbone (the objects are a few pixels; see the README's results). With
+        ``first_block`` the plan read-out is on the first block's positions only, which see the prefix and no
+        teacher-forced waypoint."""
         self.object_head = ObjectHeads(self.cfg.backbone.width, self.cfg.vision.num_tokens, n_objects).to(self.device)
         self.object_weight, self.object_vision_weight = float(weight), float(vision_weight)
+        self.object_first_block = bool(first_block)
 
     def object_loss(self, h: torch.Tensor, hpad: torch.Tensor | None, batch: dict,
                     head: nn.Linear | None = None) -> torch.Tensor:
