@@ -212,3 +212,34 @@ def test_init_from_an_openpi_layout_checkpoint(tmp_path: Path):
         assert torch.equal(a[k], b[k]), k
     assert not torch.equal(a["expert.state_in.weight"], b["expert.state_in.weight"])  # ours: keeps its own init
     assert dst.expert.gate_offset.item() == 0.0 and dst.expert.blocks[0].input_layernorm.gate_offset == 0.0
+
+
+def test_self_feed_trains_on_the_planners_own_blocks(demo_root: Path, tmp_path: Path, monkeypatch):
+    """--self-feed-prob 1: every teacher-forced input is the planner's own greedy decoding of the window's prefix
+    (the targets stay the demonstration's); validation stays teacher-forced."""
+    from wayvla_core.models.planner import PlannerModel
+
+    decoded, fed = [], []
+    real_decode, real_loss = PlannerModel.decode, PlannerModel.loss
+
+    def decode(self, x, decoder="block_ar", **kw):
+        res = real_decode(self, x, decoder, **kw)
+        decoded.append(res.raw_ids.clone())
+        return res
+
+    def loss(self, x, plan_ids, plan_pad, decoder, input_ids=None, return_hidden=False):
+        fed.append((plan_ids.clone(), None if input_ids is None else input_ids.clone(), self.training))
+        return real_loss(self, x, plan_ids, plan_pad, decoder, input_ids, return_hidden)
+
+    monkeypatch.setattr(PlannerModel, "decode", decode)
+    monkeypatch.setattr(PlannerModel, "loss", loss)
+    assert run(demo_root, tmp_path / "ck", "--steps", "3", "--self-feed-prob", "1.0", "--val-every", "3") == 0
+    train_calls = [f for f in fed if f[2]]
+    assert len(train_calls) == 3 and len(decoded) == 3
+    for (targets, inputs, _), own in zip(train_calls, decoded, strict=True):
+        assert inputs is not None and torch.equal(inputs, own)
+        assert not torch.equal(inputs, targets)  # an untrained planner does not decode the demonstrations
+    val_calls = [(t, inp) for t, inp, training in fed if not training]
+    assert val_calls and all(inp is None or torch.equal(inp, t) for t, inp in val_calls)  # validation: teacher-forced
+    with pytest.raises(SystemExit):
+        train_mod.parse_args([*FAST, "--data", str(demo_root), "--out", "unused", "--self-feed-prob", "1.5"])

@@ -88,6 +88,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--object-vision-weight", type=float, default=0.0,
                     help="weight of the localization loss on the vision encoder's tokens (the same objects' xy "
                          "from the first camera's image tokens, a training-only head; needs objects.json); 0 = off")
+    ap.add_argument("--self-feed-prob", type=float, default=0.0,
+                    help="share of planner windows whose teacher-forced blocks are the planner's own greedy decoding "
+                         "of the same prefix (scheduled sampling; targets stay the demonstration's); 0 = off")
     ap.add_argument("--object-first-block", action="store_true",
                     help="the plan-position localization loss on the first plan block only (its positions see the "
                          "prefix, no teacher-forced waypoint that gives the objects away)")
@@ -104,6 +107,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         ap.error("--plan-noise-prob must be in [0, 1] and --plan-noise-bins >= 0")
     if a.object_weight < 0 or a.object_vision_weight < 0:
         ap.error("--object-weight and --object-vision-weight must be >= 0")
+    if not 0.0 <= a.self_feed_prob <= 1.0:
+        ap.error("--self-feed-prob must be in [0, 1]")
     if not 0.0 <= a.first_window_frac <= 1.0:
         ap.error("--first-window-frac must be in [0, 1]")
     if a.lora_rank is not None and a.lora_rank < 0:
@@ -353,6 +358,7 @@ def train(args: argparse.Namespace) -> Path:
             raise ValueError(f"--object-weight / --object-vision-weight: no episode under {args.data} has an "
                              f"objects.json; write them with `wayvla-sim-demos --annotate --out {args.data}`")
         model.add_object_head(MAX_OBJECTS, args.object_weight, args.object_vision_weight, args.object_first_block)
+    model.self_feed_prob = args.self_feed_prob
     lora = args.lora_rank if args.lora_rank is not None else (16 if args.config == "pi05" else 0)
     if lora:
         apply_lora(model, lora)

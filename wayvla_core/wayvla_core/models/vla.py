@@ -89,6 +89,7 @@ class WayvlaModel(nn.Module):
         self.object_head: ObjectHeads | None = None  # training only (add_object_head); never saved
         self.object_weight = self.object_vision_weight = 0.0
         self.object_first_block = False
+        self.self_feed_prob = 0.0  # training only: share of windows fed the planner's own blocks (self_fed_inputs)
         if sigma_delta is not None:
             self.set_sigma_delta(sigma_delta)
 
@@ -146,6 +147,8 @@ class WayvlaModel(nn.Module):
         if inp is not None:
             inp = inp.to(self.device)[:, :n_max].reshape(ids.shape[0], -1)
         x = self.prefix_inputs(batch)
+        if self.self_feed_prob and self.training:
+            inp = self.self_fed_inputs(x, ids if inp is None else inp, n_max, decoder)
         if self.object_head is None or "objects" not in batch:
             return self.planner.loss(x, ids, pad, decoder, input_ids=inp), None, None
         ce, h, hpad = self.planner.loss(x, ids, pad, decoder, input_ids=inp, return_hidden=True)
@@ -156,6 +159,19 @@ class WayvlaModel(nn.Module):
         tokens = self.planner.vision(x.images[:, 0])  # [B, N, W]: the first camera's (the external one)
         return ce, self.object_loss(h, hpad, batch), self.object_loss(tokens.flatten(1)[:, None], None, batch,
                                                                       self.object_head.vision)
+
+    def self_fed_inputs(self, x: PrefixInputs, inp: torch.Tensor, n_blocks: int, decoder: str) -> torch.Tensor:
+        """Scheduled sampling (training only): with probability ``self_feed_prob`` a window's teacher-forced
+        blocks become the planner's own greedy decoding (with ``decoder``) of the same prefix, the targets staying the
+        demonstration's. At run time block k follows the planner's block k - 1; teacher-forced, block k could read
+        where the motion goes off the demonstration's block k - 1 instead of off the images. inp [B, K*L]."""
+        rows = torch.rand(inp.shape[0]) < self.self_feed_prob
+        if not bool(rows.any()):
+            return inp
+        own = self.planner.decode(x, decoder, max_blocks=n_blocks, allow_end=False).raw_ids  # [B, K*L], no grad
+        out = inp.clone()
+        out[rows.to(inp.device)] = own[rows.to(inp.device)]
+        return out
 
     def add_object_head(self, n_objects: int, weight: float, vision_weight: float = 0.0,
                         first_block: bool = False) -> None:
