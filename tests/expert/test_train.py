@@ -111,6 +111,8 @@ def test_object_loss_needs_labels_trains_and_is_not_saved(demo_root: Path, tmp_p
     seen.clear()
     assert run(data, tmp_path / "ck_first", "--steps", "2", "--object-weight", "1.0", "--object-first-block") == 0
     assert len(seen) >= 2 and set(seen) == {block_len}
+    with pytest.raises(SystemExit):  # the flag alone would change nothing: refused
+        train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--object-first-block"])
 
 
 def test_interrupted_run_resumes_to_the_same_weights(demo_root: Path, tmp_path: Path, monkeypatch):

@@ -107,6 +107,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         ap.error("--plan-noise-prob must be in [0, 1] and --plan-noise-bins >= 0")
     if a.object_weight < 0 or a.object_vision_weight < 0:
         ap.error("--object-weight and --object-vision-weight must be >= 0")
+    if a.object_first_block and a.object_weight == 0:
+        ap.error("--object-first-block moves the plan-position localization loss: it needs --object-weight > 0")
     if not 0.0 <= a.self_feed_prob <= 1.0:
         ap.error("--self-feed-prob must be in [0, 1]")
     if not 0.0 <= a.first_window_frac <= 1.0:

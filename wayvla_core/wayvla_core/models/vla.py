@@ -11,6 +11,7 @@ The model knows nothing of ROS. It carries what turns robot units into its input
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import fields
 
 import numpy as np
 import torch
@@ -165,12 +166,12 @@ class WayvlaModel(nn.Module):
         blocks become the planner's own greedy decoding (with ``decoder``) of the same prefix, the targets staying the
         demonstration's. At run time block k follows the planner's block k - 1; teacher-forced, block k could read
         where the motion goes off the demonstration's block k - 1 instead of off the images. inp [B, K*L]."""
-        rows = torch.rand(inp.shape[0]) < self.self_feed_prob
+        rows = (torch.rand(inp.shape[0]) < self.self_feed_prob).to(inp.device)
         if not bool(rows.any()):
             return inp
-        own = self.planner.decode(x, decoder, max_blocks=n_blocks, allow_end=False).raw_ids  # [B, K*L], no grad
+        chosen = PrefixInputs(**{f.name: getattr(x, f.name)[rows] for f in fields(x)})  # decode only those
         out = inp.clone()
-        out[rows.to(inp.device)] = own[rows.to(inp.device)]
+        out[rows] = self.planner.decode(chosen, decoder, max_blocks=n_blocks, allow_end=False).raw_ids  # no grad
         return out
 
     def add_object_head(self, n_objects: int, weight: float, vision_weight: float = 0.0,
