@@ -65,7 +65,7 @@ def test_missing_definitions_are_recorded_raw_and_missing_classes_reported(tmp_p
     with Reader(raw_bag) as r:
         n = {c.topic: c.msgcount for c in r.connections}
         assert {c.topic for c in r.connections if not c.msgdef.data} == OURS
-    assert n == counts
+    assert n == counts, log_a
     # The report still reads them (installed definitions here) and says they were recorded raw.
     assert cli(["report", str(raw_bag), "--summary"]) == 0
     assert "recorded raw" in capsys.readouterr().out
@@ -75,4 +75,4 @@ def test_missing_definitions_are_recorded_raw_and_missing_classes_reported(tmp_p
     assert "not recordable" in log_b
     with Reader(skip_bag) as r:
         n = {c.topic: c.msgcount for c in r.connections}
-    assert n == {t: counts[t] for t in ("/joint_states", "/camera/external/image_raw")}
+    assert n == {t: counts[t] for t in ("/joint_states", "/camera/external/image_raw")}, log_b

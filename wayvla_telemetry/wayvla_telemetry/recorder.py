@@ -8,7 +8,8 @@ subscribed with its own type as serialized (`raw=True`) CDR, with a QoS that mat
 timestamp. Definitions come from the installed `.msg` files (`typestore.Types`), so any rosbags
 reader decodes the bag; a topic whose definition cannot be found is still recorded, raw, and named
 in the log and in the bag's `custom_data`. Callbacks only enqueue; a writer thread owns the bag, so
-a slow disk delays writing, not receiving. On SIGINT/SIGTERM the queue is drained and the bag closed.
+a slow disk delays writing, not receiving. On SIGINT/SIGTERM every message received before the
+signal is still written, including those waiting in the subscriptions' queues, and the bag is closed.
 """
 
 from __future__ import annotations
@@ -108,6 +109,10 @@ class RecorderNode(Node):
         self._last_rx: dict[str, float] = {}  # topic -> monotonic time of its last message
         self._stop_ns: int | None = None  # receive time of the stop signal
         self._drained: set[str] = set()  # topics that delivered a message received after the stop signal
+        self._takers: dict[str, tuple[object, type]] = {}  # topic -> (subscription, message class)
+        self._inflight = 0  # message callbacks running now (close() waits for them)
+        self._inflight_lock = threading.Lock()
+        self.swept = 0  # messages taken by the final sweep after the stop signal
         # A stop signal records what reached the subscriptions before it, then shuts down (see _on_signal).
         signal.signal(signal.SIGINT, self._on_signal)
         signal.signal(signal.SIGTERM, self._on_signal)
@@ -118,9 +123,10 @@ class RecorderNode(Node):
                                f"({p['storage']})")
 
     def _on_signal(self, *_) -> None:
-        """Keep taking messages received before the signal (the subscriptions' queues may hold some) until
-        every topic has delivered one received after it or been quiet for 0.3 s (at most 5 s), then shut
-        down. A second signal shuts down at once."""
+        """Keep taking messages received before the signal until every topic has delivered one received
+        after it or been quiet for 0.3 s (at most 5 s); then take whatever the subscriptions' queues still
+        hold (an executor starved of CPU may not have got to it) and shut down. A second signal shuts
+        down at once."""
         if self._stop_ns is not None:
             rclpy.try_shutdown()
             return
@@ -133,9 +139,39 @@ class RecorderNode(Node):
                 if all(t in self._drained or now - last > 0.3 for t, last in list(self._last_rx.items())):
                     break
                 time.sleep(0.01)
+            self._sweep()
             rclpy.try_shutdown()
 
         threading.Thread(target=drain, name="drain", daemon=True).start()
+
+    def _take(self, topic: str) -> tuple[bytes, dict] | None:
+        sub, cls = self._takers[topic]
+        try:
+            with sub.handle:
+                return sub.handle.take_message(cls, True)
+        except Exception:  # noqa: BLE001 - destroyed or shut down meanwhile
+            return None
+
+    def _accept(self, topic: str, data: bytes, info: dict) -> bool:
+        """Queue a message for the bag; False (and not queued) if it was received after the stop signal."""
+        rx = info.get("received_timestamp") or time.time_ns()
+        self._last_rx[topic] = time.monotonic()
+        if self._stop_ns is not None and rx > self._stop_ns:
+            self._drained.add(topic)
+            return False
+        with self._inflight_lock:  # the final sweep and a late callback may count the same topic
+            self.received[topic] += 1
+        self.queue.put((topic, rx, data))
+        return True
+
+    def _sweep(self) -> None:
+        """Take every message still queued on the subscriptions up to the first one received after the
+        stop signal: the quiet rule above only says the executor stopped delivering, not that it caught up."""
+        for topic in list(self._takers):
+            while (taken := self._take(topic)) is not None:
+                if not self._accept(topic, *taken):
+                    break
+                self.swept += 1
 
     # discovery ----------------------------------------------------------------------------------------
     def _selected(self, topic: str) -> bool:
@@ -177,31 +213,25 @@ class RecorderNode(Node):
         self.received[topic] = 0
         qos = subscription_qos(profiles, self.params["queue_depth"])
 
-        def accept(data: bytes, info: dict) -> None:
-            rx = info.get("received_timestamp") or time.time_ns()
-            self._last_rx[topic] = time.monotonic()
-            if self._stop_ns is not None and rx > self._stop_ns:
-                self._drained.add(topic)
-                return
-            self.received[topic] += 1
-            self.queue.put((topic, rx, data))
-
         def on_message(data: bytes, info: dict) -> None:
-            accept(data, info)
-            # Take whatever else is already queued on this subscription in the same callback: one executor
-            # wake-up per burst instead of per message, so a recorder that fell behind catches up quickly.
-            for _ in range(256):
-                try:
-                    with sub.handle:
-                        taken = sub.handle.take_message(cls, True)
-                except Exception:  # noqa: BLE001 - destroyed or shut down meanwhile
-                    return
-                if taken is None:
-                    return
-                accept(*taken)
+            with self._inflight_lock:
+                self._inflight += 1
+            try:
+                self._accept(topic, data, info)
+                # Take whatever else is already queued on this subscription in the same callback: one
+                # executor wake-up per burst instead of per message, so a recorder that fell behind
+                # catches up quickly.
+                for _ in range(256):
+                    if (taken := self._take(topic)) is None:
+                        return
+                    self._accept(topic, *taken)
+            finally:
+                with self._inflight_lock:
+                    self._inflight -= 1
 
         sub = self.create_subscription(cls, topic, on_message, qos, raw=True)
         self.subs[topic] = sub
+        self._takers[topic] = (sub, cls)
         kind = "best effort" if qos.reliability == ReliabilityPolicy.BEST_EFFORT else "reliable"
         self.get_logger().info(f"recording {topic} [{msgtype}] ({kind}, {len(pubs)} publisher(s))")
 
@@ -246,6 +276,10 @@ class RecorderNode(Node):
         if self._closed:
             return
         self._closed = True
+        deadline = time.monotonic() + 2.0  # a callback still running may hold a message it took
+        while self._inflight and time.monotonic() < deadline:
+            time.sleep(0.005)
+        self._takers.clear()
         for sub in list(self.subs.values()):  # nothing new enters the queue from here on
             self.destroy_subscription(sub)
         self.queue.put(_STOP)
@@ -253,6 +287,9 @@ class RecorderNode(Node):
         total = sum(self.received.values())
         msg = (f"closed {self.bag.path}: received {total}, wrote {self.bag.total_messages} messages on "
                f"{len(self.received)} topics in {len(self.bag.parts)} file(s)")
+        if self.swept:
+            msg += f"; {self.swept} of them taken from the subscriptions' queues after the stop signal"
+
         if self.raw_topics:
             msg += f"; raw (undecodable): {[r['topic'] for r in self.raw_topics]}"
         if self.skipped:
