@@ -2,7 +2,8 @@
 # make policy: scripted sim demonstrations -> waypoint extraction (inside the dataset) -> training of the
 # `small` config (CONFIG=...) in the paper's three variants with the same data, initialization, seed and steps ->
 # the bundled default: the Block-AR + NGM run trained on (DEFAULT_STEPS more steps, on DEFAULT_EPISODES demos
-# per task: the first EPISODES and more), exported as fp16 safetensors. DEFAULT_STEPS=0 exports the variant as is.
+# per task: the first EPISODES and more), then fine-tuned in three stages (FINETUNE=0: none; below), exported as
+# fp16 safetensors. DEFAULT_STEPS=0 exports the variant as is.
 #
 #   bringup_scripts/make_policy.sh            # everything, with the settings below
 #   EPISODES=48 STEPS=1500 VARIANTS="block_ar_ngm" bringup_scripts/make_policy.sh
@@ -30,6 +31,13 @@ default_episodes="${DEFAULT_EPISODES:-256}"  # per task, for the default's furth
 default_steps="${DEFAULT_STEPS:-3000}"       # further steps of block_ar_ngm for the bundled default; 0 = none
 default_lr="${DEFAULT_LR:-5e-4}"
 default_data="${DEFAULT_DATA:-$root/data/demos$default_episodes}"
+# The fine-tuning chain of the default, on its demos (README, "Training the default"). Each stage is one run whose
+# segments are learning-rate schedules resumed one after another: "900 2100" is a 900-step schedule, then resumed
+# with a 2100-step one (the rate rises again); "2400@1600" a 2400-step schedule stopped at step 1600.
+finetune="${FINETUNE:-1}"
+visobj_segments="${VISOBJ_SEGMENTS:-900 2100}"        # 1: object positions read off the images (vision head)
+firstwin_segments="${FIRSTWIN_SEGMENTS:-800 2400@1600}"  # 2: only first windows, objects from the first block
+selffeed_segments="${SELFFEED_SEGMENTS:-1200 2700 3900}"  # 3: all windows again, half fed the planner's own blocks
 
 t0=$(date +%s)
 # in_turn_or_side_by_side WHAT FUNC ITEM...: FUNC ITEM for every item, one after another (PARALLEL=1) or all
@@ -116,19 +124,72 @@ if [ "$default_steps" -gt 0 ] && finished "$runs/block_ar_ngm"; then
   fi
 fi
 
-if finished_at "$export_from" "$([ "$export_from" = "$runs/block_ar_ngm" ] && echo "$steps" || echo "$default_steps")"; then
-  python - "$export_from" "$export_to" "$root" "$seed_start" "$episodes" "$default_episodes" "$default_steps" "$steps" <<'PY'
+# reached DIR STEP: a checkpoint written at STEP or later
+reached() {
+  [ -f "$1/config.json" ] && python - "$1" "$2" <<'PY'
+import json, sys
+meta = json.load(open(f"{sys.argv[1]}/config.json")).get("metadata", {})
+sys.exit(0 if meta.get("step", 0) >= int(sys.argv[2]) else 1)
+PY
+}
+# train_stage NAME INIT SEGMENTS ARGS...: the run $runs/NAME from INIT's weights, segment by segment (see above)
+train_stage() {
+  local name="$1" init="$2" segments="$3" out="$runs/$1" seg steps target stop resume
+  shift 3
+  for seg in $segments; do
+    steps="${seg%@*}" target="${seg#*@}" stop=()
+    [ "$target" != "$steps" ] && stop=(--stop-at "$target")
+    if reached "$out" "$target"; then
+      echo "make policy: $name already at step $target (schedule $steps)"
+      continue
+    fi
+    resume=(); [ -f "$out/train_state.pt" ] && resume=(--resume)
+    echo "make policy: fine-tuning stage $name: schedule of $steps steps, to step $target"
+    python -m wayvla_core.train --config "$config" --data "$default_data" --out "$out" --init "$init" \
+      --decoder block_ar --conditioning ngm --steps "$steps" "${stop[@]}" --batch-planner "$batch" \
+      --batch-expert "$batch" --seed "$seed" "$@" "${resume[@]}"
+  done
+}
+final_step() { local s="${1##* }"; echo "${s#*@}"; }  # final_step SEGMENTS: the step the stage ends at
+
+export_steps="$([ "$export_from" = "$runs/block_ar_ngm" ] && echo "$steps" || echo "$default_steps")"
+if [ "$finetune" != 0 ] && [ "$export_from" = "$runs/block_ar_ngm_default" ] && finished_at "$export_from" "$default_steps"; then
+  wayvla-sim-demos --annotate --out "$default_data"  # the object positions stages 1-3 learn to read
+  base="$runs/block_ar_ngm_default_fp16"  # the chain starts from the fp16 export, as the bundle was
+  [ -f "$base/config.json" ] || python - "$export_from" "$base" <<'PY'
+import sys
+from wayvla_core.checkpoint import load_checkpoint, save_checkpoint
+model = load_checkpoint(sys.argv[1])
+save_checkpoint(sys.argv[2], model, fp16=True, metadata=dict(model.checkpoint_metadata, exported_from=sys.argv[1]))
+PY
+  noise=(--state-noise-prob 0.5 --state-noise-bins 12)
+  objects=(--object-weight 3 --object-vision-weight 3)
+  train_stage visobj "$base" "$visobj_segments" --lr 5e-4 "${noise[@]}" --plan-noise-prob 0.5 --plan-noise-bins 12 \
+    --first-window-frac 0.5 "${objects[@]}" --save-every 50 --val-every 300 --val-batches 2
+  train_stage firstwin "$runs/visobj" "$firstwin_segments" --lr 3e-4 --warmup 20 "${noise[@]}" --plan-noise-prob 0.5 \
+    --plan-noise-bins 12 --first-window-frac 1.0 --object-first-block "${objects[@]}" --save-every 100 --val-every 400
+  train_stage selffeed "$runs/firstwin" "$selffeed_segments" --lr 3e-4 --warmup 20 "${noise[@]}" \
+    --first-window-frac 0.5 --self-feed-prob 0.5 --object-first-block "${objects[@]}" --save-every 100 --val-every 400
+  export_from="$runs/selffeed" export_steps="$(final_step "$selffeed_segments")"
+fi
+
+if finished_at "$export_from" "$export_steps"; then
+  python - "$export_from" "$export_to" "$root" "$seed_start" "$episodes" "$default_episodes" "$default_steps" "$steps" \
+    "visobj $visobj_segments; firstwin $firstwin_segments; selffeed $selffeed_segments" <<'PY'
 import json
 import sys
 from wayvla_core.checkpoint import load_checkpoint, save_checkpoint
-src, dst, root, seed_start, episodes, default_episodes, default_steps, steps = sys.argv[1:9]
+src, dst, root, seed_start, episodes, default_episodes, default_steps, steps, chain = sys.argv[1:10]
 model = load_checkpoint(src)
-further = src.rstrip("/").endswith("_default")
+name = src.rstrip("/").rsplit("/", 1)[-1]
+further = name != "block_ar_ngm"
 n = int(default_episodes) if further else int(episodes)
 meta = dict(model.checkpoint_metadata, exported_from=src, exported_by="make policy",
             demo_seeds=f"{seed_start}..{int(seed_start) + n - 1} per task (wayvla-sim-demos)")
 if further:
     meta["trained_from"] = f"block_ar_ngm after {steps} steps on {episodes} demos per task, then {default_steps} steps"
+if name == "selffeed":
+    meta["trained_from"] += f" on {default_episodes}, then the fine-tuning stages (schedules) {chain}"
 cmd = meta.get("command", "").split()
 if cmd and cmd[0].endswith("train.py"):
     meta["command"] = " ".join(["wayvla-train", *cmd[1:]])

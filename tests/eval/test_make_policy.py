@@ -1,6 +1,7 @@
 """`make policy`'s script end to end in a shortened form (tiny config, one demo per task, two steps per variant):
 demos -> three side-by-side training runs with the same seed and steps -> the default's further training on more
-demos -> the Block-AR + NGM export; a second run reuses everything; a failing variant fails the script loudly."""
+demos -> its three fine-tuning stages (a stopped schedule, a resumed longer one) -> the fp16 export; a second run
+reuses everything; a failing variant fails the script loudly."""
 
 from __future__ import annotations
 
@@ -21,7 +22,8 @@ VARIANTS = ("token_ar_suffix", "block_ar_suffix", "block_ar_ngm")
 def make_policy(tmp: Path, **env: str) -> subprocess.CompletedProcess:
     e = dict(os.environ, CONFIG="tiny", EPISODES="1", STEPS="2", BATCH="2", IMAGE_SIZE="32",
              DATA=str(tmp / "demos"), RUNS=str(tmp / "runs"), EXPORT_TO=str(tmp / "default"),
-             DEFAULT_EPISODES="2", DEFAULT_STEPS="3", DEFAULT_DATA=str(tmp / "demos2"), **env)
+             DEFAULT_EPISODES="2", DEFAULT_STEPS="3", DEFAULT_DATA=str(tmp / "demos2"),
+             VISOBJ_SEGMENTS="2", FIRSTWIN_SEGMENTS="3@2", SELFFEED_SEGMENTS="2 3", **env)
     return subprocess.run(["bash", str(SCRIPT)], env=e, capture_output=True, text=True, timeout=600,
                           stdin=subprocess.DEVNULL)
 
@@ -40,17 +42,27 @@ def test_make_policy_trains_three_variants_and_exports_the_default(tmp_path: Pat
     demos2 = sorted(p.name for p in (tmp_path / "demos2").iterdir() if not p.name.startswith("."))
     assert demos2 == [f"{t}_{s:04d}" for t in ("pepper_banana", "pepper_swap", "shelf_placement") for s in (100, 101)]
     assert (tmp_path / "demos2" / "pepper_banana_0100").is_symlink()
+    assert read_config(tmp_path / "runs" / "block_ar_ngm_default")["metadata"]["step"] == 3
+    # the stages: the first from the fp16 export of the default's run, the second's schedule stopped at step 2
+    assert read_config(tmp_path / "runs" / "block_ar_ngm_default_fp16")["dtype"] == "float16"
+    assert "block_ar_ngm_default_fp16" in read_config(tmp_path / "runs" / "visobj")["metadata"]["command"]
+    firstwin = read_config(tmp_path / "runs" / "firstwin")["metadata"]
+    assert firstwin["step"] == 2 and "--steps 3 --stop-at 2" in firstwin["command"]
+    assert (tmp_path / "demos2" / "pepper_swap_0101" / "objects.json").is_file()
     cfg = read_config(tmp_path / "default")
-    assert cfg["dtype"] == "float16" and cfg["metadata"]["conditioning"] == "ngm" and cfg["metadata"]["step"] == 3
-    assert cfg["metadata"]["trained_from"].startswith("block_ar_ngm after 2 steps on 1 demos per task")
-    assert "--init" in cfg["metadata"]["command"] and "block_ar_ngm_default" in cfg["metadata"]["exported_from"]
-    assert cfg["metadata"]["demo_seeds"].startswith("100..101") and cfg["metadata"]["command"].startswith("wayvla-")
+    meta = cfg["metadata"]
+    assert cfg["dtype"] == "float16" and meta["conditioning"] == "ngm" and meta["step"] == 3
+    assert "--self-feed-prob 0.5" in meta["command"] and "--resume" in meta["command"]  # the resumed segment
+    assert meta["trained_from"].startswith("block_ar_ngm after 2 steps on 1 demos per task, then 3 steps on 2")
+    assert "selffeed 2 3" in meta["trained_from"] and meta["exported_from"].endswith("selffeed")
+    assert meta["demo_seeds"].startswith("100..101") and meta["command"].startswith("wayvla-")
     assert str(ROOT) + "/" not in json.dumps(cfg["metadata"])  # repository-relative: the bundle is committed
     # everything is done already: kept, not redone
     again = make_policy(tmp_path)
     assert again.returncode == 0, again.stderr[-3000:]
     assert again.stdout.count("already trained for 2 steps") == 3
     assert "block_ar_ngm_default already trained for 3 steps" in again.stdout
+    assert again.stdout.count(" already at step ") == 4 and "fine-tuning stage" not in again.stdout
     # a variant that cannot train fails the whole command, naming it
     bad = make_policy(tmp_path, VARIANTS="block_ar_ngm block_ar_bogus")
     assert bad.returncode != 0 and "block_ar_bogus failed" in bad.stderr

@@ -135,6 +135,14 @@ def test_interrupted_run_resumes_to_the_same_weights(demo_root: Path, tmp_path: 
     b = load_checkpoint(tmp_path / "resumed").state_dict()
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
     assert run(demo_root, tmp_path / "fresh", *args, "--resume") == 2  # nothing to resume: a clear error
+    # --stop-at: a run split on purpose (a job time limit) saves at that step of the schedule and resumes the same
+    assert run(demo_root, tmp_path / "split", *args, "--stop-at", "9") == 0
+    assert json.loads((tmp_path / "split" / "config.json").read_text())["metadata"]["step"] == 9
+    assert run(demo_root, tmp_path / "split", *args, "--resume") == 0
+    c = load_checkpoint(tmp_path / "split").state_dict()
+    assert all(torch.allclose(a[k], c[k], atol=1e-6) for k in a)
+    with pytest.raises(SystemExit):  # past the schedule's end: refused
+        train_mod.parse_args([*FAST, "--data", str(demo_root), "--out", "unused", "--steps", "4", "--stop-at", "5"])
 
 
 def test_lora_trains_a_small_share_and_saves_merged_weights(demo_root: Path, tmp_path: Path, capsys):

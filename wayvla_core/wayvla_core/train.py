@@ -73,6 +73,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--fp16", action="store_true", help="store the checkpoint weights as float16")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--resume", action="store_true", help="continue from --out/train_state.pt")
+    ap.add_argument("--stop-at", type=int, default=None,
+                    help="end this run after this step of the --steps schedule, saved as an interrupted run "
+                         "is (--resume continues it); default: run the whole schedule")
     ap.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
     ap.add_argument("--shift-prob", type=float, default=0.1, help="±1-step observation shift of planner windows")
@@ -113,6 +116,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         ap.error("--self-feed-prob must be in [0, 1]")
     if not 0.0 <= a.first_window_frac <= 1.0:
         ap.error("--first-window-frac must be in [0, 1]")
+    if a.stop_at is not None and not 1 <= a.stop_at <= a.steps:
+        ap.error(f"--stop-at {a.stop_at} must be a step of the schedule, 1..--steps ({a.steps})")
     if a.lora_rank is not None and a.lora_rank < 0:
         ap.error("--lora-rank must be >= 0")
     if not a.data.is_dir():
@@ -419,7 +424,8 @@ def train(args: argparse.Namespace) -> Path:
         (args.out / "train_log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in log))
         plot_losses(log, args.out / "losses.png")
 
-    bar = tqdm(range(start, args.steps), initial=start, total=args.steps, disable=not main_proc, desc="train")
+    end = args.steps if args.stop_at is None else args.stop_at
+    bar = tqdm(range(start, end), initial=start, total=args.steps, disable=not main_proc, desc="train")
     t0 = time.perf_counter()
     for step in bar:
         data.planner.set_epoch(step)  # reseeds the ±1 observation shifts
@@ -448,9 +454,9 @@ def train(args: argparse.Namespace) -> Path:
                     tqdm.write(f"step {step + 1}: val_ce {v['val_ce']:.4f} val_fm {v['val_fm']:.4f}")
         bar.set_postfix(ce=f"{rec['ce']:.3f}", fm=f"{rec['fm']:.3f}", lr=f"{rec['lr']:.1e}",
                         **{k: f"{rec[k]:.3f}" for k in ("obj", "obj_vision") if k in rec})
-        if (step + 1) % args.save_every == 0 or step + 1 == args.steps:
+        if (step + 1) % args.save_every == 0 or step + 1 in (args.steps, end):
             save(step + 1)
-    if start >= args.steps and main_proc:
+    if start >= end and main_proc:
         print(f"wayvla-train: {args.out} already holds step {start} of {args.steps}; nothing to do", flush=True)
     if world > 1:
         check_in_sync(model, world)
