@@ -174,30 +174,8 @@ PY
 fi
 
 if finished_at "$export_from" "$export_steps"; then
-  python - "$export_from" "$export_to" "$root" "$seed_start" "$episodes" "$default_episodes" "$default_steps" "$steps" \
-    "visobj $visobj_segments; firstwin $firstwin_segments; selffeed $selffeed_segments" <<'PY'
-import json
-import sys
-from wayvla_core.checkpoint import load_checkpoint, save_checkpoint
-src, dst, root, seed_start, episodes, default_episodes, default_steps, steps, chain = sys.argv[1:10]
-model = load_checkpoint(src)
-name = src.rstrip("/").rsplit("/", 1)[-1]
-further = name != "block_ar_ngm"
-n = int(default_episodes) if further else int(episodes)
-meta = dict(model.checkpoint_metadata, exported_from=src, exported_by="make policy",
-            demo_seeds=f"{seed_start}..{int(seed_start) + n - 1} per task (wayvla-sim-demos)")
-if further:
-    meta["trained_from"] = f"block_ar_ngm after {steps} steps on {episodes} demos per task, then {default_steps} steps"
-if name == "selffeed":
-    meta["trained_from"] += f" on {default_episodes}, then the fine-tuning stages (schedules) {chain}"
-cmd = meta.get("command", "").split()
-if cmd and cmd[0].endswith("train.py"):
-    meta["command"] = " ".join(["wayvla-train", *cmd[1:]])
-# paths relative to the repository: the checkpoint is committed and must not name this machine
-meta = json.loads(json.dumps(meta).replace(root.rstrip("/") + "/", ""))
-save_checkpoint(dst, model, fp16=True, metadata=meta)
-print(f"make policy: bundled default checkpoint written to {dst} (fp16, from {src})")
-PY
+  python "$root/bringup_scripts/export_default.py" "$export_from" "$export_to" "$root" "$seed_start" "$episodes" \
+    "$default_episodes" "$default_steps" "$steps" "visobj $visobj_segments; firstwin $firstwin_segments; selffeed $selffeed_segments"
 else
   echo "make policy: $export_from is not fully trained; the bundled default is unchanged"
 fi

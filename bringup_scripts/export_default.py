@@ -1,0 +1,45 @@
+"""Export a trained run as the bundled default checkpoint (fp16, repository-relative metadata); make_policy.sh's
+last step:
+
+    python bringup_scripts/export_default.py SRC DST ROOT SEED_START EPISODES DEFAULT_EPISODES DEFAULT_STEPS STEPS CHAIN
+
+SRC's directory name says how it was trained: `block_ar_ngm` (the variant as is), `block_ar_ngm_default` (trained
+DEFAULT_STEPS further on DEFAULT_EPISODES demos per task) or `selffeed` (then the fine-tuning stages CHAIN).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from wayvla_core.checkpoint import load_checkpoint, save_checkpoint
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) != 9:
+        print(__doc__, file=sys.stderr)
+        return 2
+    src, dst, root, seed_start, episodes, default_episodes, default_steps, steps, chain = argv
+    model = load_checkpoint(src)
+    name = src.rstrip("/").rsplit("/", 1)[-1]
+    further = name != "block_ar_ngm"
+    n = int(default_episodes) if further else int(episodes)
+    meta = dict(model.checkpoint_metadata, exported_from=src, exported_by="make policy",
+                demo_seeds=f"{seed_start}..{int(seed_start) + n - 1} per task (wayvla-sim-demos)")
+    if further:
+        meta["trained_from"] = (f"block_ar_ngm after {steps} steps on {episodes} demos per task, "
+                                f"then {default_steps} steps")
+    if name == "selffeed":
+        meta["trained_from"] += f" on {default_episodes}, then the fine-tuning stages (schedules) {chain}"
+    cmd = meta.get("command", "").split()
+    if cmd and cmd[0].endswith("train.py"):
+        meta["command"] = " ".join(["wayvla-train", *cmd[1:]])
+    # paths relative to the repository: the checkpoint is committed and must not name this machine
+    meta = json.loads(json.dumps(meta).replace(root.rstrip("/") + "/", ""))
+    save_checkpoint(dst, model, fp16=True, metadata=meta)
+    print(f"make policy: bundled default checkpoint written to {dst} (fp16, from {src})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
