@@ -98,6 +98,32 @@ done
 # side by side, one thread each (on 2 cores three 1-thread runs beat three 2-thread runs in turn)
 in_turn_or_side_by_side "training" train_variant "${to_train[@]}"
 
+# reached DIR STEP: a checkpoint written at STEP or later
+reached() {
+  [ -f "$1/config.json" ] && python - "$1" "$2" <<'PY'
+import json, sys
+meta = json.load(open(f"{sys.argv[1]}/config.json")).get("metadata", {})
+sys.exit(0 if meta.get("step", 0) >= int(sys.argv[2]) else 1)
+PY
+}
+# train_stage NAME INIT SEGMENTS ARGS...: the run $runs/NAME from INIT's weights, segment by segment (see the top)
+train_stage() {
+  local name="$1" init="$2" segments="$3" out="$runs/$1" seg steps target stop resume
+  shift 3
+  for seg in $segments; do
+    steps="${seg%@*}" target="${seg#*@}" stop=()
+    [ "$target" != "$steps" ] && stop=(--stop-at "$target")
+    if reached "$out" "$target"; then
+      echo "make policy: $name already at step $target (schedule $steps)"
+      continue
+    fi
+    resume=(); [ -f "$out/train_state.pt" ] && resume=(--resume)
+    echo "make policy: training $name: schedule of $steps steps, to step $target"
+    python -m wayvla_core.train --config "$config" --data "$default_data" --out "$out" --init "$init" \
+      --decoder block_ar --conditioning ngm --steps "$steps" "${stop[@]}" --batch-planner "$batch" \
+      --batch-expert "$batch" --seed "$seed" "$@" "${resume[@]}"
+  done
+}
 # The bundled default: block_ar_ngm trained further on more layouts (the comparison of the three variants above
 # stays at the same data and steps). Its demos: links to the first EPISODES per task, then the rest recorded.
 export_from="$runs/block_ar_ngm"
@@ -113,43 +139,11 @@ if [ "$default_steps" -gt 0 ] && finished "$runs/block_ar_ngm"; then
   }
   in_turn_or_side_by_side "recording the default's demonstrations of" record_default pepper_banana pepper_swap shelf_placement
   export_from="$runs/block_ar_ngm_default"
-  if finished_at "$export_from" "$default_steps"; then
-    echo "make policy: block_ar_ngm_default already trained for $default_steps steps"
-  else
-    resume=(); [ -f "$export_from/train_state.pt" ] && resume=(--resume)
-    echo "make policy: training the default (block_ar_ngm + $default_steps steps on $default_episodes demos per task)"
-    python -m wayvla_core.train --config "$config" --data "$default_data" --out "$export_from" --init "$runs/block_ar_ngm" \
-      --decoder block_ar --conditioning ngm --steps "$default_steps" --batch-planner "$batch" --batch-expert "$batch" \
-      --lr "$default_lr" --seed "$seed" --save-every 25 --val-every 100 --val-batches 4 "${resume[@]}"
-  fi
+  echo "make policy: the default: block_ar_ngm + $default_steps steps on $default_episodes demos per task"
+  train_stage block_ar_ngm_default "$runs/block_ar_ngm" "$default_steps" --lr "$default_lr" --save-every 25 \
+    --val-every 100 --val-batches 4
 fi
 
-# reached DIR STEP: a checkpoint written at STEP or later
-reached() {
-  [ -f "$1/config.json" ] && python - "$1" "$2" <<'PY'
-import json, sys
-meta = json.load(open(f"{sys.argv[1]}/config.json")).get("metadata", {})
-sys.exit(0 if meta.get("step", 0) >= int(sys.argv[2]) else 1)
-PY
-}
-# train_stage NAME INIT SEGMENTS ARGS...: the run $runs/NAME from INIT's weights, segment by segment (see above)
-train_stage() {
-  local name="$1" init="$2" segments="$3" out="$runs/$1" seg steps target stop resume
-  shift 3
-  for seg in $segments; do
-    steps="${seg%@*}" target="${seg#*@}" stop=()
-    [ "$target" != "$steps" ] && stop=(--stop-at "$target")
-    if reached "$out" "$target"; then
-      echo "make policy: $name already at step $target (schedule $steps)"
-      continue
-    fi
-    resume=(); [ -f "$out/train_state.pt" ] && resume=(--resume)
-    echo "make policy: fine-tuning stage $name: schedule of $steps steps, to step $target"
-    python -m wayvla_core.train --config "$config" --data "$default_data" --out "$out" --init "$init" \
-      --decoder block_ar --conditioning ngm --steps "$steps" "${stop[@]}" --batch-planner "$batch" \
-      --batch-expert "$batch" --seed "$seed" "$@" "${resume[@]}"
-  done
-}
 final_step() { local s="${1##* }"; echo "${s#*@}"; }  # final_step SEGMENTS: the step the stage ends at
 
 export_steps="$([ "$export_from" = "$runs/block_ar_ngm" ] && echo "$steps" || echo "$default_steps")"

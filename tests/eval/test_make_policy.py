@@ -61,8 +61,8 @@ def test_make_policy_trains_three_variants_and_exports_the_default(tmp_path: Pat
     again = make_policy(tmp_path)
     assert again.returncode == 0, again.stderr[-3000:]
     assert again.stdout.count("already trained for 2 steps") == 3
-    assert "block_ar_ngm_default already trained for 3 steps" in again.stdout
-    assert again.stdout.count(" already at step ") == 4 and "fine-tuning stage" not in again.stdout
+    assert "block_ar_ngm_default already at step 3" in again.stdout
+    assert again.stdout.count(" already at step ") == 5 and "make policy: training" not in again.stdout
     # a variant that cannot train fails the whole command, naming it
     bad = make_policy(tmp_path, VARIANTS="block_ar_ngm block_ar_bogus")
     assert bad.returncode != 0 and "block_ar_bogus failed" in bad.stderr
