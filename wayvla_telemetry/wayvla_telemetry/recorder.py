@@ -109,7 +109,7 @@ class RecorderNode(Node):
         self._last_rx: dict[str, float] = {}  # topic -> monotonic time of its last message
         self._stop_ns: int | None = None  # receive time of the stop signal
         self._drained: set[str] = set()  # topics that delivered a message received after the stop signal
-        self._takers: dict[str, tuple[object, type]] = {}  # topic -> (subscription, message class)
+        self._classes: dict[str, type] = {}  # topic -> its message class (to take from its subscription)
         self._inflight = 0  # message callbacks running now (close() waits for them)
         self._inflight_lock = threading.Lock()
         self.swept = 0  # messages taken by the final sweep after the stop signal
@@ -145,10 +145,12 @@ class RecorderNode(Node):
         threading.Thread(target=drain, name="drain", daemon=True).start()
 
     def _take(self, topic: str) -> tuple[bytes, dict] | None:
-        sub, cls = self._takers[topic]
+        sub = self.subs.get(topic)  # absent for a first callback that beats the assignment below
+        if sub is None:
+            return None
         try:
             with sub.handle:
-                return sub.handle.take_message(cls, True)
+                return sub.handle.take_message(self._classes[topic], True)
         except Exception:  # noqa: BLE001 - destroyed or shut down meanwhile
             return None
 
@@ -167,7 +169,7 @@ class RecorderNode(Node):
     def _sweep(self) -> None:
         """Take every message still queued on the subscriptions up to the first one received after the
         stop signal: the quiet rule above only says the executor stopped delivering, not that it caught up."""
-        for topic in list(self._takers):
+        for topic in list(self.subs):
             while (taken := self._take(topic)) is not None:
                 if not self._accept(topic, *taken):
                     break
@@ -229,9 +231,9 @@ class RecorderNode(Node):
                 with self._inflight_lock:
                     self._inflight -= 1
 
+        self._classes[topic] = cls
         sub = self.create_subscription(cls, topic, on_message, qos, raw=True)
         self.subs[topic] = sub
-        self._takers[topic] = (sub, cls)
         kind = "best effort" if qos.reliability == ReliabilityPolicy.BEST_EFFORT else "reliable"
         self.get_logger().info(f"recording {topic} [{msgtype}] ({kind}, {len(pubs)} publisher(s))")
 
@@ -279,7 +281,6 @@ class RecorderNode(Node):
         deadline = time.monotonic() + 2.0  # a callback still running may hold a message it took
         while self._inflight and time.monotonic() < deadline:
             time.sleep(0.005)
-        self._takers.clear()
         for sub in list(self.subs.values()):  # nothing new enters the queue from here on
             self.destroy_subscription(sub)
         self.queue.put(_STOP)
@@ -289,7 +290,6 @@ class RecorderNode(Node):
                f"{len(self.received)} topics in {len(self.bag.parts)} file(s)")
         if self.swept:
             msg += f"; {self.swept} of them taken from the subscriptions' queues after the stop signal"
-
         if self.raw_topics:
             msg += f"; raw (undecodable): {[r['topic'] for r in self.raw_topics]}"
         if self.skipped:
