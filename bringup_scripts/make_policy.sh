@@ -69,14 +69,15 @@ record_task() {  # record_task TASK: only the seeds without a complete bag (an i
 in_turn_or_side_by_side "recording demonstrations of" record_task pepper_banana pepper_swap shelf_placement
 wayvla-waypoints stats "$data"
 
-finished_at() {  # finished_at DIR STEPS: a checkpoint written at training step STEPS
+# reached DIR STEP: a checkpoint written at STEP or later
+reached() {
   [ -f "$1/config.json" ] && python - "$1" "$2" <<'PY'
 import json, sys
 meta = json.load(open(f"{sys.argv[1]}/config.json")).get("metadata", {})
-sys.exit(0 if meta.get("step") == int(sys.argv[2]) else 1)
+sys.exit(0 if meta.get("step", 0) >= int(sys.argv[2]) else 1)
 PY
 }
-finished() { finished_at "$1" "$steps"; }  # finished DIR: trained to the variants' $steps
+finished() { reached "$1" "$steps"; }  # finished DIR: trained to the variants' $steps
 
 train_variant() {  # train_variant VARIANT: train (or resume) one variant to $steps steps
   local variant="$1" decoder="${1%_*}" conditioning="${1##*_}" out="$runs/$1"
@@ -98,14 +99,6 @@ done
 # side by side, one thread each (on 2 cores three 1-thread runs beat three 2-thread runs in turn)
 in_turn_or_side_by_side "training" train_variant "${to_train[@]}"
 
-# reached DIR STEP: a checkpoint written at STEP or later
-reached() {
-  [ -f "$1/config.json" ] && python - "$1" "$2" <<'PY'
-import json, sys
-meta = json.load(open(f"{sys.argv[1]}/config.json")).get("metadata", {})
-sys.exit(0 if meta.get("step", 0) >= int(sys.argv[2]) else 1)
-PY
-}
 # train_stage NAME INIT SEGMENTS ARGS...: the run $runs/NAME from INIT's weights, segment by segment (see the top)
 train_stage() {
   local name="$1" init="$2" segments="$3" out="$runs/$1" seg steps target stop resume
@@ -147,7 +140,7 @@ fi
 final_step() { local s="${1##* }"; echo "${s#*@}"; }  # final_step SEGMENTS: the step the stage ends at
 
 export_steps="$([ "$export_from" = "$runs/block_ar_ngm" ] && echo "$steps" || echo "$default_steps")"
-if [ "$finetune" != 0 ] && [ "$export_from" = "$runs/block_ar_ngm_default" ] && finished_at "$export_from" "$default_steps"; then
+if [ "$finetune" != 0 ] && [ "$export_from" = "$runs/block_ar_ngm_default" ] && reached "$export_from" "$default_steps"; then
   wayvla-sim-demos --annotate --out "$default_data"  # the object positions stages 1-3 learn to read
   base="$runs/block_ar_ngm_default_fp16"  # the chain starts from the fp16 export, as the bundle was
   [ -f "$base/config.json" ] || python - "$export_from" "$base" <<'PY'
@@ -167,7 +160,7 @@ PY
   export_from="$runs/selffeed" export_steps="$(final_step "$selffeed_segments")"
 fi
 
-if finished_at "$export_from" "$export_steps"; then
+if reached "$export_from" "$export_steps"; then
   python "$root/bringup_scripts/export_default.py" "$export_from" "$export_to" "$root" "$seed_start" "$episodes" \
     "$default_episodes" "$default_steps" "$steps" "visobj $visobj_segments; firstwin $firstwin_segments; selffeed $selffeed_segments"
 else
