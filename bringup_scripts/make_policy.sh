@@ -31,7 +31,7 @@ default_episodes="${DEFAULT_EPISODES:-256}"  # per task, for the default's furth
 default_steps="${DEFAULT_STEPS:-3000}"       # further steps of block_ar_ngm for the bundled default; 0 = none
 default_lr="${DEFAULT_LR:-5e-4}"
 default_data="${DEFAULT_DATA:-$root/data/demos$default_episodes}"
-# The fine-tuning chain of the default, on its demos (README, "Training the default"). Each stage is one run whose
+# The fine-tuning chain of the default, on its demos (README, "Trained policies"). Each stage is one run whose
 # segments are learning-rate schedules resumed one after another: "900 2100" is a 900-step schedule, then resumed
 # with a 2100-step one (the rate rises again); "2400@1600" a 2400-step schedule stopped at step 1600.
 finetune="${FINETUNE:-1}"
@@ -142,13 +142,9 @@ final_step() { local s="${1##* }"; echo "${s#*@}"; }  # final_step SEGMENTS: the
 export_steps="$([ "$export_from" = "$runs/block_ar_ngm" ] && echo "$steps" || echo "$default_steps")"
 if [ "$finetune" != 0 ] && [ "$export_from" = "$runs/block_ar_ngm_default" ] && reached "$export_from" "$default_steps"; then
   wayvla-sim-demos --annotate --out "$default_data"  # the object positions stages 1-3 learn to read
-  base="$runs/block_ar_ngm_default_fp16"  # the chain starts from the fp16 export, as the bundle was
-  [ -f "$base/config.json" ] || python - "$export_from" "$base" <<'PY'
-import sys
-from wayvla_core.checkpoint import load_checkpoint, save_checkpoint
-model = load_checkpoint(sys.argv[1])
-save_checkpoint(sys.argv[2], model, fp16=True, metadata=dict(model.checkpoint_metadata, exported_from=sys.argv[1]))
-PY
+  base="$runs/block_ar_ngm_default_fp16"  # the chain starts from the default's export, as the bundle was
+  [ -f "$base/config.json" ] || python "$root/bringup_scripts/export_default.py" "$export_from" "$base" "$root" \
+    "$seed_start" "$episodes" "$default_episodes" "$default_steps" "$steps" ""
   noise=(--state-noise-prob 0.5 --state-noise-bins 12)
   objects=(--object-weight 3 --object-vision-weight 3)
   train_stage visobj "$base" "$visobj_segments" --lr 5e-4 "${noise[@]}" --plan-noise-prob 0.5 --plan-noise-bins 12 \

@@ -454,7 +454,7 @@ def train(args: argparse.Namespace) -> Path:
                     tqdm.write(f"step {step + 1}: val_ce {v['val_ce']:.4f} val_fm {v['val_fm']:.4f}")
         bar.set_postfix(ce=f"{rec['ce']:.3f}", fm=f"{rec['fm']:.3f}", lr=f"{rec['lr']:.1e}",
                         **{k: f"{rec[k]:.3f}" for k in ("obj", "obj_vision") if k in rec})
-        if (step + 1) % args.save_every == 0 or step + 1 in (args.steps, end):
+        if (step + 1) % args.save_every == 0 or step + 1 == end:
             save(step + 1)
     if start >= end and main_proc:
         print(f"wayvla-train: {args.out} already holds step {start} of {args.steps}; nothing to do", flush=True)
