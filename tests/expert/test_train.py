@@ -115,6 +115,49 @@ def test_object_loss_needs_labels_trains_and_is_not_saved(demo_root: Path, tmp_p
         train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--object-first-block"])
 
 
+def test_object_loss_counts_the_yaw_only_where_it_decides_the_grasp() -> None:
+    """Positions in dm for every valid object; (cos n*yaw, sin n*yaw) x the yaw weight for those whose yaw counts."""
+    model = random_init("tiny")
+    model.add_object_head(3, 1.0, yaw_weight=0.5)
+    width = model.cfg.backbone.width
+    head = torch.nn.Linear(width, 12)
+    with torch.no_grad():  # reads out [x, y, c, s] = [0.1, 0, 1, 0] for every object, whatever the hidden state
+        head.weight.zero_()
+        head.bias.copy_(torch.tensor([0.1, 0.0, 1.0, 0.0] * 3))
+    h = torch.randn(1, 2, width)
+    labels = torch.tensor([[[0.03, 0.0, 1.0, 0.0],  # 2 cm off in x (0.2 dm -> 0.04 dm^2 against 0.1 dm read)
+                            [0.01, 0.0, -1.0, 0.0],  # on the spot, the yaw a half symmetry turn away: (2, 0) -> 4
+                            [5.0, 5.0, 0.0, 1.0]]])  # not valid at all: ignored
+    valid = torch.tensor([[[True, False], [True, True], [False, False]]])
+    loss = model.object_loss(h, None, {"objects": labels, "objects_valid": valid}, head)
+    assert float(loss) == pytest.approx((0.04 + 0.0) / 2 + 0.5 * 4.0, rel=1e-5)
+    model.object_yaw_weight = 0.0  # positions only: the yaw outputs do not count
+    loss = model.object_loss(h, None, {"objects": labels, "objects_valid": valid}, head)
+    assert float(loss) == pytest.approx(0.02, rel=1e-5)
+
+
+def test_object_yaw_loss_needs_yaw_labels_and_trains(demo_root: Path, tmp_path: Path, capsys) -> None:
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(demo_root, data, ignore=shutil.ignore_patterns(".wayvla_cache"))
+    eps = sorted(p for p in data.iterdir() if (p / "episode.json").exists())
+    for k, ep in enumerate(eps):  # positions only (objects.json before yaws): the yaw loss is refused
+        (ep / "objects.json").write_text(json.dumps({"initial_positions_m": {"a": [0.1 * k, -0.1, 0.02]}}))
+    assert run(data, tmp_path / "none", "--steps", "1", "--object-weight", "1", "--object-yaw-weight", "1") == 2
+    assert "wayvla-sim-demos --annotate" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a yaw weight without a localization loss would change nothing
+        train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--object-yaw-weight", "1"])
+    for k, ep in enumerate(eps):
+        (ep / "objects.json").write_text(json.dumps({"initial_positions_m": {"a": [0.1 * k, -0.1, 0.02]},
+                                                     "initial_yaw_rad": {"a": 0.7 * k}, "yaw_symmetry": {"a": 2}}))
+    out = tmp_path / "ck"
+    assert run(data, out, "--steps", "30", "--lr", "3e-3", "--warmup", "3", "--object-weight", "1",
+               "--object-yaw-weight", "1") == 0
+    obj = [r["obj"] for r in map(json.loads, (out / "train_log.jsonl").read_text().splitlines()) if "obj" in r]
+    assert len(obj) == 30 and np.mean(obj[-5:]) < 0.5 * np.mean(obj[:5])
+
+
 def test_interrupted_run_resumes_to_the_same_weights(demo_root: Path, tmp_path: Path, monkeypatch):
     args = ["--steps", "12", "--save-every", "6", "--conditioning", "ngm", "--lr", "1e-3"]
     assert run(demo_root, tmp_path / "straight", *args) == 0

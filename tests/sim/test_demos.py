@@ -111,24 +111,36 @@ def test_objects_json_holds_the_targets_initial_positions_and_annotate_backfills
     from wayvla_core.data.dataset import MAX_OBJECTS, DemoDataset, load_object_labels
     from wayvla_sim_bridge.sim import DualArmSim
 
-    written = json.loads((episode / "objects.json").read_text())["initial_positions_m"]
+    objects = json.loads((episode / "objects.json").read_text())
+    written = objects["initial_positions_m"]
     sim = DualArmSim(image_size=16, cameras=())
     sim.reset("pepper_banana", 3)
     assert list(written) == list(sim.task.targets()) == ["pepper", "banana"]
     for name, pos in written.items():
         assert np.allclose(pos, sim.data.body(name).xpos, atol=1e-9)
+    banana_yaw = sim.task.body_yaw(sim.data, "banana")
+    assert objects["initial_yaw_rad"]["banana"] == pytest.approx(banana_yaw, abs=1e-9)
+    assert objects["yaw_symmetry"] == {"pepper": 0, "banana": 2}  # the banana's grasp turns with it, modulo pi
     copy = tmp_path / "demos" / episode.name
     copy.parent.mkdir()
     shutil.copytree(episode, copy)
     (copy / "objects.json").unlink()
     assert demos.main(["--annotate", "--out", str(copy.parent)]) == 0
-    assert json.loads((copy / "objects.json").read_text())["initial_positions_m"] == written
-    xy, valid = load_object_labels(copy)
-    assert valid.tolist() == [True, True] + [False] * (MAX_OBJECTS - 2)
+    assert json.loads((copy / "objects.json").read_text()) == objects
+    # a file from before the yaws is rewritten with them; a current one is left alone
+    (copy / "objects.json").write_text(json.dumps({"initial_positions_m": written}))
+    assert demos.main(["--annotate", "--out", str(copy.parent)]) == 0
+    assert json.loads((copy / "objects.json").read_text()) == objects
+    stamp = (copy / "objects.json").stat().st_mtime_ns
+    assert demos.main(["--annotate", "--out", str(copy.parent)]) == 0
+    assert (copy / "objects.json").stat().st_mtime_ns == stamp
+    labels, valid = load_object_labels(copy)
+    assert valid.tolist() == [[True, False], [True, True]] + [[False, False]] * (MAX_OBJECTS - 2)
+    assert np.allclose(labels[1, 2:], [np.cos(2 * banana_yaw), np.sin(2 * banana_yaw)], atol=1e-6)
     ds = DemoDataset(copy.parent, image_size=8, progress=False)
     first_grasp = ds.first_grasp[0]
     for j in range(len(ds)):
         ex = ds[j]
-        assert ex["objects_valid"][:2].tolist() == [ex["step"] < first_grasp] * 2
-        assert np.allclose(ex["objects"][:2], [written["pepper"][:2], written["banana"][:2]], atol=1e-6)
+        assert ex["objects_valid"][:2, 0].tolist() == [ex["step"] < first_grasp] * 2
+        assert np.allclose(ex["objects"][:2, :2], [written["pepper"][:2], written["banana"][:2]], atol=1e-6)
     assert 0 < first_grasp < ds.episodes[0].episode.n_steps

@@ -91,6 +91,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--object-vision-weight", type=float, default=0.0,
                     help="weight of the localization loss on the vision encoder's tokens (the same objects' xy "
                          "from the first camera's image tokens, a training-only head; needs objects.json); 0 = off")
+    ap.add_argument("--object-yaw-weight", type=float, default=0.0,
+                    help="weight, within both localization losses, of the yaws that decide a grasp (cos/sin of n x "
+                         "yaw, n the object's symmetry; needs objects.json with yaws, wayvla-sim-demos --annotate); "
+                         "0 = positions only")
     ap.add_argument("--self-feed-prob", type=float, default=0.0,
                     help="share of planner windows whose teacher-forced blocks are the planner's own greedy decoding "
                          "of the same prefix (scheduled sampling; targets stay the demonstration's); 0 = off")
@@ -110,6 +114,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         ap.error("--plan-noise-prob must be in [0, 1] and --plan-noise-bins >= 0")
     if a.object_weight < 0 or a.object_vision_weight < 0:
         ap.error("--object-weight and --object-vision-weight must be >= 0")
+    if a.object_yaw_weight < 0 or (a.object_yaw_weight and not (a.object_weight or a.object_vision_weight)):
+        ap.error("--object-yaw-weight must be >= 0 and is a part of the localization losses: it needs "
+                 "--object-weight or --object-vision-weight > 0")
     if a.object_first_block and a.object_weight == 0:
         ap.error("--object-first-block moves the plan-position localization loss: it needs --object-weight > 0")
     if not 0.0 <= a.self_feed_prob <= 1.0:
@@ -364,7 +371,12 @@ def train(args: argparse.Namespace) -> Path:
         if not any(v.any() for _, v in data.planner.object_labels):
             raise ValueError(f"--object-weight / --object-vision-weight: no episode under {args.data} has an "
                              f"objects.json; write them with `wayvla-sim-demos --annotate --out {args.data}`")
-        model.add_object_head(MAX_OBJECTS, args.object_weight, args.object_vision_weight, args.object_first_block)
+        if args.object_yaw_weight and not any(v[:, 1].any() for _, v in data.planner.object_labels):
+            raise ValueError(f"--object-yaw-weight: no episode under {args.data} has an object yaw that counts "
+                             f"(objects.json without yaws?); rewrite them with "
+                             f"`wayvla-sim-demos --annotate --out {args.data}`")
+        model.add_object_head(MAX_OBJECTS, args.object_weight, args.object_vision_weight, args.object_first_block,
+                              args.object_yaw_weight)
     model.self_feed_prob = args.self_feed_prob
     lora = args.lora_rank if args.lora_rank is not None else (16 if args.config == "pi05" else 0)
     if lora:

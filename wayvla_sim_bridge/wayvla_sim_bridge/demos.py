@@ -77,22 +77,28 @@ class RecordingSim:
         self._bag.write_command(self.now(), command)
 
 
-def object_layout(sim: object) -> dict[str, list[float]]:
-    """World positions (m) of the task's target objects now: labels of training's auxiliary localization loss
-    (``objects.json`` beside an episode's bag; the objects stay where they are until the first grasp)."""
-    return {name: [float(v) for v in sim.data.body(name).xpos] for name in sim.task.targets()}
+def object_layout(sim: object) -> dict:
+    """The task's target objects now, the labels of training's auxiliary localization loss (``objects.json``
+    beside an episode's bag; the objects stay where they are until the first grasp): world positions (m), yaws
+    (rad) and how many yaws look alike to the gripper (``Task.yaw_symmetry``; 0 = the yaw does not matter)."""
+    names, task, data = list(sim.task.targets()), sim.task, sim.data
+    return {"initial_positions_m": {n: [float(v) for v in data.body(n).xpos] for n in names},
+            "initial_yaw_rad": {n: task.body_yaw(data, n) for n in names},
+            "yaw_symmetry": {n: int(task.yaw_symmetry(n)) for n in names}}
 
 
-def write_objects_json(path: Path, objects: dict[str, list[float]]) -> None:
-    (path / OBJECTS_FILE).write_text(json.dumps({"initial_positions_m": objects}, indent=1) + "\n")
+def write_objects_json(path: Path, objects: dict) -> None:
+    (path / OBJECTS_FILE).write_text(json.dumps(objects, indent=1) + "\n")
 
 
 def annotate_objects(sim: object, out: Path) -> int:
-    """Write ``objects.json`` for every episode under ``out`` that lacks one (its task and seed from
-    episode.json, the layout from a reset of the sim); returns how many were written."""
+    """Write ``objects.json`` for every episode under ``out`` that lacks one or has one without the yaws (an
+    earlier version's; its task and seed from episode.json, the layout from a reset of the sim); returns how
+    many were written."""
     n = 0
     for meta in sorted(out.glob("*/episode.json")):
-        if (meta.parent / OBJECTS_FILE).exists():
+        f = meta.parent / OBJECTS_FILE
+        if f.exists() and "initial_yaw_rad" in json.loads(f.read_text()):
             continue
         info = json.loads(meta.read_text())
         sim.reset(info["task"], int(info["seed"]))
@@ -124,8 +130,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--task", help="task name")
     ap.add_argument("--episodes", type=int, help="number of episodes (consecutive seeds)")
     ap.add_argument("--annotate", action="store_true",
-                    help="record nothing: write the objects.json (target objects' initial positions) of every "
-                         "episode under --out that lacks one")
+                    help="record nothing: write the objects.json (target objects' initial positions and yaws) of "
+                         "every episode under --out that lacks one or its yaws")
     ap.add_argument("--out", type=Path, required=True, help="output directory (one sub-directory per episode)")
     ap.add_argument("--seed-start", type=int, default=0,
                     help="first seed (default 0); seeds must avoid the task's evaluation seeds (refused if not)")

@@ -20,12 +20,21 @@ from wayvla_core.types import Observation, Waypoint
 from wayvla_sim_bridge.evaluate import episode_list, load_policy, oracle_waypoints
 
 
-def tcp_positions(kin, waypoints, n_blocks: int) -> np.ndarray:
-    """(n_blocks, 2, 3) TCP positions (left, right) of the first n_blocks waypoints; the last one repeats."""
-    out = [np.stack([kin.fk(np.asarray(w.q), s).translation for s in ("left", "right")]) for w in waypoints[:n_blocks]]
+def tcp_poses(kin, waypoints, n_blocks: int) -> np.ndarray:
+    """(n_blocks, 2, 4) TCP position (m) and closing yaw (rad; the fingers' closing direction about world z) of
+    the first n_blocks waypoints, left and right arm; the last one repeats."""
+    out = []
+    for w in waypoints[:n_blocks]:
+        poses = [kin.fk(np.asarray(w.q), s) for s in ("left", "right")]
+        out.append([np.r_[T.translation, np.arctan2(T.rotation[1, 1], T.rotation[0, 1])] for T in poses])
     while len(out) < n_blocks:
         out.append(out[-1])
     return np.asarray(out)
+
+
+def yaw_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """|a - b| (rad) modulo a half turn, under which a parallel gripper closes the same way: in [0, pi/2]."""
+    return np.abs(np.angle(np.exp(2j * (a - b))) / 2)
 
 
 def first_plans(spec: str, episodes: list[tuple[str, int]], image_size: int = 224, progress: bool = True) -> dict:
@@ -46,28 +55,34 @@ def first_plans(spec: str, episodes: list[tuple[str, int]], image_size: int = 22
     for k, (task, instruction, images, state, wps) in enumerate(tqdm(scenes, desc="plans", disable=not progress)):
         other = next((s for s in scenes[k + 1:] + scenes[:k] if s[0] == task), None)
         plan = planner.plan(Observation(images, state, instruction))
-        oracle.append(tcp_positions(kin, wps, M))
+        oracle.append(tcp_poses(kin, wps, M))
         hold = [Waypoint(state[:n], np.zeros(planner.profile.n_gripper, bool), 1)]  # an empty plan: stay put
-        policy.append(tcp_positions(kin, plan.waypoints or hold, M))
+        policy.append(tcp_poses(kin, plan.waypoints or hold, M))
         if other is not None:
             alt = planner.plan(Observation(other[2], state, instruction))
-            swapped.append(tcp_positions(kin, alt.waypoints or hold, M))
+            swapped.append(tcp_poses(kin, alt.waypoints or hold, M))
     return {"oracle": np.asarray(oracle), "policy": np.asarray(policy), "swapped": np.asarray(swapped),
             "info": info, "tasks": [s[0] for s in scenes]}
 
 
 def accuracy(res: dict) -> dict:
-    """Per-block median errors (m), the blind baseline's, layout sensitivity (m) and the headline ratio."""
+    """Per-block median position errors (m) and closing-yaw errors (rad) of the worse arm, the blind baseline's,
+    layout sensitivity (m) and the headline ratio (positions)."""
     oracle, policy, tasks = res["oracle"], res["policy"], np.asarray(res["tasks"])
     blind = np.empty_like(oracle)
-    for t in set(tasks.tolist()):  # the blind plan: the mean oracle plan of the task
-        blind[tasks == t] = oracle[tasks == t].mean(0, keepdims=True)
-    err = np.linalg.norm(policy - oracle, axis=-1).max(-1)  # (E, M): the worse arm
-    err_blind = np.linalg.norm(blind - oracle, axis=-1).max(-1)
+    for t in set(tasks.tolist()):  # the blind plan: the task's mean oracle plan (yaws averaged modulo a half turn)
+        sel = oracle[tasks == t]
+        blind[tasks == t, ..., :3] = sel[..., :3].mean(0, keepdims=True)
+        blind[tasks == t, ..., 3] = np.angle(np.exp(2j * sel[..., 3]).mean(0, keepdims=True)) / 2
+    err = np.linalg.norm(policy[..., :3] - oracle[..., :3], axis=-1).max(-1)  # (E, M): the worse arm
+    err_blind = np.linalg.norm(blind[..., :3] - oracle[..., :3], axis=-1).max(-1)
     out = {"error_m": np.median(err, 0), "blind_m": np.median(err_blind, 0),
+           "yaw_rad": np.median(yaw_error(policy[..., 3], oracle[..., 3]).max(-1), 0),
+           "yaw_blind_rad": np.median(yaw_error(blind[..., 3], oracle[..., 3]).max(-1), 0),
            "ratio": float(np.median(err[:, 1:]) / max(np.median(err_blind[:, 1:]), 1e-9))}
     if len(res["swapped"]) == len(policy):
-        out["sensitivity_m"] = float(np.median(np.linalg.norm(res["swapped"] - policy, axis=-1).max(-1)[:, 1:]))
+        moved = np.linalg.norm(res["swapped"][..., :3] - policy[..., :3], axis=-1).max(-1)
+        out["sensitivity_m"] = float(np.median(moved[:, 1:]))
     return out
 
 
@@ -89,6 +104,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{len(res['policy'])} scenes ({', '.join(tasks)}) against the oracle plans")
     for k, (e, b) in enumerate(zip(acc["error_m"], acc["blind_m"], strict=True)):
         print(f"block {k} TCP error: {100 * e:.1f} cm (layout-blind mean plan: {100 * b:.1f} cm)")
+    for k, (e, b) in enumerate(zip(acc["yaw_rad"], acc["yaw_blind_rad"], strict=True)):
+        print(f"block {k} closing-yaw error: {np.degrees(e):.1f} deg (layout-blind mean plan: {np.degrees(b):.1f} deg)")
     if "sensitivity_m" in acc:
         print(f"layout sensitivity (plan moved by another scene's images): {100 * acc['sensitivity_m']:.1f} cm")
     print(f"first plan error / layout-blind error: {acc['ratio']:.2f}")

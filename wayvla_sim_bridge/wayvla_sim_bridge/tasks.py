@@ -143,6 +143,11 @@ class Task(ABC):
         """The objects this seed asks to move, each with its "centre inside its target region" check."""
         return {}
 
+    def yaw_symmetry(self, name: str) -> int:
+        """How many yaws of target ``name`` look alike to a parallel gripper over a full turn (the scripted grasp
+        works modulo 2 pi / n): 2 for an elongated object, 4 for a cube, 0 where the yaw does not matter."""
+        return 0
+
     def stages(self, model, data) -> dict[str, bool]:
         """Sub-goals met now, for progress diagnostics of failed episodes: per target object, ``<obj> grasped``
         (held and lifted 3 cm above its resting height) and ``<obj> at target`` (inside its target region)."""
@@ -208,6 +213,9 @@ class PepperBanana(Task):
     def targets(self) -> dict[str, Callable[[mujoco.MjData], bool]]:
         return {"pepper": lambda d: self.in_box(d, "pepper", "left_box"),
                 "banana": lambda d: self.in_box(d, "banana", "right_box")}
+
+    def yaw_symmetry(self, name: str) -> int:
+        return 2 if name == "banana" else 0  # the grasp follows the banana's yaw modulo pi (scripted.py)
 
     def in_box(self, data, obj: str, box: str) -> bool:
         p = data.body(obj).xpos
@@ -315,6 +323,9 @@ class ShelfPlacement(Task):
 
     def targets(self) -> dict[str, Callable[[mujoco.MjData], bool]]:
         return {f"{c}_block": (lambda d, c=c: self.on_cell(d, f"{c}_block", c)) for c in self.layout["active"]}
+
+    def yaw_symmetry(self, name: str) -> int:
+        return 4  # cubes: the grasp follows their yaw modulo pi / 2
 
     def on_cell(self, data, obj: str, color: str) -> bool:
         p = data.body(obj).xpos

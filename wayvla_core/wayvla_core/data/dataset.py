@@ -58,18 +58,26 @@ def first_grasp_step(ep: Episode) -> int:
 
 
 def load_object_labels(bag: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(MAX_OBJECTS, 2) initial xy (m) of an episode's target objects, in the task's order, and which exist
-    (none without an objects.json)."""
-    xy, valid = np.zeros((MAX_OBJECTS, 2), np.float32), np.zeros(MAX_OBJECTS, bool)
+    """An episode's target objects in the task's order, from its objects.json: (MAX_OBJECTS, 4) labels
+    [x, y (m), cos n*yaw, sin n*yaw] (n: the object's yaw symmetry, the yaw modulo the turns that look alike to
+    the gripper) and (MAX_OBJECTS, 2) validity [position, yaw] (none without the file; no yaw where n is 0 or
+    the file predates yaws)."""
+    labels, valid = np.zeros((MAX_OBJECTS, 4), np.float32), np.zeros((MAX_OBJECTS, 2), bool)
     f = bag / OBJECTS_FILE
     if f.exists():
         try:
-            pos = list(json.loads(f.read_text())["initial_positions_m"].values())[:MAX_OBJECTS]
-            for i, v in enumerate(pos):
-                xy[i], valid[i] = np.asarray(v, np.float32)[:2], True
-        except (ValueError, KeyError, TypeError, IndexError) as e:
-            raise ValueError(f"{f}: expected {{'initial_positions_m': {{name: [x, y, z]}}}} ({e!r})") from None
-    return xy, valid
+            d = json.loads(f.read_text())
+            yaws, sym = d.get("initial_yaw_rad", {}), d.get("yaw_symmetry", {})
+            for i, (name, v) in enumerate(list(d["initial_positions_m"].items())[:MAX_OBJECTS]):
+                labels[i, :2], valid[i, 0] = np.asarray(v, np.float32)[:2], True
+                n = int(sym.get(name, 0))
+                if n > 0 and name in yaws:
+                    labels[i, 2:] = np.cos(n * float(yaws[name])), np.sin(n * float(yaws[name]))
+                    valid[i, 1] = True
+        except (ValueError, KeyError, TypeError, IndexError, AttributeError) as e:
+            raise ValueError(f"{f}: expected {{'initial_positions_m': {{name: [x, y, z]}}, 'initial_yaw_rad': "
+                             f"{{name: yaw}}, 'yaw_symmetry': {{name: n}}}} ({e!r})") from None
+    return labels, valid
 
 
 def _cache_key(bag: Path, hw: tuple[int, int], cameras: tuple[str, ...] | None) -> str:
@@ -300,7 +308,7 @@ class DemoDataset(Dataset):
                 "target_ids": blocks, "target_mask": np.arange(p.max_blocks) < n_blocks,
                 "input_ids": self._plan_inputs(idx, blocks, n_blocks),
                 "objects": self.object_labels[k][0],
-                "objects_valid": self.object_labels[k][1] & (w.step < self.first_grasp[k]),
+                "objects_valid": self.object_labels[k][1] & (w.step < self.first_grasp[k]),  # [K, 2]
                 "n_waypoints": len(w.targets), "ends": w.ends, "shift": w.shift,
             }
         s = expert_segment(ep, p, frames, i)

@@ -54,13 +54,14 @@ def default_norm_stats(profile_name: str) -> NormStats:
 
 
 class ObjectHeads(nn.Module):
-    """The training-only localization read-outs: target objects' xy (K x 2) from a plan position's hidden state
-    (``plan``) and from one camera's image tokens flattened, a weight per token position (``vision``)."""
+    """The training-only localization read-outs: target objects' [x, y, cos n*yaw, sin n*yaw] (K x 4) from a plan
+    position's hidden state (``plan``) and from one camera's image tokens flattened, a weight per token position
+    (``vision``)."""
 
     def __init__(self, width: int, image_tokens: int, n_objects: int):
         super().__init__()
-        self.plan = nn.Linear(width, 2 * n_objects)
-        self.vision = nn.Linear(image_tokens * width, 2 * n_objects)
+        self.plan = nn.Linear(width, 4 * n_objects)
+        self.vision = nn.Linear(image_tokens * width, 4 * n_objects)
 
 
 class WayvlaModel(nn.Module):
@@ -175,7 +176,7 @@ class WayvlaModel(nn.Module):
         return out
 
     def add_object_head(self, n_objects: int, weight: float, vision_weight: float = 0.0,
-                        first_block: bool = False) -> None:
+                        first_block: bool = False, yaw_weight: float = 0.0) -> None:
         """Auxiliary localization (training only, never saved): the target objects' xy from every plan position's
         hidden state (weight ``weight``) and from the first camera's image tokens (``vision_weight``). Exact
         previous waypoints and the arm's own state let the planner continue a demonstration without looking at
@@ -183,23 +184,31 @@ class WayvlaModel(nn.Module):
         the vision encoder bring the objects out of its tokens, where the plan's loss alone reaches it ~1,000
         times weaker than the backbone (the objects are a few pixels; see the README's results). With
         ``first_block`` the plan read-out is on the first block's positions only, which see the prefix and no
-        teacher-forced waypoint."""
+        teacher-forced waypoint. ``yaw_weight`` adds the yaws that decide a grasp (the banana's, the blocks'), as
+        (cos n*yaw, sin n*yaw), to both read-outs: a plan that puts the gripper at the object closed across it
+        still fails."""
         self.object_head = ObjectHeads(self.cfg.backbone.width, self.cfg.vision.num_tokens, n_objects).to(self.device)
         self.object_weight, self.object_vision_weight = float(weight), float(vision_weight)
+        self.object_yaw_weight = float(yaw_weight)
         self.object_first_block = bool(first_block)
 
     def object_loss(self, h: torch.Tensor, hpad: torch.Tensor | None, batch: dict,
                     head: nn.Linear | None = None) -> torch.Tensor:
-        """MSE in decimetres over the valid objects of the windows that have them, at every unpadded position of
-        h [B, T, D] (read out by ``head``, default the plan positions' one)."""
-        xy = batch["objects"].to(self.device).float() * 10.0  # [B, K, 2] dm
-        valid = batch["objects_valid"].to(self.device)  # [B, K]
-        pred = (head if head is not None else self.object_head.plan)(h).view(*h.shape[:2], -1, 2)  # [B, T, K, 2]
+        """MSE of the positions in decimetres over the valid objects of the windows that have them, at every
+        unpadded position of h [B, T, D] (read out by ``head``, default the plan positions' one), plus
+        ``object_yaw_weight`` x the squared error of (cos n*yaw, sin n*yaw) over the objects whose yaw counts."""
+        labels = batch["objects"].to(self.device).float()  # [B, K, 4]: x, y (m), cos, sin
+        valid = batch["objects_valid"].to(self.device)  # [B, K, 2]: position, yaw
+        pred = (head if head is not None else self.object_head.plan)(h).view(*h.shape[:2], -1, 4)  # [B, T, K, 4]
         keep = torch.ones(h.shape[:2], dtype=torch.bool, device=h.device) if hpad is None else ~hpad
-        w = keep[:, :, None] & valid[:, None, :]  # [B, T, K]
-        if not bool(w.any()):
-            return h.sum() * 0.0
-        return ((pred - xy[:, None]) ** 2).sum(-1)[w].mean()
+        loss = h.sum() * 0.0
+        w = keep[:, :, None] & valid[:, None, :, 0]  # [B, T, K]
+        if bool(w.any()):
+            loss = loss + ((pred[..., :2] - 10.0 * labels[:, None, :, :2]) ** 2).sum(-1)[w].mean()
+        w = keep[:, :, None] & valid[:, None, :, 1]
+        if self.object_yaw_weight and bool(w.any()):
+            loss = loss + self.object_yaw_weight * ((pred[..., 2:] - labels[:, None, :, 2:]) ** 2).sum(-1)[w].mean()
+        return loss
 
     def expert_inputs(self, batch: dict) -> dict[str, torch.Tensor]:
         """Robot units -> the expert's normalized state, goal, gripper command and duration."""
