@@ -188,6 +188,24 @@ def test_interrupted_run_resumes_to_the_same_weights(demo_root: Path, tmp_path: 
         train_mod.parse_args([*FAST, "--data", str(demo_root), "--out", "unused", "--steps", "4", "--stop-at", "5"])
 
 
+def test_cameras_choose_what_feeds_the_model_and_init_weights_load_into_another_set(demo_root: Path,
+                                                                                     tmp_path: Path, capsys):
+    two = tmp_path / "two"
+    assert run(demo_root, two, "--steps", "2") == 0
+    assert load_checkpoint(two).cfg.cameras == ("external", "left_wrist")
+    three = tmp_path / "three"  # the shared vision encoder reads a third camera from the 2-camera weights
+    assert run(demo_root, three, "--steps", "2", "--init", str(two),
+               "--cameras", "external", "left_wrist", "right_wrist") == 0
+    model = load_checkpoint(three)
+    assert model.cfg.cameras == ("external", "left_wrist", "right_wrist")
+    imgs = {c: np.full((28, 28, 3), 90, np.uint8) for c in model.cfg.cameras}
+    assert Planner(model).plan(Observation(imgs, np.zeros(16), "pick up the pepper")).waypoints is not None
+    with pytest.raises(ValueError, match="right_wrist"):  # what it is fed must hold every camera it reads
+        Planner(model).plan(Observation({c: imgs[c] for c in ("external", "left_wrist")}, np.zeros(16), "pick"))
+    assert run(demo_root, tmp_path / "bad", "--steps", "1", "--cameras", "external", "top") == 2
+    assert "--cameras external top" in capsys.readouterr().err
+
+
 def test_lora_trains_a_small_share_and_saves_merged_weights(demo_root: Path, tmp_path: Path, capsys):
     m = random_init("tiny", "dual_arm", conditioning="ngm")
     train_mod.apply_lora(m, 4)

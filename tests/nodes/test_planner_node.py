@@ -101,3 +101,25 @@ def test_policy_factory_names_what_is_wrong_with_a_checkpoint(tmp_path: Path) ->
         make_policies("tiny", ("critic",))
     made = make_policies("python:wayvla_ros.standin_policy:make", ("planner", "executor"))
     assert set(made) == {"planner", "executor"}
+
+
+def test_nodes_feed_the_checkpoints_own_cameras_unless_told_and_refuse_a_mismatch() -> None:
+    from wayvla_core.models.configs import with_cameras
+    from wayvla_ros.params import ParameterError
+    from wayvla_ros.policy_factory import resolve_cameras
+
+    three = make_policies("tiny", ("planner",))["planner"]
+    three.model.cfg = with_cameras(three.model.cfg, ("external", "left_wrist", "right_wrist"))
+    assert resolve_cameras(three, []) == ["external", "left_wrist", "right_wrist"]  # the default: the model's
+    assert resolve_cameras(three, ["external", "left_wrist", "right_wrist"]) == list(three.model.cfg.cameras)
+    with pytest.raises(ParameterError, match=r"reads \["):  # a camera short: said, with the value to set
+        resolve_cameras(three, ["external", "left_wrist"])
+    standin = make_policies("python:wayvla_ros.standin_policy:make", ("planner",))["planner"]
+    assert resolve_cameras(standin, []) == ["external", "left_wrist"]  # no model: it says so itself
+
+    class Unsaid:  # a policy that does not say which cameras it reads is told
+        pass
+
+    with pytest.raises(ParameterError, match="set cameras"):
+        resolve_cameras(Unsaid(), [])
+    assert resolve_cameras(Unsaid(), ["external"]) == ["external"]

@@ -32,11 +32,11 @@ from torch import nn
 from tqdm import tqdm
 
 from wayvla_core.checkpoint import default_metadata, load_checkpoint, load_into, save_checkpoint
-from wayvla_core.models.configs import config_names, get_config
+from wayvla_core.models.configs import config_names, get_config, with_cameras
 from wayvla_core.models.ngm import MODES
 from wayvla_core.models.planner import DECODERS
 from wayvla_core.models.vla import FM_WEIGHT, WayvlaModel, trainable_share
-from wayvla_core.profiles import profile_names
+from wayvla_core.profiles import get_profile, profile_names
 
 STATE = "train_state.pt"
 FULLY_TRAINED = ("expert.ngm.", "expert.null_", "planner.first_query")  # new parts: no pretrained weights to adapt
@@ -65,6 +65,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--val-every", type=int, default=100)
     ap.add_argument("--val-batches", type=int, default=4)
     ap.add_argument("--save-every", type=int, default=200)
+    ap.add_argument("--cameras", nargs="+", default=None,
+                    help="the cameras that feed the model, in order (default: the config's; the vision encoder is "
+                         "shared by all, so --init weights load into another set too)")
     ap.add_argument("--init", type=Path, default=None, help="start from this wayvla checkpoint's weights")
     ap.add_argument("--init-pi05", type=Path, default=None,
                     help="start from an openpi / LeRobot pi0.5 PyTorch checkpoint (planner + expert; --config pi05)")
@@ -342,6 +345,13 @@ def train(args: argparse.Namespace) -> Path:
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
     cfg = get_config(args.config, args.profile)
+    if args.cameras:
+        known = get_profile(args.profile).camera_names
+        unknown = [c for c in args.cameras if c not in known]
+        if unknown or len(set(args.cameras)) != len(args.cameras):
+            raise ValueError(f"--cameras {' '.join(args.cameras)}: each once, of the {args.profile} robot's "
+                             f"{', '.join(known)}")
+        cfg = with_cameras(cfg, tuple(args.cameras))
     if args.conditioning:
         cfg = replace(cfg, conditioning=args.conditioning)
     if world > 1 and not main_proc:

@@ -23,7 +23,7 @@ from wayvla_executor_node.node import ExecutorNode
 from wayvla_planner_node.node import PlannerNode
 from wayvla_ros.fast_exit import exit_after, load_interruptibly
 from wayvla_ros.params import ParameterError
-from wayvla_ros.policy_factory import check_cameras, make_policies
+from wayvla_ros.policy_factory import make_policies, resolve_cameras
 
 PREFIX_STATE_TOLERANCE = 1e-3  # rad: the segment's measured start state vs the plan's observation state
 
@@ -62,7 +62,7 @@ def build(args: list[str] | None = None) -> tuple[PlannerNode, ExecutorNode, Sha
     policies = load_interruptibly(lambda: make_policies(p["checkpoint"], ("planner", "executor"), p["profile"],
                                                         p["seed"], p["torch_threads"]), planner_node.context)
     planner_node.planner = policies["planner"]
-    check_cameras(policies["planner"], p["cameras"])
+    p["cameras"] = resolve_cameras(policies["planner"], p["cameras"])
     if hasattr(policies["planner"], "temperature"):
         policies["planner"].temperature = p["temperature"]
     executor_node = ExecutorNode(policy=policies["executor"], name="executor")
@@ -81,6 +81,8 @@ def build(args: list[str] | None = None) -> tuple[PlannerNode, ExecutorNode, Sha
 class _Deferred:
     """Placeholder policy until the shared model is built (a plan request before that is not possible:
     the executor node, the only requester in this process, does not exist yet)."""
+
+    deferred = True  # the planner node leaves its cameras to build(), which knows the model
 
     def plan(self, *a, **k):
         raise RuntimeError("co-located planner used before its model was loaded")

@@ -37,7 +37,7 @@ from wayvla_ros.convert import ConversionError, image_to_rgb, joint_positions, s
 from wayvla_ros.fast_exit import load_interruptibly, main_fast
 from wayvla_ros.latency import MODES, LatencyInjection
 from wayvla_ros.params import Param, declare_params
-from wayvla_ros.policy_factory import check_cameras, make_policies
+from wayvla_ros.policy_factory import make_policies, resolve_cameras
 from wayvla_ros.qos import LATCHED, RELIABLE, SENSOR
 
 CAMERAS = ("external", "left_wrist", "right_wrist")
@@ -48,8 +48,7 @@ PLAN_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history
 
 def _cameras_ok(v: list[str]) -> str | None:
     bad = [c for c in v if c not in CAMERAS]
-    return f"unknown cameras {bad}; choose from {list(CAMERAS)} (or an empty list for a state-only expert)" \
-        if bad else None
+    return f"unknown cameras {bad}; choose from {list(CAMERAS)} (or none: the checkpoint's own)" if bad else None
 
 
 PARAMS = [
@@ -71,7 +70,8 @@ PARAMS = [
     Param("expert_delay_jitter_ms", 0.0, "std of the sampled expert delay; 0 = fixed, ms", min=0.0, max=60000.0),
     Param("expert_delay_mode", "add", "add: sleep the delay after the expert; pad: until expert + sleep = delay",
           choices=MODES),
-    Param("cameras", ["external", "left_wrist"], "camera names fed to the expert, in order", check=_cameras_ok),
+    Param("cameras", [], "camera names fed to the expert, in order; empty = the checkpoint's own (none for a "
+          "state-only expert)", check=_cameras_ok),
     Param("command_topic", "/wayvla/joint_command", "sensor_msgs/JointState command stream"),
     Param("trajectory_topic", "", "also publish trajectory_msgs/JointTrajectory (one point per tick) here; "
           "empty = off (e.g. /position_joint_trajectory_controller/joint_trajectory). With '{arm}' in it, one "
@@ -90,7 +90,7 @@ class ExecutorNode(Node):
         limits = self.profile.limits()
         self.expert = policy if policy is not None else load_interruptibly(lambda: make_policies(
             p["checkpoint"], ("executor",), p["profile"], p["seed"], p["torch_threads"])["executor"], self.context)
-        check_cameras(self.expert, p["cameras"])
+        p["cameras"] = resolve_cameras(self.expert, p["cameras"])
         self.delay = LatencyInjection(p["expert_delay_ms"], p["expert_delay_jitter_ms"], p["expert_delay_mode"],
                                       p["seed"] + 1)
         self.dt = 1.0 / p["control_rate_hz"]

@@ -27,7 +27,7 @@ from wayvla_ros.fast_exit import load_interruptibly, main_fast
 from wayvla_ros.latency import MODES, LatencyInjection
 from wayvla_ros.params import Param, declare_params
 from wayvla_ros.plan_msgs import plan_to_msg
-from wayvla_ros.policy_factory import check_cameras, make_policies
+from wayvla_ros.policy_factory import make_policies, resolve_cameras
 from wayvla_ros.qos import LATCHED, RELIABLE, SENSOR
 
 CAMERAS = ("external", "left_wrist", "right_wrist")
@@ -35,7 +35,7 @@ CAMERAS = ("external", "left_wrist", "right_wrist")
 
 def _cameras_ok(v: list[str]) -> str | None:
     bad = [c for c in v if c not in CAMERAS]
-    return f"unknown cameras {bad}; choose from {list(CAMERAS)}" if bad or not v else None
+    return f"unknown cameras {bad}; choose from {list(CAMERAS)}" if bad else None
 
 
 PARAMS = [
@@ -43,7 +43,7 @@ PARAMS = [
           "'tiny'; or python:MODULE:FUNCTION"),
     Param("profile", "dual_arm", "robot profile", choices=tuple(profile_names())),
     Param("decoder", "block_ar", "plan decoder", choices=("block_ar", "token_ar")),
-    Param("cameras", ["external", "left_wrist"], "camera names fed to the model, in order", check=_cameras_ok),
+    Param("cameras", [], "camera names fed to the model, in order; empty = the checkpoint's own", check=_cameras_ok),
     Param("temperature", 0.0, "sampling temperature; 0 = greedy", min=0.0, max=10.0),
     Param("injected_delay_ms", 0.0, "latency added to every plan (latency studies), ms", min=0.0, max=60000.0),
     Param("injected_delay_jitter_ms", 0.0, "std of the sampled injected delay; 0 = fixed, ms", min=0.0, max=60000.0),
@@ -65,7 +65,8 @@ class PlannerNode(Node):
             p["checkpoint"], ("planner",), p["profile"], p["seed"], p["torch_threads"])["planner"], self.context)
         if hasattr(self.planner, "temperature"):
             self.planner.temperature = p["temperature"]
-        check_cameras(self.planner, p["cameras"])
+        if not getattr(self.planner, "deferred", False):  # co-located: resolved once the shared model is built
+            p["cameras"] = resolve_cameras(self.planner, p["cameras"])
         self.delay = LatencyInjection(p["injected_delay_ms"], p["injected_delay_jitter_ms"], p["injected_delay_mode"],
                                       p["seed"])
         self.on_plan_decoded = None  # co-located mode: called with (request_id, Plan, Observation | None)

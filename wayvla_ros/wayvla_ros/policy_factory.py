@@ -25,14 +25,25 @@ class PolicyLoadError(RuntimeError):
     """The checkpoint parameter names nothing that can be loaded."""
 
 
-def check_cameras(policy: Any, cameras: list[str]) -> None:
-    """A node's `cameras` parameter must name the cameras the policy's model reads, in its order."""
-    wanted = getattr(getattr(getattr(policy, "model", None), "cfg", None), "cameras", None)
-    if wanted is not None and tuple(cameras) != tuple(wanted):
-        from wayvla_ros.params import ParameterError
+def resolve_cameras(policy: Any, cameras: list[str]) -> list[str]:
+    """The cameras a node feeds its policy: its `cameras` parameter, which must name the cameras the policy reads
+    (its model's, or a ``cameras`` attribute of a policy without one), in their order; empty = the policy's own (a
+    checkpoint knows which cameras it was trained on)."""
+    from wayvla_ros.params import ParameterError
 
+    wanted = getattr(policy, "cameras", None)
+    if wanted is None:
+        wanted = getattr(getattr(getattr(policy, "model", None), "cfg", None), "cameras", None)
+    if not cameras:
+        if wanted is None:
+            raise ParameterError("parameter 'cameras' is empty (= the model's cameras) but this policy does not say "
+                                 "which cameras it reads; set cameras:='[\"external\", ...]'")
+        return list(wanted)
+    if wanted is not None and tuple(cameras) != tuple(wanted):
         raise ParameterError(f"parameter 'cameras' is {json.dumps(list(cameras))} but the policy's model reads "
-                             f"{json.dumps(list(wanted))}; set cameras:='{json.dumps(list(wanted))}'")
+                             f"{json.dumps(list(wanted))}; set cameras:='{json.dumps(list(wanted))}' or leave it "
+                             f"empty")
+    return list(cameras)
 
 
 def default_checkpoint() -> Path | None:

@@ -15,9 +15,14 @@ import numpy as np
 from wayvla_core.profiles import get_profile
 from wayvla_core.types import Observation, Plan, Waypoint
 
+# The cameras the nodes feed it (it reads none): those of a real model, so that they wait for the same sensors.
+CAMERAS = ("external", "left_wrist")
+
 
 class ScriptedPlanner:
     """K = 3 waypoints sweeping the joints back and forth around zero, d ticks each; deterministic in the state."""
+
+    cameras = CAMERAS
 
     def __init__(self, profile: str) -> None:
         self.profile = get_profile(profile)
@@ -39,6 +44,8 @@ class ScriptedPlanner:
 
 class ScriptedExecutor:
     """Linear interpolation from the state to the waypoint over d steps, then holding it (D = 32)."""
+
+    cameras = CAMERAS
 
     def __init__(self, profile: str) -> None:
         self.profile = get_profile(profile)
