@@ -55,6 +55,13 @@ def _wrap_near(yaw: float, ref: float, period: float) -> float:
     return float(yaw + period * np.round((ref - yaw) / period))
 
 
+def grasp_period(task, name: str) -> float:
+    """The grasp symmetry period about z of target ``name`` (2 pi / ``Task.yaw_symmetry``, the one the object
+    read-outs learn); a tiny one where the yaw does not matter, so that the arm's natural yaw is taken."""
+    n = task.yaw_symmetry(name)
+    return 2 * np.pi / n if n else 1e-3
+
+
 def natural_yaw(side: str, pos) -> float:
     """Closing direction the arm reaches without twisting its wrist: perpendicular to the base->target ray."""
     base = robot.MOUNTS[robot.ARM_SIDES.index(side)].xyz
@@ -204,8 +211,9 @@ def _plan_pepper_banana(sim, q0, g0) -> list[Key]:
     t, d = sim.task, sim.data
     pep, ban = t.body_pos(d, "pepper"), t.body_pos(d, "banana")
     lb, rb = t.layout["left_box"], t.layout["right_box"]
-    left = pick_place("left", pep, 0.0, 1e-3, 0.038, lb, None, np.pi, release_z=0.008 + 0.035 + 0.03)
-    right = pick_place("right", ban, t.body_yaw(d, "banana"), np.pi, 0.035, rb, 0.0, np.pi,
+    left = pick_place("left", pep, 0.0, grasp_period(t, "pepper"), 0.038, lb, None, np.pi,
+                      release_z=0.008 + 0.035 + 0.03)
+    right = pick_place("right", ban, t.body_yaw(d, "banana"), grasp_period(t, "banana"), 0.035, rb, 0.0, np.pi,
                        release_z=0.008 + 0.017 + 0.03)
     L = solve_arm("left", left + home_keys("left"), q0)
     R = solve_arm("right", right + home_keys("right"), q0)
@@ -220,8 +228,8 @@ def _plan_pepper_swap(sim, q0, g0) -> list[Key]:
     pl, pr = t.body_pos(d, left_obj), t.body_pos(d, right_obj)
     lp, rp = lay["left_plate"], lay["right_plate"]
     rz = 0.008 + 0.035 + 0.025
-    lk = pick_place("left", pl, 0.0, 1e-3, 0.046, rp, None, np.pi, rz)
-    rk = pick_place("right", pr, 0.0, 1e-3, 0.046, lp, None, np.pi, rz)
+    lk = pick_place("left", pl, 0.0, grasp_period(t, left_obj), 0.046, rp, None, np.pi, rz)
+    rk = pick_place("right", pr, 0.0, grasp_period(t, right_obj), 0.046, lp, None, np.pi, rz)
     park_l, park_r = np.array([-0.17, 0.36, CARRY_Z]), np.array([-0.17, -0.36, CARRY_Z])
     # phase 1 (parallel): both arms pick and carry to their parking spots
     ln = [k for k in lk[:4]] + [ArmKey(park_l, natural_yaw("left", park_l), CLOSED)]
@@ -250,7 +258,7 @@ def _plan_shelf(sim, q0, g0) -> list[Key]:
     for side, c in (("left", lc), ("right", rc)):
         p = t.body_pos(d, f"{c}_block")
         # close along y (sideways) so the open pads do not reach towards the shelf in front of the blocks
-        plans[side] = pick_place(side, p, t.body_yaw(d, f"{c}_block"), np.pi / 2, 0.035,
+        plans[side] = pick_place(side, p, t.body_yaw(d, f"{c}_block"), grasp_period(t, f"{c}_block"), 0.035,
                                  lay["cells"][c], None, np.pi / 2, release, carry_z=carry, grasp_ref_yaw=np.pi / 2)
     pl, pr = t.body_pos(d, f"{lc}_block"), t.body_pos(d, f"{rc}_block")
     if pl[1] > pr[1] - 0.02:  # no crossing: both arms work at once

@@ -215,7 +215,7 @@ class PepperBanana(Task):
                 "banana": lambda d: self.in_box(d, "banana", "right_box")}
 
     def yaw_symmetry(self, name: str) -> int:
-        return 2 if name == "banana" else 0  # the grasp follows the banana's yaw modulo pi (scripted.py)
+        return 2 if name == "banana" else 0  # the grasp follows the banana's yaw modulo pi
 
     def in_box(self, data, obj: str, box: str) -> bool:
         p = data.body(obj).xpos
