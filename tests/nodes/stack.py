@@ -78,10 +78,6 @@ class Recorder:
         self.joint_states.append((time.monotonic(), np.asarray(msg.position)))
         self.joint_state_stamps.append(seconds_from_stamp(msg.header.stamp))
 
-    def ticks_between(self, start_stamp: float, end_stamp: float) -> int:
-        """Executor ticks (by their own stamps) strictly inside (start, end)."""
-        return sum(1 for _, m in self.states if start_stamp < seconds_from_stamp(m.header.stamp) < end_stamp)
-
     def _on_command(self, msg: JointState) -> None:
         q = np.asarray(msg.position, dtype=np.float64)
         if q.shape != (16,) or not np.all(np.isfinite(q)):

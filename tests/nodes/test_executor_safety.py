@@ -15,6 +15,7 @@ from wayvla_ros.convert import seconds_from_stamp
 
 TIMEOUT_S = 1.0
 STALE_S = 0.1
+DELIVERY_S = 0.3  # allowance for a DDS delivery delayed by a loaded machine
 
 
 def _first(rec: Recorder, since: float, pred) -> tuple[float, object] | None:
@@ -70,10 +71,12 @@ def test_killed_planner_stopped_joint_states_and_disable_hold_and_recover(tmp_pa
             last_js = max(rec.joint_state_stamps)  # the last joint state sent (sender clock = executor clock)
             hold = _first(rec, t_stop, lambda m: m.phase == "holding" and m.hold_reason == "stale_joint_states")
             assert hold is not None
-            # within 2 ticks of the state becoming older than stale_joint_state_s (the DDS delay of the last
-            # joint state counts against the executor: it is measured from the sender's stamp)
+            # the executor ages a joint state from its receipt (robust to clock skew between hosts), so the hold
+            # comes stale_joint_state_s + at most 2 ticks after the last state *arrived*; that arrival is unseen
+            # here and a loaded 2-core machine delays deliveries by up to a few hundred ms, which the bound allows
+            # (the exact 2-tick bound on a fake clock: test_executor_controller.py)
             hold_stamp = seconds_from_stamp(hold[1].header.stamp)
-            assert rec.ticks_between(last_js + STALE_S, hold_stamp) <= 2, hold_stamp - last_js
+            assert hold_stamp - last_js <= STALE_S + 2 / 30 + DELIVERY_S, hold_stamp - last_js
             c = np.array([q for t, q in rec.commands if t >= hold[0] + 0.5])
             assert len(c) > 10 and np.ptp(c, axis=0).max() < 1e-9
             call_set_bool(rec, "/fake_sim/publish", True)

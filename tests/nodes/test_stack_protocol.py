@@ -24,6 +24,11 @@ TRAJECTORY = {"overlap": "/position_joint_trajectory_controller/joint_trajectory
               "wait": "/{arm}/position_joint_trajectory_controller/joint_trajectory"}
 
 
+def _enough_plans(rec: Recorder, t0: float) -> bool:
+    started = {m.request_id for _, m in rec.states if m.phase == "moving"}
+    return sum(1 for t, _ in rec.plans if t >= t0) >= 2 and len(started) >= 3 and rec.states[-1][0] - t0 >= 8.0
+
+
 @pytest.mark.integration
 @pytest.mark.parametrize("mode", ["wait", "overlap"])
 def test_plans_flow_commands_stream_and_phases_follow_the_protocol(tmp_path: Path, mode: str) -> None:
@@ -43,6 +48,9 @@ def test_plans_flow_commands_stream_and_phases_follow_the_protocol(tmp_path: Pat
             assert rec.wait_for(lambda: "moving" in rec.phases(), timeout=90), logs()
             t0 = rec.states[-1][0]
             rec.spin(8.0)
+            # a loaded 2-core machine can stall the planner for seconds: the window grows (up to 30 s more) until
+            # it holds what the protocol checks below need (two answered plans, three plans started), no longer
+            rec.wait_for(lambda: _enough_plans(rec, t0), timeout=30.0)
         finally:
             stop_all(procs)
     assert not rec.violations, rec.violations[:3]
