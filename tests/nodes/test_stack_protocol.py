@@ -18,7 +18,8 @@ from tests.ros_helpers import ros_test_node
 from wayvla_ros.convert import seconds_from_stamp
 from wayvla_ros.qos import RELIABLE
 
-SIM = ["image_size:=64", "camera_rate_hz:=10.0"]
+# the cameras the tiny model reads, no more: a third rendered camera is load the 2-core CI machine does not need
+SIM = ["image_size:=64", "camera_rate_hz:=10.0", "cameras:=[external,left_wrist]"]
 # overlap run: one controller for all 14 arm joints; wait run: one controller per arm ('{arm}' in the topic)
 TRAJECTORY = {"overlap": "/position_joint_trajectory_controller/joint_trajectory",
               "wait": "/{arm}/position_joint_trajectory_controller/joint_trajectory"}
@@ -55,10 +56,16 @@ def test_plans_flow_commands_stream_and_phases_follow_the_protocol(tmp_path: Pat
             stop_all(procs)
     assert not rec.violations, rec.violations[:3]
     window = [(t, m) for t, m in rec.states if t >= t0]
-    # 30 Hz: the executor's ticks (its own stamps) are one period apart (median: robust to the stalls a loaded
-    # 2-core machine gives every process), and each tick sends one command
-    period = np.median(np.diff([seconds_from_stamp(m.header.stamp) for _, m in window]))
-    assert abs(period - 1 / 30) < 0.002, period
+    # 30 Hz: the executor's ticks (its own stamps) are one period apart, and its own counter says it ticked at
+    # that rate. Intervals over 1.5 periods are a state this subscriber lost or a tick a loaded 2-core machine
+    # starved (rcl timers skip a missed tick rather than drift): they leave the median out and show in the rate.
+    stamps = np.array([seconds_from_stamp(m.header.stamp) for _, m in window])
+    gaps = np.diff(stamps)
+    period = np.median(gaps[gaps < 1.5 / 30])
+    sent = [m.commands_sent for _, m in window]
+    rate = (sent[-1] - sent[0]) / (stamps[-1] - stamps[0])
+    why = f"period {period:.4f} s, rate {rate:.1f} Hz, gap percentiles {np.percentile(gaps, [5, 50, 95]).round(4)}"
+    assert abs(period - 1 / 30) < 0.002 and rate > 0.8 * 30, why
     n_cmds = sum(1 for t, _ in rec.commands if t >= t0)
     assert abs(n_cmds - len(window)) <= 0.05 * len(window) + 2, (n_cmds, len(window))
     # plans answer requests: every plan carries an id that was requested, decoded by block_ar in <= 8 passes,
