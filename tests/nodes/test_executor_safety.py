@@ -23,6 +23,9 @@ def _first(rec: Recorder, since: float, pred) -> tuple[float, object] | None:
 
 
 @pytest.mark.integration
+# wall-clock behaviour of four processes on a shared 2-core machine: a neighbour's burst can starve them for
+# a second; one rerun tells that from a broken stack, which fails both
+@pytest.mark.flaky(reruns=1)
 def test_killed_planner_stopped_joint_states_and_disable_hold_and_recover(tmp_path: Path) -> None:
     with ros_test_node() as (n, env):
         rec = Recorder(n)

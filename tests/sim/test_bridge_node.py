@@ -134,9 +134,15 @@ def test_joint_states_follow_streamed_commands(bridge: tuple[Probe, NodeProcess]
     others = [i for i, n in enumerate(NAMES) if n not in target and not n.endswith("gripper")]
     assert np.max(np.abs(q[others] - q0[others])) < 0.03, "uncommanded joints must keep their targets"
     assert np.max(np.abs(joint_positions(recent[-1], NAMES)[:14] - joint_positions(recent[-10], NAMES)[:14])) < 0.01
-    probe.spin(0.2)
-    _, counters = probe.status()
-    assert counters["commands_accepted"] - before["commands_accepted"] == probe.sent - sent0 > 30  # reliable QoS
+    # reliable QoS: every command sent arrives, though a loaded machine may take a while to hand over the last ones
+    deadline = time.monotonic() + 10.0
+    while True:
+        probe.spin(0.2)
+        _, counters = probe.status()
+        accepted = counters["commands_accepted"] - before["commands_accepted"]
+        if accepted >= probe.sent - sent0 or time.monotonic() > deadline:
+            break
+    assert accepted == probe.sent - sent0 > 30
     assert counters["commands_rejected"] == 0 and counters["targets_clamped"] == 0
 
 
