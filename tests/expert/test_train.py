@@ -129,8 +129,10 @@ def test_object_loss_counts_the_yaw_only_where_it_decides_the_grasp() -> None:
                             [0.01, 0.0, -1.0, 0.0],  # on the spot, the yaw a half symmetry turn away: (2, 0) -> 4
                             [5.0, 5.0, 0.0, 1.0]]])  # not valid at all: ignored
     valid = torch.tensor([[[True, False], [True, True], [False, False]]])
-    loss = model.object_loss(h, None, {"objects": labels, "objects_valid": valid}, head)
+    log: dict = {}
+    loss = model.object_loss(h, None, {"objects": labels, "objects_valid": valid}, head, log=log, name="obj_vision")
     assert float(loss) == pytest.approx((0.04 + 0.0) / 2 + 0.5 * 4.0, rel=1e-5)
+    assert float(log["obj_vision_yaw"]) == pytest.approx(4.0, rel=1e-5)  # logged unweighted, under its read-out
     model.object_yaw_weight = 0.0  # positions only: the yaw outputs do not count
     loss = model.object_loss(h, None, {"objects": labels, "objects_valid": valid}, head)
     assert float(loss) == pytest.approx(0.02, rel=1e-5)
@@ -154,8 +156,11 @@ def test_object_yaw_loss_needs_yaw_labels_and_trains(demo_root: Path, tmp_path: 
     out = tmp_path / "ck"
     assert run(data, out, "--steps", "30", "--lr", "3e-3", "--warmup", "3", "--object-weight", "1",
                "--object-yaw-weight", "1") == 0
-    obj = [r["obj"] for r in map(json.loads, (out / "train_log.jsonl").read_text().splitlines()) if "obj" in r]
+    log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    obj = [r["obj"] for r in log if "obj" in r]
     assert len(obj) == 30 and np.mean(obj[-5:]) < 0.5 * np.mean(obj[:5])
+    yaw = [r["obj_yaw"] for r in log if "obj_yaw" in r]  # the yaw error has its own line in the log
+    assert len(yaw) == 30 and all(0.0 <= v <= 4.0 for v in yaw) and "obj_vision_yaw" not in log[0]
 
 
 def test_interrupted_run_resumes_to_the_same_weights(demo_root: Path, tmp_path: Path, monkeypatch):

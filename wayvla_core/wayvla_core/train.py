@@ -40,6 +40,8 @@ from wayvla_core.profiles import get_profile, profile_names
 
 STATE = "train_state.pt"
 FULLY_TRAINED = ("expert.ngm.", "expert.null_", "planner.first_query")  # new parts: no pretrained weights to adapt
+# the localization read-outs' figures in the log: losses, and their yaw errors unweighted (0 exact, ~1 blind)
+OBJECT_LOG = ("obj", "obj_vision", "obj_yaw", "obj_vision_yaw")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -462,7 +464,7 @@ def train(args: argparse.Namespace) -> Path:
         sched.step()
         rec = {"step": step + 1, "loss": out["loss"].item(), "ce": out["ce"].item(), "fm": out["fm"].item(),
                "lr": sched.get_last_lr()[0], "grad_norm": float(gnorm), "time_s": time.perf_counter() - t0}
-        rec |= {k: out[k].item() for k in ("obj", "obj_vision") if k in out}
+        rec |= {k: out[k].item() for k in OBJECT_LOG if k in out}
         if world > 1:  # report the mean over ranks
             t = torch.tensor([rec["loss"], rec["ce"], rec["fm"]], device=device)
             dist.all_reduce(t)
@@ -475,7 +477,7 @@ def train(args: argparse.Namespace) -> Path:
                 if main_proc:
                     tqdm.write(f"step {step + 1}: val_ce {v['val_ce']:.4f} val_fm {v['val_fm']:.4f}")
         bar.set_postfix(ce=f"{rec['ce']:.3f}", fm=f"{rec['fm']:.3f}", lr=f"{rec['lr']:.1e}",
-                        **{k: f"{rec[k]:.3f}" for k in ("obj", "obj_vision") if k in rec})
+                        **{k: f"{rec[k]:.3f}" for k in OBJECT_LOG if k in rec})
         if (step + 1) % args.save_every == 0 or step + 1 == end:
             save(step + 1)
     if start >= end and main_proc:

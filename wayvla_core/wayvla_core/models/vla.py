@@ -91,6 +91,7 @@ class WayvlaModel(nn.Module):
         self.object_head: ObjectHeads | None = None  # training only (add_object_head); never saved
         self.object_weight = self.object_vision_weight = 0.0
         self.object_first_block = False
+        self.object_log: dict[str, torch.Tensor] = {}  # the last forward's unweighted yaw errors (training log)
         self.self_feed_prob = 0.0  # training only: share of windows fed the planner's own blocks (self_fed_inputs)
         if sigma_delta is not None:
             self.set_sigma_delta(sigma_delta)
@@ -156,11 +157,12 @@ class WayvlaModel(nn.Module):
         ce, h, hpad = self.planner.loss(x, ids, pad, decoder, input_ids=inp, return_hidden=True)
         if self.object_first_block:  # positions that see the prefix only: no teacher-forced waypoint to copy
             h, hpad = h[:, :L], hpad[:, :L]
+        log = self.object_log
         if not self.object_vision_weight:  # no second ViT pass for a read-out that does not count
-            return ce, self.object_loss(h, hpad, batch), None
+            return ce, self.object_loss(h, hpad, batch, log=log), None
         tokens = self.planner.vision(x.images[:, 0])  # [B, N, W]: the first camera's (the external one)
-        return ce, self.object_loss(h, hpad, batch), self.object_loss(tokens.flatten(1)[:, None], None, batch,
-                                                                      self.object_head.vision)
+        return ce, self.object_loss(h, hpad, batch, log=log), self.object_loss(
+            tokens.flatten(1)[:, None], None, batch, self.object_head.vision, log=log, name="obj_vision")
 
     def self_fed_inputs(self, x: PrefixInputs, inp: torch.Tensor, n_blocks: int, decoder: str) -> torch.Tensor:
         """Scheduled sampling (training only): with probability ``self_feed_prob`` a window's teacher-forced
@@ -193,10 +195,11 @@ class WayvlaModel(nn.Module):
         self.object_first_block = bool(first_block)
 
     def object_loss(self, h: torch.Tensor, hpad: torch.Tensor | None, batch: dict,
-                    head: nn.Linear | None = None) -> torch.Tensor:
+                    head: nn.Linear | None = None, log: dict | None = None, name: str = "obj") -> torch.Tensor:
         """MSE of the positions in decimetres over the valid objects of the windows that have them, at every
         unpadded position of h [B, T, D] (read out by ``head``, default the plan positions' one), plus
-        ``object_yaw_weight`` x the squared error of (cos n*yaw, sin n*yaw) over the objects whose yaw counts."""
+        ``object_yaw_weight`` x the squared error of (cos n*yaw, sin n*yaw) over the objects whose yaw counts
+        (unweighted, into ``log[name + "_yaw"]``: 0 = exact, ~1 = a read-out blind to the yaw)."""
         labels = batch["objects"].to(self.device).float()  # [B, K, 4]: x, y (m), cos, sin
         valid = batch["objects_valid"].to(self.device)  # [B, K, 2]: position, yaw
         pred = (head if head is not None else self.object_head.plan)(h).view(*h.shape[:2], -1, 4)  # [B, T, K, 4]
@@ -207,7 +210,10 @@ class WayvlaModel(nn.Module):
             loss = loss + ((pred[..., :2] - 10.0 * labels[:, None, :, :2]) ** 2).sum(-1)[w].mean()
         w = keep[:, :, None] & valid[:, None, :, 1]
         if self.object_yaw_weight and bool(w.any()):
-            loss = loss + self.object_yaw_weight * ((pred[..., 2:] - labels[:, None, :, 2:]) ** 2).sum(-1)[w].mean()
+            yaw = ((pred[..., 2:] - labels[:, None, :, 2:]) ** 2).sum(-1)[w].mean()
+            loss = loss + self.object_yaw_weight * yaw
+            if log is not None:
+                log[f"{name}_yaw"] = yaw.detach()
         return loss
 
     def expert_inputs(self, batch: dict) -> dict[str, torch.Tensor]:
@@ -238,6 +244,7 @@ class WayvlaModel(nn.Module):
     def forward(self, planner_batch: dict | None, expert_batch: dict | None, decoder: str = "block_ar") -> dict:
         """The joint loss: {'loss', 'ce', 'fm'} (a missing batch contributes 0)."""
         zero = torch.zeros((), device=self.device)
+        self.object_log = {}
         ce, obj, obj_vision = (self.planner_terms(planner_batch, decoder) if planner_batch is not None
                                else (zero, None, None))
         obj = zero if obj is None else obj
@@ -249,6 +256,7 @@ class WayvlaModel(nn.Module):
             out["obj"] = obj.detach()
             if self.object_vision_weight:
                 out["obj_vision"] = obj_vision.detach()
+            out.update(self.object_log)  # the yaw errors, when there are yaws to read
         return out
 
     # --- inference -----------------------------------------------------------------------------------------
