@@ -99,10 +99,10 @@ def test_object_loss_needs_labels_trains_and_is_not_saved(demo_root: Path, tmp_p
     seen: list[int] = []
     real = WayvlaModel.object_loss
 
-    def spy(self, h, hpad, batch, head=None):
+    def spy(self, h, hpad, batch, head=None, **kw):
         if head is None:
             seen.append(h.shape[1])
-        return real(self, h, hpad, batch, head)
+        return real(self, h, hpad, batch, head, **kw)
 
     monkeypatch.setattr(WayvlaModel, "object_loss", spy)
     assert run(data, tmp_path / "ck_all", "--steps", "2", "--object-weight", "1.0") == 0
@@ -319,3 +319,26 @@ def test_self_feed_trains_on_the_planners_own_blocks(demo_root: Path, tmp_path: 
     assert val_calls and all(inp is None or torch.equal(inp, t) for t, inp in val_calls)  # validation: teacher-forced
     with pytest.raises(SystemExit):
         train_mod.parse_args([*FAST, "--data", str(demo_root), "--out", "unused", "--self-feed-prob", "1.5"])
+
+
+def test_object_frames_feed_the_image_read_out_with_pre_grasp_frames(demo_root: Path, tmp_path: Path) -> None:
+    """--object-frames N: N extra labelled frames per step (steps before the first grasp) through the image-token
+    read-out, logged as obj_frames (and its yaw error); it trains, and needs the image-token read-out."""
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(demo_root, data, ignore=shutil.ignore_patterns(".wayvla_cache"))
+    for k, ep in enumerate(sorted(p for p in data.iterdir() if (p / "episode.json").exists())):
+        (ep / "objects.json").write_text(json.dumps({"initial_positions_m": {"a": [0.1 * k, -0.1, 0.02]},
+                                                     "initial_yaw_rad": {"a": 0.7 * k}, "yaw_symmetry": {"a": 2}}))
+    with pytest.raises(SystemExit):  # without the image-token read-out the frames would feed nothing
+        train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--object-weight", "1",
+                              "--object-frames", "8"])
+    out = tmp_path / "ck"
+    assert run(data, out, "--steps", "30", "--lr", "3e-3", "--warmup", "3", "--object-vision-weight", "1",
+               "--object-yaw-weight", "1", "--object-frames", "8") == 0
+    log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    frames = [r["obj_frames"] for r in log if "obj_frames" in r]
+    assert len(frames) == 30 and np.mean(frames[-5:]) < 0.5 * np.mean(frames[:5])
+    assert all("obj_frames_yaw" in r for r in log if "obj_frames" in r)
+    assert not any(k.startswith("object_head.") for k in load_checkpoint(out).state_dict())

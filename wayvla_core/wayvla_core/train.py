@@ -41,7 +41,7 @@ from wayvla_core.profiles import get_profile, profile_names
 STATE = "train_state.pt"
 FULLY_TRAINED = ("expert.ngm.", "expert.null_", "planner.first_query")  # new parts: no pretrained weights to adapt
 # the localization read-outs' figures in the log: losses, and their yaw errors unweighted (0 exact, ~1 blind)
-OBJECT_LOG = ("obj", "obj_vision", "obj_yaw", "obj_vision_yaw")
+OBJECT_LOG = ("obj", "obj_vision", "obj_frames", "obj_yaw", "obj_vision_yaw", "obj_frames_yaw")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -103,6 +103,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--self-feed-prob", type=float, default=0.0,
                     help="share of planner windows whose teacher-forced blocks are the planner's own greedy decoding "
                          "of the same prefix (scheduled sampling; targets stay the demonstration's); 0 = off")
+    ap.add_argument("--object-frames", type=int, default=0,
+                    help="extra frames per step for the image-token read-out (--object-vision-weight): any step "
+                         "before an episode's first grasp, the first camera only, one small ViT pass each; the "
+                         "yaws need far more labelled images than a planner batch's pre-grasp windows; 0 = off")
     ap.add_argument("--object-first-block", action="store_true",
                     help="the plan-position localization loss on the first plan block only (its positions see the "
                          "prefix, no teacher-forced waypoint that gives the objects away)")
@@ -122,6 +126,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if a.object_yaw_weight < 0 or (a.object_yaw_weight and not (a.object_weight or a.object_vision_weight)):
         ap.error("--object-yaw-weight must be >= 0 and is a part of the localization losses: it needs "
                  "--object-weight or --object-vision-weight > 0")
+    if a.object_frames < 0 or (a.object_frames and a.object_vision_weight == 0):
+        ap.error("--object-frames must be >= 0 and feeds the image-token read-out: it needs --object-vision-weight > 0")
     if a.object_first_block and a.object_weight == 0:
         ap.error("--object-first-block moves the plan-position localization loss: it needs --object-weight > 0")
     if not 0.0 <= a.self_feed_prob <= 1.0:
@@ -238,6 +244,21 @@ class Data:
         self.first_windows = [j for j, i in enumerate(self.train["planner"].indices) if self.planner.index[i][1] == 0]
         self.val = {"planner": split(self.planner, True), "expert": split(self.expert, True)}
         self.episode_names = [e.episode.name for e in eps]
+        # (episode, step) of every training step before the first grasp, where the objects are where objects.json
+        # says: the pool of --object-frames
+        self.label_frames = [(k, s) for k in train_eps if self.planner.object_labels[k][1].any()
+                             for s in range(self.planner.first_grasp[k])]
+
+    def object_frames(self, n: int, seed: int, step: int, rank: int) -> dict:
+        """``n`` labelled frames for ``step`` (seeded per step and rank: a resumed run draws the same)."""
+        import torch
+
+        pick = np.random.default_rng((seed, 7, step, rank)).integers(0, len(self.label_frames), n)
+        ks = [self.label_frames[j] for j in pick]
+        eps, labels = self.planner.episodes, self.planner.object_labels
+        return {"images": torch.from_numpy(np.stack([eps[k].images_at(s)[0] for k, s in ks])),
+                "objects": torch.from_numpy(np.stack([labels[k][0] for k, _ in ks])),
+                "objects_valid": torch.from_numpy(np.stack([labels[k][1] for k, _ in ks]))}
 
 
 def batch_indices(n: int, batch: int, step: int, seed: int, rank: int, world: int) -> list[int]:
@@ -383,6 +404,9 @@ def train(args: argparse.Namespace) -> Path:
         if not any(v.any() for _, v in data.planner.object_labels):
             raise ValueError(f"--object-weight / --object-vision-weight: no episode under {args.data} has an "
                              f"objects.json; write them with `wayvla-sim-demos --annotate --out {args.data}`")
+        if args.object_frames and not data.label_frames:
+            raise ValueError(f"--object-frames: no training episode under {args.data} has a labelled step before "
+                             "its first grasp")
         if args.object_yaw_weight and not any(v[:, 1].any() for _, v in data.planner.object_labels):
             raise ValueError(f"--object-yaw-weight: no episode under {args.data} has an object yaw that counts "
                              f"(objects.json without yaws?); rewrite them with "
@@ -454,6 +478,8 @@ def train(args: argparse.Namespace) -> Path:
     for step in bar:
         data.planner.set_epoch(step)  # reseeds the ±1 observation shifts
         bp = collate_subset(data.train["planner"], planner_batch(data, args, step, rank, world))
+        if args.object_frames:
+            bp["object_frames"] = data.object_frames(max(1, args.object_frames // world), args.seed, step, rank)
         be = collate_subset(data.train["expert"], batch_indices(len(data.train["expert"]), args.batch_expert,
                                                                 step, args.seed + 1, rank, world))
         out = net(bp, be, args.decoder)

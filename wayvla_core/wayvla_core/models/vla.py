@@ -216,6 +216,15 @@ class WayvlaModel(nn.Module):
                 log[f"{name}_yaw"] = yaw.detach()
         return loss
 
+    def object_frames_loss(self, frames: dict) -> torch.Tensor:
+        """The image-token read-out on extra labelled frames ({"images": uint8 [B, H, W, 3] of the first camera,
+        "objects", "objects_valid"}): a yaw is a few pixels, and the few pre-grasp windows of a planner batch
+        leave it unlearned; these frames cost one small ViT pass each (training only)."""
+        x = frames["images"].to(self.device).permute(0, 3, 1, 2).float().div(127.5).sub(1.0)  # [B, 3, H, W]
+        tokens = self.planner.vision(x)  # [B, N, W]
+        return self.object_loss(tokens.flatten(1)[:, None], None, frames, self.object_head.vision,
+                                log=self.object_log, name="obj_frames")
+
     def expert_inputs(self, batch: dict) -> dict[str, torch.Tensor]:
         """Robot units -> the expert's normalized state, goal, gripper command and duration."""
         dev, n = self.device, self.profile.n_config
@@ -251,11 +260,17 @@ class WayvlaModel(nn.Module):
         obj_vision = zero if obj_vision is None else obj_vision
         fm = self.expert_loss(expert_batch) if expert_batch is not None else zero
         loss = ce + self.fm_weight * fm + self.object_weight * obj + self.object_vision_weight * obj_vision
+        frames = planner_batch.get("object_frames") if planner_batch is not None else None
+        if frames is not None and self.object_head is not None:
+            obj_frames = self.object_frames_loss(frames)
+            loss = loss + self.object_vision_weight * obj_frames
         out = {"loss": loss, "ce": ce.detach(), "fm": fm.detach()}
         if self.object_head is not None:
             out["obj"] = obj.detach()
             if self.object_vision_weight:
                 out["obj_vision"] = obj_vision.detach()
+            if frames is not None:
+                out["obj_frames"] = obj_frames.detach()
             out.update(self.object_log)  # the yaw errors, when there are yaws to read
         return out
 
