@@ -331,12 +331,17 @@ def test_object_frames_feed_the_image_read_out_with_pre_grasp_frames(demo_root: 
     for k, ep in enumerate(sorted(p for p in data.iterdir() if (p / "episode.json").exists())):
         (ep / "objects.json").write_text(json.dumps({"initial_positions_m": {"a": [0.1 * k, -0.1, 0.02]},
                                                      "initial_yaw_rad": {"a": 0.7 * k}, "yaw_symmetry": {"a": 2}}))
+    with pytest.raises(SystemExit):  # names pick the yaws to learn: without a yaw loss they would pick nothing
+        train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--object-weight", "1",
+                              "--object-yaw-names", "a"])
+    assert run(data, tmp_path / "none", "--steps", "1", "--object-vision-weight", "1", "--object-yaw-weight", "1",
+               "--object-yaw-names", "b") == 2  # no object is called b: no yaw would count, refused
     with pytest.raises(SystemExit):  # without the image-token read-out the frames would feed nothing
         train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--object-weight", "1",
                               "--object-frames", "8"])
     out = tmp_path / "ck"
     assert run(data, out, "--steps", "30", "--lr", "3e-3", "--warmup", "3", "--object-vision-weight", "1",
-               "--object-yaw-weight", "1", "--object-frames", "8") == 0
+               "--object-yaw-weight", "1", "--object-yaw-names", "a", "--object-frames", "8") == 0
     log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
     frames = [r["obj_frames"] for r in log if "obj_frames" in r]
     assert len(frames) == 30 and np.mean(frames[-5:]) < 0.5 * np.mean(frames[:5])

@@ -137,6 +137,9 @@ def test_objects_json_holds_the_targets_initial_positions_and_annotate_backfills
     labels, valid = load_object_labels(copy)
     assert valid.tolist() == [[True, False], [True, True]] + [[False, False]] * (MAX_OBJECTS - 2)
     assert np.allclose(labels[1, 2:], [np.cos(2 * banana_yaw), np.sin(2 * banana_yaw)], atol=1e-6)
+    # the yaws to learn can be picked by name (wayvla-train --object-yaw-names): another name's yaw does not count
+    assert load_object_labels(copy, ("banana",))[1][1].tolist() == [True, True]
+    assert load_object_labels(copy, ("red_block",))[1][1].tolist() == [True, False]
     ds = DemoDataset(copy.parent, image_size=8, progress=False)
     first_grasp = ds.first_grasp[0]
     for j in range(len(ds)):

@@ -103,6 +103,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--self-feed-prob", type=float, default=0.0,
                     help="share of planner windows whose teacher-forced blocks are the planner's own greedy decoding "
                          "of the same prefix (scheduled sampling; targets stay the demonstration's); 0 = off")
+    ap.add_argument("--object-yaw-names", nargs="+", default=None, metavar="NAME",
+                    help="the objects whose yaw the read-outs learn (default: every one with a yaw symmetry); "
+                         "e.g. banana: the blocks' yaws are not readable at 56 px and share its read-out slot")
     ap.add_argument("--object-frames", type=int, default=0,
                     help="extra frames per step for the image-token read-out (--object-vision-weight): any step "
                          "before an episode's first grasp, the first camera only, one small ViT pass each; the "
@@ -126,6 +129,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if a.object_yaw_weight < 0 or (a.object_yaw_weight and not (a.object_weight or a.object_vision_weight)):
         ap.error("--object-yaw-weight must be >= 0 and is a part of the localization losses: it needs "
                  "--object-weight or --object-vision-weight > 0")
+    if a.object_yaw_names and not a.object_yaw_weight:
+        ap.error("--object-yaw-names picks the yaws of --object-yaw-weight: it needs --object-yaw-weight > 0")
     if a.object_frames < 0 or (a.object_frames and a.object_vision_weight == 0):
         ap.error("--object-frames must be >= 0 and feeds the image-token read-out: it needs --object-vision-weight > 0")
     if a.object_first_block and a.object_weight == 0:
@@ -214,7 +219,8 @@ class Data:
 
         kw = dict(profile=args.profile, image_size=cfg.image_size, cameras=cfg.cameras,
                   vocab_size=cfg.backbone.vocab_size, seed=args.seed, progress=show)
-        self.planner = DemoDataset(args.data, kind="planner", shift_prob=args.shift_prob,
+        yaw_names = tuple(args.object_yaw_names) if args.object_yaw_names else None
+        self.planner = DemoDataset(args.data, kind="planner", shift_prob=args.shift_prob, object_yaw_names=yaw_names,
                                    state_noise_prob=args.state_noise_prob, state_noise_bins=args.state_noise_bins,
                                    plan_noise_prob=args.plan_noise_prob, plan_noise_bins=args.plan_noise_bins, **kw)
         if tuple(self.planner.camera_names) != tuple(cfg.cameras):
@@ -409,7 +415,8 @@ def train(args: argparse.Namespace) -> Path:
                              "its first grasp")
         if args.object_yaw_weight and not any(v[:, 1].any() for _, v in data.planner.object_labels):
             raise ValueError(f"--object-yaw-weight: no episode under {args.data} has an object yaw that counts "
-                             f"(objects.json without yaws?); rewrite them with "
+                             f"(objects.json without yaws, or no object named {args.object_yaw_names}?); "
+                             f"rewrite them with "
                              f"`wayvla-sim-demos --annotate --out {args.data}`")
         model.add_object_head(MAX_OBJECTS, args.object_weight, args.object_vision_weight, args.object_first_block,
                               args.object_yaw_weight)

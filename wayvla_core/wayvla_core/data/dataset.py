@@ -57,11 +57,11 @@ def first_grasp_step(ep: Episode) -> int:
     return int(np.argmax(closed)) if closed.any() else ep.n_steps
 
 
-def load_object_labels(bag: Path) -> tuple[np.ndarray, np.ndarray]:
+def load_object_labels(bag: Path, yaw_names: tuple[str, ...] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """An episode's target objects in the task's order, from its objects.json: (MAX_OBJECTS, 4) labels
     [x, y (m), cos n*yaw, sin n*yaw] (n: the object's yaw symmetry, the yaw modulo the turns that look alike to
-    the gripper) and (MAX_OBJECTS, 2) validity [position, yaw] (none without the file; no yaw where n is 0 or
-    the file predates yaws)."""
+    the gripper) and (MAX_OBJECTS, 2) validity [position, yaw] (none without the file; no yaw where n is 0, the
+    file predates yaws, or the object is not among ``yaw_names`` when that is given)."""
     labels, valid = np.zeros((MAX_OBJECTS, 4), np.float32), np.zeros((MAX_OBJECTS, 2), bool)
     f = bag / OBJECTS_FILE
     if f.exists():
@@ -71,7 +71,7 @@ def load_object_labels(bag: Path) -> tuple[np.ndarray, np.ndarray]:
             for i, (name, v) in enumerate(list(d["initial_positions_m"].items())[:MAX_OBJECTS]):
                 labels[i, :2], valid[i, 0] = np.asarray(v, np.float32)[:2], True
                 n = int(sym.get(name, 0))
-                if n > 0 and name in yaws:
+                if n > 0 and name in yaws and (yaw_names is None or name in yaw_names):
                     labels[i, 2:] = np.cos(n * float(yaws[name])), np.sin(n * float(yaws[name]))
                     valid[i, 1] = True
         except (ValueError, KeyError, TypeError, IndexError, AttributeError) as e:
@@ -183,6 +183,7 @@ class DemoDataset(Dataset):
         seed: int = 0,
         eta: float | None = None,
         progress: bool = True,
+        object_yaw_names: tuple[str, ...] | None = None,
     ):
         if kind not in KINDS:
             raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
@@ -213,7 +214,7 @@ class DemoDataset(Dataset):
         self.camera_names = cams.pop()
         self.frames = [episode_waypoint_frames(e.episode, self.profile, eta) for e in self.episodes]
         # object labels hold until the first grasp (the objects have not moved yet)
-        self.object_labels = [load_object_labels(e.bag) for e in self.episodes]
+        self.object_labels = [load_object_labels(e.bag, object_yaw_names) for e in self.episodes]
         self.first_grasp = [first_grasp_step(e.episode) for e in self.episodes]
         self.index = [(k, i) for k, f in enumerate(self.frames) for i in range(len(f))]
         # Quantile stats over the whole action vector (the expert normalizes actions with them); the tokenizer
