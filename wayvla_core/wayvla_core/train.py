@@ -100,12 +100,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help="weight, within both localization losses, of the yaws that decide a grasp (cos/sin of n x "
                          "yaw, n the object's symmetry; needs objects.json with yaws, wayvla-sim-demos --annotate); "
                          "0 = positions only")
-    ap.add_argument("--self-feed-prob", type=float, default=0.0,
-                    help="share of planner windows whose teacher-forced blocks are the planner's own greedy decoding "
-                         "of the same prefix (scheduled sampling; targets stay the demonstration's); 0 = off")
     ap.add_argument("--object-yaw-names", nargs="+", default=None, metavar="NAME",
                     help="the objects whose yaw the read-outs learn (default: every one with a yaw symmetry); "
                          "e.g. banana: the blocks' yaws are not readable at 56 px and share its read-out slot")
+    ap.add_argument("--self-feed-prob", type=float, default=0.0,
+                    help="share of planner windows whose teacher-forced blocks are the planner's own greedy decoding "
+                         "of the same prefix (scheduled sampling; targets stay the demonstration's); 0 = off")
     ap.add_argument("--object-frames", type=int, default=0,
                     help="extra frames per step for the image-token read-out (--object-vision-weight): any step "
                          "before an episode's first grasp, the first camera only, one small ViT pass each; the "

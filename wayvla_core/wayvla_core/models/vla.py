@@ -115,16 +115,20 @@ class WayvlaModel(nn.Module):
         return self.expert.action_out.weight.device
 
     # --- batches (collated DemoDataset dicts, robot units) -> model inputs ---------------------------------
+    def image_tensor(self, imgs: torch.Tensor) -> torch.Tensor:
+        """uint8 [N, H, W, 3] -> the vision encoder's input [N, 3, S, S] in [-1, 1] on the model's device."""
+        size = self.cfg.image_size
+        if tuple(imgs.shape[1:3]) == (size, size):
+            return imgs.to(self.device).permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
+        return torch.stack([preprocess_image(c.cpu().numpy(), size) for c in imgs]).to(self.device)
+
     def prefix_inputs(self, batch: dict) -> PrefixInputs:
         """images [B, n_cam, H, W, 3] uint8 in the config's camera order, instruction list, state_ids [B, L]."""
-        dev, size = self.device, self.cfg.image_size
+        dev = self.device
         imgs = batch["images"]
         if imgs.shape[1] != len(self.cfg.cameras):
             raise ValueError(f"batch has {imgs.shape[1]} cameras; the model is fed by {list(self.cfg.cameras)}")
-        if tuple(imgs.shape[2:4]) == (size, size):
-            x = imgs.to(dev).permute(0, 1, 4, 2, 3).float().div(127.5).sub(1.0)
-        else:
-            x = torch.stack([torch.stack([preprocess_image(c.cpu().numpy(), size) for c in s]) for s in imgs]).to(dev)
+        x = self.image_tensor(imgs.flatten(0, 1)).unflatten(0, imgs.shape[:2])
         text = [self.planner.text_tokenizer.encode(t) for t in batch["instruction"]]
         return PrefixInputs(
             images=x,
@@ -220,8 +224,7 @@ class WayvlaModel(nn.Module):
         """The image-token read-out on extra labelled frames ({"images": uint8 [B, H, W, 3] of the first camera,
         "objects", "objects_valid"}): a yaw is a few pixels, and the few pre-grasp windows of a planner batch
         leave it unlearned; these frames cost one small ViT pass each (training only)."""
-        x = frames["images"].to(self.device).permute(0, 3, 1, 2).float().div(127.5).sub(1.0)  # [B, 3, H, W]
-        tokens = self.planner.vision(x)  # [B, N, W]
+        tokens = self.planner.vision(self.image_tensor(frames["images"]))  # [B, N, W]
         return self.object_loss(tokens.flatten(1)[:, None], None, frames, self.object_head.vision,
                                 log=self.object_log, name="obj_frames")
 
