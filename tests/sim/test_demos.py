@@ -147,3 +147,49 @@ def test_objects_json_holds_the_targets_initial_positions_and_annotate_backfills
         assert ex["objects_valid"][:2, 0].tolist() == [ex["step"] < first_grasp] * 2
         assert np.allclose(ex["objects"][:2, :2], [written["pepper"][:2], written["banana"][:2]], atol=1e-6)
     assert 0 < first_grasp < ds.episodes[0].episode.n_steps
+
+
+def test_takeover_demo_records_the_expert_from_where_the_policy_left_the_arms(tmp_path: Path) -> None:
+    """`wayvla-sim-demos --takeover`: the policy runs first (here the oracle plans, interpolated, a policy that
+    reaches a mid-approach state without closing a gripper), then the scripted expert is recorded from that state
+    on: the bag starts there, not at the reset pose, the expert finishes the task from it, and episode.json says
+    which policy ran and for how long."""
+    from wayvla_core.data.episode import load_episode
+    from wayvla_sim_bridge.evaluate import EpisodeRunner, EvalConfig, load_policy
+    from wayvla_sim_bridge.sim import DualArmSim
+
+    planner, executor, _ = load_policy("random-tiny")
+    cfg = EvalConfig(image_size=48, planner="scripted", executor="interpolate")
+    runner = EpisodeRunner(planner, executor, cfg, sim_cameras=CAMERAS)
+    rec, res = demos.record_takeover_episode(runner, "random-tiny", "pepper_banana", 3, 40, tmp_path, camera_hz=5)
+    assert res["handed_over"] and res["steps"] == 40 and not res["success"]
+    assert rec is not None and rec.success and rec.takeover == {"policy": "random-tiny", "policy_steps": 40}
+    path = demos.takeover_dir(tmp_path, "pepper_banana", 3, 40)
+    assert path.name == "pepper_banana_0003_t040"
+    info = json.loads((path / "episode.json").read_text())
+    assert info["takeover"] == rec.takeover and info["steps"] == rec.steps
+    ep = load_episode(path)
+    assert ep.n_steps == rec.steps and set(ep.camera_names) == set(CAMERAS)
+    home = DualArmSim(image_size=16, cameras=())
+    home.reset("pepper_banana", 3)
+    moved = np.abs(ep.state[0, :14] - home.joint_positions()[:14]).max()
+    assert moved > 0.05, f"the takeover demo starts {moved:.3f} rad from the reset pose; it should start mid-approach"
+    # the objects' labels are those at the takeover (still where the reset put them: nothing was grasped)
+    objects = json.loads((path / "objects.json").read_text())["initial_positions_m"]
+    for name, pos in objects.items():
+        assert np.allclose(pos, home.data.body(name).xpos, atol=5e-3)
+    # --annotate cannot rebuild a takeover's layout from its seed's reset, and leaves its file alone
+    stamp = (path / "objects.json").stat().st_mtime_ns
+    assert demos.main(["--annotate", "--out", str(tmp_path)]) == 0
+    assert (path / "objects.json").stat().st_mtime_ns == stamp
+
+
+def test_takeover_cli_refuses_bad_step_ranges_and_eval_seeds(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    assert demos.main(["--task", "pepper_banana", "--episodes", "1", "--out", str(tmp_path), "--takeover",
+                       "random-tiny", "--takeover-steps", "5", "50"]) == 2
+    assert "--takeover-steps needs 10 <= LO <= HI" in capsys.readouterr().err
+    first_eval = min(TASKS["pepper_banana"].eval_seeds)
+    assert demos.main(["--task", "pepper_banana", "--episodes", "1", "--out", str(tmp_path), "--takeover",
+                       "random-tiny", "--seed-start", str(first_eval)]) == 2
+    assert "evaluation seeds" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())

@@ -70,6 +70,7 @@ class EpisodeInfo:
     instruction: str
     control_hz: float
     steps: int
+    takeover: dict | None = None  # a takeover demo: the policy that ran first and for how many control steps
 
 
 def _ns(t: float) -> int:
@@ -137,5 +138,8 @@ class EpisodeBagWriter:
 
 def write_episode_json(directory: Path | str, info: EpisodeInfo) -> Path:
     path = Path(directory) / "episode.json"
-    path.write_text(json.dumps(asdict(info), indent=2) + "\n")
+    d = asdict(info)
+    if d["takeover"] is None:  # a scripted demo from the reset: the original format
+        del d["takeover"]
+    path.write_text(json.dumps(d, indent=2) + "\n")
     return path

@@ -20,6 +20,7 @@ import argparse
 import json
 import shutil
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +52,11 @@ class RecordingSim:
         return self._sim.time - self._t0
 
     def reset(self, task: str, seed: int) -> str:
-        self.instruction = self._sim.reset(task, seed)
+        return self.begin(self._sim.reset(task, seed))
+
+    def begin(self, instruction: str) -> str:
+        """Start the recording at the sim's current state (the episode's t = 0), e.g. after a policy's takeover."""
+        self.instruction = instruction
         self.objects = object_layout(self._sim)
         self._t0 = self._sim.time
         self._joints = Schedule(1.0 / self._joint_hz)
@@ -101,6 +106,8 @@ def annotate_objects(sim: object, out: Path) -> int:
         if f.exists() and "initial_yaw_rad" in json.loads(f.read_text()):
             continue
         info = json.loads(meta.read_text())
+        if info.get("takeover"):  # its layout is the one at the takeover, not the reset's: nothing to rebuild it from
+            continue
         sim.reset(info["task"], int(info["seed"]))
         write_objects_json(meta.parent, object_layout(sim))
         n += 1
@@ -124,6 +131,88 @@ def record_episode(sim: object, task: str, seed: int, out: Path, joint_hz: float
     return info
 
 
+def takeover_steps(seed: int, lo: int, hi: int) -> int:
+    """The control steps the policy runs before the expert takes over, drawn per seed in [lo, hi]."""
+    return int(np.random.default_rng([seed, 0x7A6E]).integers(lo, hi + 1))
+
+
+def takeover_dir(out: Path, task: str, seed: int, policy_steps: int) -> Path:
+    """A takeover demo's directory: the seed's layout, and the control steps the policy ran first."""
+    return Path(out) / f"{task}_{seed:04d}_t{policy_steps:03d}"
+
+
+def record_takeover_episode(runner, policy: str, task: str, seed: int, policy_steps: int, out: Path,
+                            joint_hz: float = 100.0, camera_hz: float = 10.0, jpeg_quality: int = 90
+                            ) -> tuple[EpisodeInfo | None, dict]:
+    """DAgger's labels on the policy's own states: run ``runner`` (an ``evaluate.EpisodeRunner`` of checkpoint
+    ``policy`` whose sim renders every camera) on (task, seed) for ``policy_steps`` control steps, or fewer if it
+    closes a gripper (the expert plans its picks from open grippers), then record the scripted expert from that
+    state as an episode, `<out>/<task>_<seed:04d>_t<steps:03d>/`. Returns (its metadata, the policy's episode
+    result); no episode (None) when the policy did not hand over (it succeeded or its episode ended in an error)
+    or closed a gripper within its first 10 steps."""
+    from wayvla_sim_bridge.scripted import run_from_here
+
+    n = runner.profile.n_config
+    closes = runner.profile.gripper_closed
+
+    def until(step: int, cmd: np.ndarray) -> bool:
+        return step >= policy_steps or bool(np.any(closes(cmd[n:])))
+
+    res = runner.run(task, seed, until=until)
+    if not res["handed_over"] or res["steps"] < 10:
+        return None, res
+    sim = runner.sim
+    path = takeover_dir(out, task, seed, res["steps"])
+    cameras = tuple(c for c in CAMERAS if c in sim.cameras)
+    with EpisodeBagWriter(path, sim.joint_names, jpeg_quality) as bag:
+        rec = RecordingSim(sim, bag, joint_hz, camera_hz, cameras)
+        rec.begin(runner.instruction)
+        budget = sim.task.step_budget - res["steps"]
+        success, steps = run_from_here(rec, task, on_step=rec.record_command, budget=budget)
+    info = EpisodeInfo(task=task, seed=seed, success=bool(success), instruction=rec.instruction,
+                       control_hz=CONTROL_HZ, steps=int(steps),
+                       takeover={"policy": policy, "policy_steps": int(res["steps"])})
+    write_episode_json(path, info)
+    write_objects_json(path, rec.objects)
+    return info, res
+
+
+def record_takeovers(a: argparse.Namespace, seeds: list[int], fail: Callable[[str], int]) -> int:
+    """`--takeover`: one takeover demo per seed whose policy run hands over (its other seeds are counted, not kept)."""
+    import torch
+
+    from wayvla_sim_bridge.evaluate import EpisodeRunner, EvalConfig, load_policy
+
+    lo, hi = a.takeover_steps
+    if not 10 <= lo <= hi:
+        return fail(f"--takeover-steps needs 10 <= LO <= HI, got {lo} {hi}")
+    if a.skip_existing or a.overwrite:
+        return fail("--takeover writes new directories named by the policy's steps; --skip-existing / --overwrite "
+                    "do not apply (pick another --out)")
+    torch.set_num_threads(1)  # one process per task, side by side
+    planner, executor, info = load_policy(a.takeover)
+    runner = EpisodeRunner(planner, executor, EvalConfig(image_size=a.image_size), sim_cameras=CAMERAS)
+    a.out.mkdir(parents=True, exist_ok=True)
+    kept = 0
+    why: dict[str, int] = {}
+    bar = tqdm(seeds, desc=f"{a.task} takeovers", unit="episode")
+    for seed in bar:
+        rec, res = record_takeover_episode(runner, info.spec, a.task, seed, takeover_steps(seed, lo, hi), a.out,
+                                           a.joint_rate, a.camera_rate, a.jpeg_quality)
+        if rec is None:
+            k = "policy succeeded" if res["success"] else res["failure"] or "closed a gripper in 10 steps"
+            why[k] = why.get(k, 0) + 1
+        elif not rec.success:  # the expert could not finish from there: no label to learn from
+            shutil.rmtree(takeover_dir(a.out, task=rec.task, seed=rec.seed, policy_steps=rec.takeover["policy_steps"]))
+            why["expert failed"] = why.get("expert failed", 0) + 1
+        else:
+            kept += 1
+        bar.set_postfix(kept=kept)
+    skipped = ", ".join(f"{v} {k}" for k, v in sorted(why.items())) or "none"
+    print(f"{a.task}: {kept} takeover demos from {a.takeover}, not kept: {skipped}; bags in {a.out}")
+    return 0
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="wayvla-sim-demos", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -139,6 +228,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--camera-rate", type=float, default=10.0, help="images per simulated second, per camera")
     ap.add_argument("--joint-rate", type=float, default=100.0, help="joint states per simulated second")
     ap.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality, 1..100")
+    ap.add_argument("--takeover", metavar="CHECKPOINT", default=None,
+                    help="takeover demos (DAgger): each episode first runs this checkpoint's policy (in-process, as "
+                         "wayvla-eval) for --takeover-steps, then records the scripted expert from where the policy "
+                         "left the arms, as <task>_<seed>_t<steps>; nothing is recorded of the policy's part")
+    ap.add_argument("--takeover-steps", type=int, nargs=2, metavar=("LO", "HI"), default=(20, 240),
+                    help="control steps the policy runs first, drawn per seed in [LO, HI]; it hands over earlier "
+                         "when it closes a gripper (default 20 240)")
     ap.add_argument("--overwrite", action="store_true", help="replace episode directories that exist")
     ap.add_argument("--skip-existing", action="store_true",
                     help="keep complete episodes that exist (a bag with metadata.yaml) and record only the others")
@@ -175,6 +271,8 @@ def main(argv: list[str] | None = None) -> int:
     if clash:
         return fail(f"seeds {clash[:5]} are evaluation seeds of {a.task} ({min(eval_seeds)}..{max(eval_seeds)}); "
                     "training on them would leak the benchmark. Pick --seed-start / --episodes outside that range")
+    if a.takeover is not None:
+        return record_takeovers(a, seeds, fail)
     if a.overwrite and a.skip_existing:
         return fail("--overwrite and --skip-existing contradict each other; pass one")
     if a.skip_existing:  # an interrupted recording has no metadata.yaml: it is recorded again

@@ -34,6 +34,7 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
@@ -142,13 +143,17 @@ def oracle_waypoints(sim, task: str, profile) -> list:
 class EpisodeRunner:
     """Runs episodes of one policy on one sim (a process holds one runner)."""
 
-    def __init__(self, planner, executor, cfg: EvalConfig) -> None:
+    def __init__(self, planner, executor, cfg: EvalConfig, sim_cameras: tuple[str, ...] | None = None) -> None:
         from wayvla_sim_bridge.sim import DualArmSim
 
         self.planner, self.executor, self.cfg = planner, executor, cfg
         self.profile = planner.profile
         self.cameras = tuple(planner.model.cfg.cameras)
-        self.sim = DualArmSim(cfg.image_size, cameras=self.cameras)
+        # the sim renders the policy's cameras, or more (a recorder of takeover demos needs all of them)
+        sim_cameras = self.cameras if sim_cameras is None else tuple(sim_cameras)
+        if not set(self.cameras) <= set(sim_cameras):
+            raise ValueError(f"sim_cameras {sim_cameras} lack the policy's cameras {self.cameras}")
+        self.sim = DualArmSim(cfg.image_size, cameras=sim_cameras)
         self.limits = self.profile.limits()
         n = self.profile.n_config
         self.plan_limits = PlanLimits(self.profile.config_names, self.profile.gripper_names,
@@ -221,7 +226,9 @@ class EpisodeRunner:
         self._plan_prefix = (rid, lp) if lp is not None else None
         return True
 
-    def run(self, task: str, seed: int) -> dict:
+    def run(self, task: str, seed: int, until: Callable[[int, np.ndarray], bool] | None = None) -> dict:
+        """One episode of (task, seed). ``until(step, command)``, asked after each control step whose command was
+        sent, ends the episode early when it returns True (``handed_over`` in the result; the sim stays there)."""
         import mujoco  # after wayvla_sim_bridge.sim (it picks the headless GL backend first)
 
         BADQACC = mujoco.mjtWarning.mjWARN_BADQACC  # noqa: N806
@@ -247,7 +254,7 @@ class EpisodeRunner:
         pending: int | None = None
         bad_qacc = int(sim.data.warning[BADQACC].number)
         retry_at = -math.inf
-        success, failure, last_cmd = False, None, None
+        success, failure, last_cmd, handed_over = False, None, None, False
         max_step_ratio, out_of_limits, moving_ticks, steps = 0.0, 0, 0, 0
         reached = dict.fromkeys(sim.stages(), False)  # sub-goals met at any tick: where a failed episode got to
         closest = dict.fromkeys(sim.tcp_distances(), math.inf)
@@ -295,10 +302,13 @@ class EpisodeRunner:
                 if sim.success():
                     success = True
                     break
+                if until is not None and last_cmd is not None and until(steps, last_cmd):
+                    handed_over = True
+                    break
         except Exception as e:  # noqa: BLE001 - a physics failure ends the episode, the evaluation goes on
             failure = "sim_error"
             self.errors.append(f"sim: {e!r}")
-        if not success and failure is None:
+        if not success and failure is None and not handed_over:
             failure = "nan_action" if self.counts["nan_actions"] or self.counts["expert_errors"] else \
                 "invalid_plan" if self.counts["plans_rejected"] else "timeout"
         return {"task": task, "seed": int(seed), "success": success, "failure": None if success else failure,
@@ -309,7 +319,8 @@ class EpisodeRunner:
                 "commands_out_of_limits": out_of_limits, "unsafe_commands_refused": ctl.unsafe_commands,
                 "holds": ctl.status.holds, "wall_s": round(time.perf_counter() - t_start, 3),
                 "policy_s": round(self.policy_s, 3), "stages": reached,
-                "closest_tcp_m": {k: round(v, 4) for k, v in closest.items()}, "errors": self.errors[:5]}
+                "closest_tcp_m": {k: round(v, 4) for k, v in closest.items()}, "errors": self.errors[:5],
+                "handed_over": handed_over}
 
 
 # --- many episodes, across processes -------------------------------------------------------------------------

@@ -283,14 +283,23 @@ def run_episode(sim, task: str, seed: int, on_step: Callable[[int, np.ndarray], 
     is spent. ``on_step(step_index, command)`` is called each control step before the command is applied
     (so a recorder sees the state the command was computed from). Returns (success, control steps)."""
     sim.reset(task, seed)
+    return run_from_here(sim, task, on_step)
+
+
+def run_from_here(sim, task: str, on_step: Callable[[int, np.ndarray], None] | None = None,
+                  budget: int | None = None) -> tuple[bool, int]:
+    """The scripted expert from the sim's current state (objects where they are now, arms at their last command),
+    for at most ``budget`` control steps (default: the task's step budget); as ``run_episode`` otherwise. A plan
+    that cannot be made from here (an unreachable pose) is a failed episode of 0 steps."""
     try:
         expert = ScriptedExpert(sim, task)
     except PlanError:
         return False, 0
+    budget = sim.task.step_budget if budget is None else budget
     n = sim.steps_per_control
     steps = 0
     for cmd in expert:
-        if steps >= sim.task.step_budget:
+        if steps >= budget:
             break
         if on_step is not None:
             on_step(steps, cmd)
