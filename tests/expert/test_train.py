@@ -347,3 +347,28 @@ def test_object_frames_feed_the_image_read_out_with_pre_grasp_frames(demo_root: 
     assert len(frames) == 30 and np.mean(frames[-5:]) < 0.5 * np.mean(frames[:5])
     assert all("obj_frames_yaw" in r for r in log if "obj_frames" in r)
     assert not any(k.startswith("object_head.") for k in load_checkpoint(out).state_dict())
+
+
+def test_init_stats_keeps_the_init_checkpoints_normalization(demo_root: Path, tmp_path: Path, capsys) -> None:
+    """A fine-tune on data of another spread: recomputed statistics move every token bin under the learned
+    weights; --init-stats keeps the init checkpoint's (the tokenizer's quantiles and NGM's sigma)."""
+    from plans_synthetic import write_episode_bag  # on the path through conftest
+
+    base = tmp_path / "base"
+    assert run(demo_root, base, "--steps", "2") == 0
+    other = tmp_path / "other"  # one of the demos and two new episodes: other quantiles
+    other.mkdir()
+    first = sorted(p for p in demo_root.iterdir() if p.is_dir())[0]
+    (other / first.name).symlink_to(first)
+    for seed in (5, 6):
+        write_episode_bag(other, "pick", seed, n_steps=110)
+    init = json.loads((base / "config.json").read_text())
+    recomputed, kept = tmp_path / "recomputed", tmp_path / "kept"
+    assert run(other, recomputed, "--steps", "1", "--init", str(base)) == 0
+    assert run(other, kept, "--steps", "1", "--init", str(base), "--init-stats") == 0
+    rec, keep = (json.loads((d / "config.json").read_text()) for d in (recomputed, kept))
+    assert rec["norm_stats"] != init["norm_stats"]
+    assert keep["norm_stats"] == init["norm_stats"]
+    assert np.allclose(keep["sigma_delta"], init["sigma_delta"], rtol=1e-6)
+    assert run(other, tmp_path / "bad", "--steps", "1", "--init-stats") == 2
+    assert "--init-stats keeps the --init checkpoint's normalization" in capsys.readouterr().err

@@ -71,6 +71,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help="the cameras that feed the model, in order (default: the config's; the vision encoder is "
                          "shared by all, so --init weights load into another set too)")
     ap.add_argument("--init", type=Path, default=None, help="start from this wayvla checkpoint's weights")
+    ap.add_argument("--init-stats", action="store_true",
+                    help="keep the --init checkpoint's normalization (the planner's token bins, the expert's action "
+                         "scaling, NGM's sigma) instead of recomputing it from --data: a fine-tune on data of "
+                         "another spread (e.g. takeover demos) would otherwise shift every bin under the learned "
+                         "weights")
     ap.add_argument("--init-pi05", type=Path, default=None,
                     help="start from an openpi / LeRobot pi0.5 PyTorch checkpoint (planner + expert; --config pi05)")
     ap.add_argument("--text-tokenizer", type=Path, default=None,
@@ -207,10 +212,23 @@ def init_from_pi05(model: WayvlaModel, path: Path) -> str:
 
 
 # --- data ----------------------------------------------------------------------------------------------------
+def kept_normalization(init: Path | None):
+    """(NormStats, sigma_delta) of the --init checkpoint, for --init-stats."""
+    from wayvla_core.checkpoint import read_config
+    from wayvla_core.tokenizer import NormStats
+
+    if init is None:
+        raise ValueError("--init-stats keeps the --init checkpoint's normalization: pass --init CHECKPOINT")
+    cfg = read_config(init)
+    return NormStats.from_dict(cfg["norm_stats"]), np.asarray(cfg["sigma_delta"], dtype=np.float64)
+
+
 class Data:
     """Planner and expert datasets over the training episodes, and their held-out counterparts."""
 
-    def __init__(self, args: argparse.Namespace, cfg, show: bool):
+    def __init__(self, args: argparse.Namespace, cfg, show: bool, stats=None, sigma: np.ndarray | None = None):
+        """``stats`` / ``sigma``: normalization to keep (``--init-stats``); None = computed from the training
+        episodes."""
         from torch.utils.data import Subset
 
         from wayvla_core.data.dataset import DemoDataset, norm_stats_from_episodes
@@ -235,12 +253,12 @@ class Data:
         self.val_eps = sorted(int(k) for k in order[:n_val])
         train_eps = [k for k in range(n) if k not in self.val_eps]
         p = self.planner.profile
-        self.norm_stats = norm_stats_from_episodes([eps[k].episode for k in train_eps])
+        self.norm_stats = stats or norm_stats_from_episodes([eps[k].episode for k in train_eps])
         tok = WaypointTokenizer(p, self.norm_stats, vocab_size=cfg.backbone.vocab_size)
         self.planner.tokenizer = tok
         self.expert = DemoDataset(args.data, kind="expert", tokenizer=tok, **{**kw, "progress": False})
         segs = [s for k in train_eps for s in expert_segments(eps[k].episode, p, self.planner.frames[k])]
-        self.sigma_delta = sigma_delta(segs, self.norm_stats, p.n_config)
+        self.sigma_delta = sigma_delta(segs, self.norm_stats, p.n_config) if sigma is None else sigma
 
         def split(ds, keep):
             return Subset(ds, [i for i, (k, _) in enumerate(ds.index) if (k in self.val_eps) == keep])
@@ -385,7 +403,8 @@ def train(args: argparse.Namespace) -> Path:
         cfg = replace(cfg, conditioning=args.conditioning)
     if world > 1 and not main_proc:
         dist.barrier()  # rank 0 builds the episode cache first; concurrent builds of one cache entry collide
-    data = Data(args, cfg, show=main_proc)
+    kept = kept_normalization(args.init) if args.init_stats else (None, None)
+    data = Data(args, cfg, show=main_proc, stats=kept[0], sigma=kept[1])
     if world > 1 and main_proc:
         dist.barrier()
     text = None
