@@ -69,3 +69,20 @@ def test_expert_next_command_api(sim):
     assert 100 < n < sim.task.step_budget
     with pytest.raises(ValueError, match="no scripted expert"):
         ScriptedExpert(sim, "juggling")
+
+
+def test_a_pick_that_starts_low_corrects_at_its_height_instead_of_rising_back() -> None:
+    """Takeover demos start where a policy left the arm, often below the pre-grasp height: the expert's recovery
+    moves there (no lower than MIN_CLEARANCE above the grasp) rather than back up to the pre-grasp pose, which a
+    policy trained on it would learn as hovering. From the reset pose (high above) the keys are the usual."""
+    from wayvla_sim_bridge.scripted import MIN_CLEARANCE, PRE_GRASP, pick_place
+
+    obj, place = np.array([0.4, 0.2, 0.04]), np.array([0.1, 0.4, 0.05])
+    usual = pick_place("left", obj, 0.0, 1e-3, 0.04, place, None, np.pi, 0.07)
+    assert usual[0].pos[2] == pytest.approx(0.04 + PRE_GRASP)
+    high = pick_place("left", obj, 0.0, 1e-3, 0.04, place, None, np.pi, 0.07, tcp_z=0.39)
+    assert [k.pos.tolist() for k in high] == [k.pos.tolist() for k in usual]
+    low = pick_place("left", obj, 0.0, 1e-3, 0.04, place, None, np.pi, 0.07, tcp_z=0.11)
+    assert low[0].pos.tolist() == pytest.approx([0.4, 0.2, 0.11]) and low[1].pos[2] == pytest.approx(0.04)
+    too_low = pick_place("left", obj, 0.0, 1e-3, 0.04, place, None, np.pi, 0.07, tcp_z=0.045)
+    assert too_low[0].pos[2] == pytest.approx(0.04 + MIN_CLEARANCE)

@@ -20,6 +20,8 @@ from wayvla_sim_bridge.kinematics import DualArmKinematics, top_down_pose
 CONTROL_HZ = 30.0
 OPEN, CLOSED = robot.GRIPPER_STROKE_M, 0.0
 SPEED = 0.5  # fraction of the description's velocity / acceleration / jerk limits used by the expert
+PRE_GRASP = 0.12  # pre-grasp height above the grasp, m
+MIN_CLEARANCE = 0.04  # lowest pre-grasp height of a pick that starts low (a takeover), m
 CARRY_Z = 0.20  # TCP height while carrying, m (clears box walls, the shelf and the other objects)
 _KIN: DualArmKinematics | None = None
 
@@ -70,15 +72,20 @@ def natural_yaw(side: str, pos) -> float:
 
 def pick_place(side: str, obj_pos, obj_yaw: float, sym: float, grasp_z: float, place_pos, place_yaw: float | None,
                place_sym: float, release_z: float, carry_z: float = CARRY_Z, park=None,
-               grasp_ref_yaw: float | None = None) -> list[ArmKey]:
+               grasp_ref_yaw: float | None = None, tcp_z: float | None = None) -> list[ArmKey]:
     """Keyframes of one pick-and-place. ``sym``: the object's grasp symmetry period about z (pi for a bar, pi/2 for
     a cube, small for a cylinder); grasp closes across the object's local x axis rotated by pi/2.
     ``place_yaw`` None = any orientation (use the natural one). ``park``: (pos) to hold at before placing.
-    ``grasp_ref_yaw``: preferred closing direction (default: the arm's natural one)."""
+    ``grasp_ref_yaw``: preferred closing direction (default: the arm's natural one). ``tcp_z``: the TCP's height
+    now; a pick that starts below the pre-grasp height (a takeover mid-descent) corrects its xy at that height, no
+    lower than ``MIN_CLEARANCE`` above the grasp, instead of rising back first (what a policy would learn from the
+    recovery: to hover)."""
     obj_pos = np.asarray(obj_pos, float)
     ref = natural_yaw(side, obj_pos) if grasp_ref_yaw is None else grasp_ref_yaw
     g_yaw = _wrap_near(obj_yaw + np.pi / 2, ref, sym)
-    above = np.array([obj_pos[0], obj_pos[1], grasp_z + 0.12])
+    above_z = grasp_z + PRE_GRASP if tcp_z is None else float(np.clip(tcp_z, grasp_z + MIN_CLEARANCE,
+                                                                        grasp_z + PRE_GRASP))
+    above = np.array([obj_pos[0], obj_pos[1], above_z])
     grasp = np.array([obj_pos[0], obj_pos[1], grasp_z])
     lift = np.array([obj_pos[0], obj_pos[1], carry_z])
     place_pos = np.asarray(place_pos, float)
@@ -207,14 +214,19 @@ class ScriptedExpert:
 
 # --- per-task planners ------------------------------------------------------------------------------------------
 
+def tcp_height(sim, side: str) -> float:
+    """The arm's TCP height now, m (at the reset pose far above every pre-grasp height)."""
+    return float(sim.tcp_pose(side)[0][2])
+
+
 def _plan_pepper_banana(sim, q0, g0) -> list[Key]:
     t, d = sim.task, sim.data
     pep, ban = t.body_pos(d, "pepper"), t.body_pos(d, "banana")
     lb, rb = t.layout["left_box"], t.layout["right_box"]
     left = pick_place("left", pep, 0.0, grasp_period(t, "pepper"), 0.038, lb, None, np.pi,
-                      release_z=0.008 + 0.035 + 0.03)
+                      release_z=0.008 + 0.035 + 0.03, tcp_z=tcp_height(sim, "left"))
     right = pick_place("right", ban, t.body_yaw(d, "banana"), grasp_period(t, "banana"), 0.035, rb, 0.0, np.pi,
-                       release_z=0.008 + 0.017 + 0.03)
+                       release_z=0.008 + 0.017 + 0.03, tcp_z=tcp_height(sim, "right"))
     L = solve_arm("left", left + home_keys("left"), q0)
     R = solve_arm("right", right + home_keys("right"), q0)
     return merge(q0, g0, L, R) + [Key(np.concatenate([L[-1][0], R[-1][0]]), np.full(2, OPEN), hold=10)]
@@ -228,8 +240,10 @@ def _plan_pepper_swap(sim, q0, g0) -> list[Key]:
     pl, pr = t.body_pos(d, left_obj), t.body_pos(d, right_obj)
     lp, rp = lay["left_plate"], lay["right_plate"]
     rz = 0.008 + 0.035 + 0.025
-    lk = pick_place("left", pl, 0.0, grasp_period(t, left_obj), 0.046, rp, None, np.pi, rz)
-    rk = pick_place("right", pr, 0.0, grasp_period(t, right_obj), 0.046, lp, None, np.pi, rz)
+    lk = pick_place("left", pl, 0.0, grasp_period(t, left_obj), 0.046, rp, None, np.pi, rz,
+                    tcp_z=tcp_height(sim, "left"))
+    rk = pick_place("right", pr, 0.0, grasp_period(t, right_obj), 0.046, lp, None, np.pi, rz,
+                    tcp_z=tcp_height(sim, "right"))
     park_l, park_r = np.array([-0.17, 0.36, CARRY_Z]), np.array([-0.17, -0.36, CARRY_Z])
     # phase 1 (parallel): both arms pick and carry to their parking spots
     ln = [k for k in lk[:4]] + [ArmKey(park_l, natural_yaw("left", park_l), CLOSED)]
