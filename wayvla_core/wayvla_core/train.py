@@ -253,7 +253,7 @@ class Data:
         self.val_eps = sorted(int(k) for k in order[:n_val])
         train_eps = [k for k in range(n) if k not in self.val_eps]
         p = self.planner.profile
-        self.norm_stats = stats or norm_stats_from_episodes([eps[k].episode for k in train_eps])
+        self.norm_stats = norm_stats_from_episodes([eps[k].episode for k in train_eps]) if stats is None else stats
         tok = WaypointTokenizer(p, self.norm_stats, vocab_size=cfg.backbone.vocab_size)
         self.planner.tokenizer = tok
         self.expert = DemoDataset(args.data, kind="expert", tokenizer=tok, **{**kw, "progress": False})

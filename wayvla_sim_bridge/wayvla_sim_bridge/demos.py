@@ -234,9 +234,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                          "left the arms, as <task>_<seed>_t<steps>; nothing is recorded of the policy's part")
     ap.add_argument("--takeover-steps", type=int, nargs=2, metavar=("LO", "HI"), default=(15, 60),
                     help="control steps the policy runs first, drawn per seed in [LO, HI]; it hands over earlier "
-                         "when it closes a gripper. The default 15 60 lands on the approach: the bundled policy "
-                         "first closes a gripper at step 46-78 (p10-p90) of pepper_banana, and a handover at the "
-                         "grasp would teach the expert's lift back to its pre-grasp pose there instead of closing")
+                         "when it closes a gripper. The default 15 60 lands on the approach: the bundled run "
+                         "(selffeed) first closes a gripper at step 46-78 (p10-p90) of pepper_banana, and a handover "
+                         "at the grasp would teach the expert's lift back to its pre-grasp pose there instead of "
+                         "closing")
     ap.add_argument("--overwrite", action="store_true", help="replace episode directories that exist")
     ap.add_argument("--skip-existing", action="store_true",
                     help="keep complete episodes that exist (a bag with metadata.yaml) and record only the others")
