@@ -23,6 +23,7 @@ setup(
         "console_scripts": [
             'sim_bridge = wayvla_sim_bridge.node:main',
             'wayvla-sim-demos = wayvla_sim_bridge.demos:main',
+            'wayvla-sim-layouts = wayvla_sim_bridge.layouts:main',
             'wayvla-eval = wayvla_sim_bridge.evaluate:main',
             'wayvla-faithfulness = wayvla_sim_bridge.faithfulness:main',
             'wayvla-plan-accuracy = wayvla_sim_bridge.plan_accuracy:main'

@@ -372,3 +372,54 @@ def test_init_stats_keeps_the_init_checkpoints_normalization(demo_root: Path, tm
     assert np.allclose(keep["sigma_delta"], init["sigma_delta"], rtol=1e-6)
     assert run(other, tmp_path / "bad", "--steps", "1", "--init-stats") == 2
     assert "--init-stats keeps the --init checkpoint's normalization" in capsys.readouterr().err
+
+
+def test_object_frames_pool_feeds_half_the_frames_and_logs_the_held_out_read_out(demo_root: Path,
+                                                                                 tmp_path: Path) -> None:
+    """--object-frames-pool: half of --object-frames' frames come from a wayvla-sim-layouts file (the layouts'
+    own labels), every 50th layout is held out and its read-out error is logged at validation; a pool at another
+    image size than the config's is refused with the size to write it at."""
+    import shutil
+
+    from wayvla_core.data.layouts import save_layouts
+
+    data = tmp_path / "data"
+    shutil.copytree(demo_root, data, ignore=shutil.ignore_patterns(".wayvla_cache"))
+    for k, ep in enumerate(sorted(p for p in data.iterdir() if (p / "episode.json").exists())):
+        (ep / "objects.json").write_text(json.dumps({"initial_positions_m": {"a": [0.1 * k, -0.1, 0.02]}}))
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-0.3, 0.3, (200, 2))
+    images = np.zeros((200, 28, 28, 3), np.uint8)  # a white square where the object is: a learnable read-out
+    for i, (x, y) in enumerate(xy):
+        r, c = int((x + 0.3) / 0.6 * 24), int((y + 0.3) / 0.6 * 24)
+        images[i, r:r + 4, c:c + 4] = 255
+    objects = [json.dumps({"initial_positions_m": {"a": [float(x), float(y), 0.02]}}) for x, y in xy]
+    pool = tmp_path / "layouts.npz"
+    save_layouts(pool, images, ["pick"] * 200, range(200), objects)
+    wrong = tmp_path / "layouts56.npz"
+    save_layouts(wrong, np.zeros((2, 56, 56, 3), np.uint8), ["pick"] * 2, [0, 1], objects[:2])
+    with pytest.raises(SystemExit):  # the pool is where --object-frames' frames come from
+        train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--object-vision-weight", "1",
+                              "--object-frames-pool", str(pool)])
+    with pytest.raises(SystemExit):
+        train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--object-vision-weight", "1",
+                              "--object-frames", "8", "--object-frames-pool", str(tmp_path / "missing.npz")])
+    args = train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--object-vision-weight", "1",
+                                 "--object-frames", "8", "--object-frames-pool", str(wrong)])
+    with pytest.raises(ValueError, match="--size 28"):
+        train_mod.Data(args, train_mod.get_config("tiny"), show=False)
+    args.object_frames_pool = [pool]
+    d = train_mod.Data(args, train_mod.get_config("tiny"), show=False)
+    assert len(d.pool["images"]) == 196 and len(d.pool_val["images"]) == 4  # layouts 0, 50, 100, 150 held out
+    frames = d.object_frames(8, 0, 3, 0)
+    from_pool = frames["images"].reshape(8, -1).max(1).values == 255
+    assert from_pool.tolist() == [False] * 4 + [True] * 4
+    for img, (x, y) in zip(frames["images"][4:].numpy(), frames["objects"][4:, 0, :2].numpy(), strict=True):
+        r, c = int((x + 0.3) / 0.6 * 24), int((y + 0.3) / 0.6 * 24)
+        assert img[r, c, 0] == 255 and img.sum() == 255 * 3 * 16
+    out = tmp_path / "ck"
+    assert run(data, out, "--steps", "40", "--lr", "3e-3", "--warmup", "3", "--object-vision-weight", "1",
+               "--object-frames", "16", "--object-frames-pool", str(pool)) == 0
+    log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    val = [r["val_obj_frames"] for r in log if "val_obj_frames" in r]
+    assert len(val) == 4 and val[-1] < val[0]

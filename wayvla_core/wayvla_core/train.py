@@ -115,6 +115,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help="extra frames per step for the image-token read-out (--object-vision-weight): any step "
                          "before an episode's first grasp, the first camera only, one small ViT pass each; the "
                          "yaws need far more labelled images than a planner batch's pre-grasp windows; 0 = off")
+    ap.add_argument("--object-frames-pool", type=Path, nargs="+", default=None, metavar="NPZ",
+                    help="wayvla-sim-layouts files: half of --object-frames' frames (all of them when no demo has "
+                         "a labelled pre-grasp step) come from these layouts, one frame each, instead of the demos' "
+                         "few layouts; every 50th layout is held out and its read-out error logged "
+                         "(val_obj_frames, in dm^2 (+ the yaw term); val_obj_frames_yaw)")
     ap.add_argument("--object-first-block", action="store_true",
                     help="the plan-position localization loss on the first plan block only (its positions see the "
                          "prefix, no teacher-forced waypoint that gives the objects away)")
@@ -138,6 +143,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         ap.error("--object-yaw-names picks the yaws of --object-yaw-weight: it needs --object-yaw-weight > 0")
     if a.object_frames < 0 or (a.object_frames and a.object_vision_weight == 0):
         ap.error("--object-frames must be >= 0 and feeds the image-token read-out: it needs --object-vision-weight > 0")
+    if a.object_frames_pool and not a.object_frames:
+        ap.error("--object-frames-pool is where --object-frames' frames come from: it needs --object-frames > 0")
+    for f in a.object_frames_pool or ():
+        if not f.is_file():
+            ap.error(f"--object-frames-pool {f} does not exist (write it with wayvla-sim-layouts)")
     if a.object_first_block and a.object_weight == 0:
         ap.error("--object-first-block moves the plan-position localization loss: it needs --object-weight > 0")
     if not 0.0 <= a.self_feed_prob <= 1.0:
@@ -273,16 +283,58 @@ class Data:
         self.label_frames = [(k, s) for k in train_eps if self.planner.object_labels[k][1].any()
                              for s in range(self.planner.first_grasp[k])]
 
+        self.pool, self.pool_val = None, None
+        if getattr(args, "object_frames_pool", None):
+            self.pool, self.pool_val = load_frames_pool(args.object_frames_pool, cfg.image_size, yaw_names)
+
     def object_frames(self, n: int, seed: int, step: int, rank: int) -> dict:
-        """``n`` labelled frames for ``step`` (seeded per step and rank: a resumed run draws the same)."""
+        """``n`` labelled frames for ``step`` (seeded per step and rank: a resumed run draws the same): from the
+        demos' pre-grasp steps, half of them from the layout pool when there is one."""
         import torch
 
-        pick = np.random.default_rng((seed, 7, step, rank)).integers(0, len(self.label_frames), n)
+        rng = np.random.default_rng((seed, 7, step, rank))
+        n_pool = 0 if self.pool is None else (n if not self.label_frames else n - n // 2)
+        pick = rng.integers(0, len(self.label_frames), n - n_pool) if n > n_pool else np.zeros(0, np.int64)
         ks = [self.label_frames[j] for j in pick]
         eps, labels = self.planner.episodes, self.planner.object_labels
-        return {"images": torch.from_numpy(np.stack([eps[k].images_at(s)[0] for k, s in ks])),
-                "objects": torch.from_numpy(np.stack([labels[k][0] for k, _ in ks])),
-                "objects_valid": torch.from_numpy(np.stack([labels[k][1] for k, _ in ks]))}
+        images = [eps[k].images_at(s)[0] for k, s in ks]
+        objects, valid = [labels[k][0] for k, _ in ks], [labels[k][1] for k, _ in ks]
+        if n_pool:
+            j = rng.integers(0, len(self.pool["images"]), n_pool)
+            images += list(self.pool["images"][j])
+            objects += list(self.pool["objects"][j])
+            valid += list(self.pool["objects_valid"][j])
+        return {"images": torch.from_numpy(np.stack(images)), "objects": torch.from_numpy(np.stack(objects)),
+                "objects_valid": torch.from_numpy(np.stack(valid))}
+
+
+POOL_VAL_EVERY = 50  # every 50th layout of a pool is held out (spread over its tasks)
+
+
+def load_frames_pool(paths: list[Path], image_size: int, yaw_names: tuple[str, ...] | None
+                     ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """``wayvla-sim-layouts`` files as (training, held-out) frame sets of {"images", "objects", "objects_valid"}."""
+    from wayvla_core.data.dataset import object_labels
+    from wayvla_core.data.layouts import load_layouts
+
+    images, objects, valid = [], [], []
+    for path in paths:
+        f = load_layouts(path)
+        if f["images"].shape[1:3] != (image_size, image_size):
+            raise ValueError(f"--object-frames-pool {path} holds {f['images'].shape[1]} px frames; the config's "
+                             f"images are {image_size} px: write it again with wayvla-sim-layouts --size {image_size}")
+        for k, o in enumerate(f["objects"]):
+            try:
+                lab, v = object_labels(json.loads(str(o)), yaw_names)
+            except ValueError as e:
+                raise ValueError(f"--object-frames-pool {path}, layout {k} ({f['tasks'][k]} seed {f['seeds'][k]}): "
+                                 f"{e}") from None
+            objects.append(lab)
+            valid.append(v)
+        images.append(f["images"])
+    pool = {"images": np.concatenate(images), "objects": np.stack(objects), "objects_valid": np.stack(valid)}
+    held = np.arange(len(pool["images"])) % POOL_VAL_EVERY == 0
+    return {k: v[~held] for k, v in pool.items()}, {k: v[held] for k, v in pool.items()}
 
 
 def batch_indices(n: int, batch: int, step: int, seed: int, rank: int, world: int) -> list[int]:
@@ -344,9 +396,20 @@ def validate(model: WayvlaModel, data: Data, args: argparse.Namespace) -> dict[s
             batch = collate_subset(ds, idx)
             losses.append(model.planner_loss(batch, args.decoder).item() if kind == "planner"
                           else model.expert_loss(batch, gen).item())
+    out = {}
+    if data.pool_val is not None and model.object_head is not None:  # the read-out on layouts it never trains on
+        with torch.no_grad():
+            pool, losses, yaws = data.pool_val, [], []
+            for b in range(0, len(pool["images"]), 256):
+                model.object_log = {}
+                losses.append(model.object_frames_loss({k: torch.from_numpy(v[b:b + 256]) for k, v in pool.items()}))
+                yaws += [model.object_log["obj_frames_yaw"]] if "obj_frames_yaw" in model.object_log else []
+            out["val_obj_frames"] = float(torch.stack(losses).mean())
+            if yaws:
+                out["val_obj_frames_yaw"] = float(torch.stack(yaws).mean())
     model.train(was)
     c, f = float(np.mean(ce)), float(np.mean(fm))
-    return {"val_ce": c, "val_fm": f, "val_loss": c + model.fm_weight * f}
+    return {"val_ce": c, "val_fm": f, "val_loss": c + model.fm_weight * f, **out}
 
 
 def plot_losses(log: list[dict], path: Path) -> None:
@@ -527,7 +590,8 @@ def train(args: argparse.Namespace) -> Path:
             if v:
                 log.append({"step": step + 1, **v})
                 if main_proc:
-                    tqdm.write(f"step {step + 1}: val_ce {v['val_ce']:.4f} val_fm {v['val_fm']:.4f}")
+                    tqdm.write(f"step {step + 1}: " + " ".join(f"{k} {x:.4f}" for k, x in v.items()
+                                                                if k != "val_loss"))
         bar.set_postfix(ce=f"{rec['ce']:.3f}", fm=f"{rec['fm']:.3f}", lr=f"{rec['lr']:.1e}",
                         **{k: f"{rec[k]:.3f}" for k in OBJECT_LOG if k in rec})
         if (step + 1) % args.save_every == 0 or step + 1 == end:

@@ -57,27 +57,35 @@ def first_grasp_step(ep: Episode) -> int:
     return int(np.argmax(closed)) if closed.any() else ep.n_steps
 
 
-def load_object_labels(bag: Path, yaw_names: tuple[str, ...] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """An episode's target objects in the task's order, from its objects.json: (MAX_OBJECTS, 4) labels
+def object_labels(objects: dict, yaw_names: tuple[str, ...] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """One layout's target objects in the task's order (an ``objects.json`` dict): (MAX_OBJECTS, 4) labels
     [x, y (m), cos n*yaw, sin n*yaw] (n: the object's yaw symmetry, the yaw modulo the turns that look alike to
-    the gripper) and (MAX_OBJECTS, 2) validity [position, yaw] (none without the file; no yaw where n is 0, the
-    file predates yaws, or the object is not among ``yaw_names`` when that is given)."""
+    the gripper) and (MAX_OBJECTS, 2) validity [position, yaw] (no yaw where n is 0, the dict predates yaws, or
+    the object is not among ``yaw_names`` when that is given). Raises ValueError on a malformed dict."""
     labels, valid = np.zeros((MAX_OBJECTS, 4), np.float32), np.zeros((MAX_OBJECTS, 2), bool)
-    f = bag / OBJECTS_FILE
-    if f.exists():
-        try:
-            d = json.loads(f.read_text())
-            yaws, sym = d.get("initial_yaw_rad", {}), d.get("yaw_symmetry", {})
-            for i, (name, v) in enumerate(list(d["initial_positions_m"].items())[:MAX_OBJECTS]):
-                labels[i, :2], valid[i, 0] = np.asarray(v, np.float32)[:2], True
-                n = int(sym.get(name, 0))
-                if n > 0 and name in yaws and (yaw_names is None or name in yaw_names):
-                    labels[i, 2:] = np.cos(n * float(yaws[name])), np.sin(n * float(yaws[name]))
-                    valid[i, 1] = True
-        except (ValueError, KeyError, TypeError, IndexError, AttributeError) as e:
-            raise ValueError(f"{f}: expected {{'initial_positions_m': {{name: [x, y, z]}}, 'initial_yaw_rad': "
-                             f"{{name: yaw}}, 'yaw_symmetry': {{name: n}}}} ({e!r})") from None
+    try:
+        yaws, sym = objects.get("initial_yaw_rad", {}), objects.get("yaw_symmetry", {})
+        for i, (name, v) in enumerate(list(objects["initial_positions_m"].items())[:MAX_OBJECTS]):
+            labels[i, :2], valid[i, 0] = np.asarray(v, np.float32)[:2], True
+            n = int(sym.get(name, 0))
+            if n > 0 and name in yaws and (yaw_names is None or name in yaw_names):
+                labels[i, 2:] = np.cos(n * float(yaws[name])), np.sin(n * float(yaws[name]))
+                valid[i, 1] = True
+    except (ValueError, KeyError, TypeError, IndexError, AttributeError) as e:
+        raise ValueError(f"expected {{'initial_positions_m': {{name: [x, y, z]}}, 'initial_yaw_rad': "
+                         f"{{name: yaw}}, 'yaw_symmetry': {{name: n}}}} ({e!r})") from None
     return labels, valid
+
+
+def load_object_labels(bag: Path, yaw_names: tuple[str, ...] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """An episode's ``object_labels`` from its objects.json (none valid without the file)."""
+    f = bag / OBJECTS_FILE
+    if not f.exists():
+        return np.zeros((MAX_OBJECTS, 4), np.float32), np.zeros((MAX_OBJECTS, 2), bool)
+    try:
+        return object_labels(json.loads(f.read_text()), yaw_names)
+    except ValueError as e:
+        raise ValueError(f"{f}: {e}") from None
 
 
 def _cache_key(bag: Path, hw: tuple[int, int], cameras: tuple[str, ...] | None) -> str:

@@ -1,0 +1,71 @@
+"""`wayvla-sim-layouts`: one labelled frame per layout, with the pixels a demo of the same seed gives training
+(render, JPEG, decode, resize) and the labels its objects.json holds; bad arguments are refused."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_typestore
+
+from wayvla_core.data.dataset import decode_resize, object_labels
+from wayvla_core.data.layouts import load_layouts
+
+ROOT = Path(__file__).resolve().parents[2]
+BIN = ROOT / "install" / "wayvla_sim_bridge" / "lib" / "wayvla_sim_bridge"
+
+
+def cli(name: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([str(BIN / name), *args], env=dict(os.environ), capture_output=True, text=True,
+                          timeout=240)
+
+
+def first_external_frame(bag: Path) -> bytes:
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    with Reader(bag) as r:
+        conns = [c for c in r.connections if c.topic == "/camera/external/image_raw/compressed"]
+        for conn, _, raw in r.messages(connections=conns):
+            return bytes(ts.deserialize_cdr(raw, conn.msgtype).data)
+    raise AssertionError(f"{bag} has no external frame")
+
+
+def test_layouts_match_the_demos_first_frame_and_objects(tmp_path: Path) -> None:
+    out = tmp_path / "layouts.npz"
+    r = cli("wayvla-sim-layouts", "--task", "pepper_banana", "pepper_swap", "--count", "2", "--seed-start", "3",
+            "--image-size", "48", "--size", "16", "--out", str(out))
+    assert r.returncode == 0, r.stderr[-3000:]
+    f = load_layouts(out)
+    assert f["images"].shape == (4, 16, 16, 3) and f["tasks"].tolist() == ["pepper_banana"] * 2 + ["pepper_swap"] * 2
+    assert f["seeds"].tolist() == [3, 4, 3, 4]
+    assert len({im.tobytes() for im in f["images"]}) == 4  # four layouts, four pictures
+    demos = tmp_path / "demos"
+    r = cli("wayvla-sim-demos", "--task", "pepper_banana", "--episodes", "1", "--seed-start", "4", "--out",
+            str(demos), "--image-size", "48", "--camera-rate", "5")
+    assert r.returncode == 0, r.stderr[-3000:]
+    bag = demos / "pepper_banana_0004"
+    assert np.array_equal(f["images"][1], decode_resize(first_external_frame(bag), (16, 16)))
+    demo_labels = object_labels(json.loads((bag / "objects.json").read_text()))
+    layout_labels = object_labels(json.loads(str(f["objects"][1])))
+    assert all(np.array_equal(a, b) for a, b in zip(demo_labels, layout_labels, strict=True))
+    assert layout_labels[1][:2].tolist() == [[True, False], [True, True]]  # pepper, banana (whose yaw counts)
+
+
+def test_cli_refuses_eval_seeds_an_existing_file_and_bad_sizes(tmp_path: Path) -> None:
+    from wayvla_sim_bridge.layouts import main
+
+    out = tmp_path / "l.npz"
+    assert main(["--task", "pepper_banana", "--count", "5", "--seed-start", "998", "--out", str(out)]) == 2
+    assert main(["--task", "nope", "--count", "1", "--seed-start", "0", "--out", str(out)]) == 2
+    assert main(["--task", "pepper_banana", "--count", "1", "--seed-start", "0", "--out", str(tmp_path / "l.npy")]) == 2
+    assert main(["--task", "pepper_banana", "--count", "1", "--seed-start", "0", "--out", str(out), "--size", "64",
+                 "--image-size", "48"]) == 2
+    out.write_bytes(b"not a layouts file")
+    assert main(["--task", "pepper_banana", "--count", "1", "--seed-start", "0", "--out", str(out)]) == 2
+    with pytest.raises(ValueError, match="not a wayvla-sim-layouts file"):
+        load_layouts(out)
+    assert not list(tmp_path.glob("*.partial.npz"))
