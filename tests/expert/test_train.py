@@ -374,28 +374,41 @@ def test_init_stats_keeps_the_init_checkpoints_normalization(demo_root: Path, tm
     assert "--init-stats keeps the --init checkpoint's normalization" in capsys.readouterr().err
 
 
+def write_pool(path: Path, n: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """A wayvla-sim-layouts file of tiny-config frames: one object "a", a white square where it lies (a
+    learnable read-out). -> (images, xy)."""
+    from wayvla_core.data.layouts import save_layouts
+
+    xy = np.random.default_rng(0).uniform(-0.3, 0.3, (n, 2))
+    images = np.zeros((n, 28, 28, 3), np.uint8)
+    for i, (x, y) in enumerate(xy):
+        r, c = int((x + 0.3) / 0.6 * 24), int((y + 0.3) / 0.6 * 24)
+        images[i, r:r + 4, c:c + 4] = 255
+    objects = [json.dumps({"initial_positions_m": {"a": [float(x), float(y), 0.02]}}) for x, y in xy]
+    save_layouts(path, images, ["pick"] * n, range(n), objects)
+    return images, xy
+
+
+def labelled_copy(demo_root: Path, dest: Path) -> Path:
+    import shutil
+
+    shutil.copytree(demo_root, dest, ignore=shutil.ignore_patterns(".wayvla_cache"))
+    for k, ep in enumerate(sorted(p for p in dest.iterdir() if (p / "episode.json").exists())):
+        (ep / "objects.json").write_text(json.dumps({"initial_positions_m": {"a": [0.1 * k, -0.1, 0.02]}}))
+    return dest
+
+
 def test_object_frames_pool_feeds_half_the_frames_and_logs_the_held_out_read_out(demo_root: Path,
                                                                                  tmp_path: Path) -> None:
     """--object-frames-pool: half of --object-frames' frames come from a wayvla-sim-layouts file (the layouts'
     own labels), every 50th layout is held out and its read-out error is logged at validation; a pool at another
     image size than the config's is refused with the size to write it at."""
-    import shutil
-
     from wayvla_core.data.layouts import save_layouts
 
-    data = tmp_path / "data"
-    shutil.copytree(demo_root, data, ignore=shutil.ignore_patterns(".wayvla_cache"))
-    for k, ep in enumerate(sorted(p for p in data.iterdir() if (p / "episode.json").exists())):
-        (ep / "objects.json").write_text(json.dumps({"initial_positions_m": {"a": [0.1 * k, -0.1, 0.02]}}))
-    rng = np.random.default_rng(0)
-    xy = rng.uniform(-0.3, 0.3, (200, 2))
-    images = np.zeros((200, 28, 28, 3), np.uint8)  # a white square where the object is: a learnable read-out
-    for i, (x, y) in enumerate(xy):
-        r, c = int((x + 0.3) / 0.6 * 24), int((y + 0.3) / 0.6 * 24)
-        images[i, r:r + 4, c:c + 4] = 255
-    objects = [json.dumps({"initial_positions_m": {"a": [float(x), float(y), 0.02]}}) for x, y in xy]
+    data = labelled_copy(demo_root, tmp_path / "data")
     pool = tmp_path / "layouts.npz"
-    save_layouts(pool, images, ["pick"] * 200, range(200), objects)
+    images, xy = write_pool(pool)
+    objects = [json.dumps({"initial_positions_m": {"a": [float(x), float(y), 0.02]}}) for x, y in xy]
     wrong = tmp_path / "layouts56.npz"
     save_layouts(wrong, np.zeros((2, 56, 56, 3), np.uint8), ["pick"] * 2, [0, 1], objects[:2])
     with pytest.raises(SystemExit):  # the pool is where --object-frames' frames come from
@@ -423,3 +436,27 @@ def test_object_frames_pool_feeds_half_the_frames_and_logs_the_held_out_read_out
     log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
     val = [r["val_obj_frames"] for r in log if "val_obj_frames" in r]
     assert len(val) == 4 and val[-1] < val[0]
+
+
+def test_vision_only_trains_the_encoder_and_keeps_every_other_weight(demo_root: Path, tmp_path: Path) -> None:
+    """--vision-only: the image read-out alone on the labelled frames; the checkpoint holds --init's weights
+    but the vision encoder's, and the held-out layouts' read-out error falls."""
+    data = labelled_copy(demo_root, tmp_path / "data")
+    pool = tmp_path / "layouts.npz"
+    write_pool(pool)
+    init = tmp_path / "init"
+    assert run(data, init, "--steps", "2") == 0
+    flags = ("--object-vision-weight", "1", "--object-frames", "32", "--object-frames-pool", str(pool))
+    with pytest.raises(SystemExit):  # nothing to keep the other weights from
+        train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--vision-only", *flags])
+    out = tmp_path / "vis"
+    assert run(data, out, "--steps", "40", "--lr", "3e-3", "--warmup", "3", "--vision-only", "--init", str(init),
+               *flags) == 0
+    before, after = load_checkpoint(init).state_dict(), load_checkpoint(out).state_dict()
+    moved = {k for k in before if not torch.equal(before[k], after[k])}
+    assert moved and all(k.startswith("planner.vision.") for k in moved)
+    log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
+    assert not any("ce" in r for r in log) and sum("obj_frames" in r for r in log) == 40
+    val = [r["val_obj_frames"] for r in log if "val_obj_frames" in r]
+    assert len(val) == 4 and val[-1] < 0.7 * val[0]
+    assert (out / "losses.png").stat().st_size > 0

@@ -120,6 +120,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                          "a labelled pre-grasp step) come from these layouts, one frame each, instead of the demos' "
                          "few layouts; every 50th layout is held out and its read-out error logged "
                          "(val_obj_frames, in dm^2 (+ the yaw term); val_obj_frames_yaw)")
+    ap.add_argument("--vision-only", action="store_true",
+                    help="train the planner's vision encoder alone, on --object-frames' labelled frames through "
+                         "the image-token read-out (a pre-training stage before a fine-tune from its output: a "
+                         "from-scratch encoder has no pretrained features that carry the objects' positions and "
+                         "yaws); every other weight is saved as --init has it")
     ap.add_argument("--object-first-block", action="store_true",
                     help="the plan-position localization loss on the first plan block only (its positions see the "
                          "prefix, no teacher-forced waypoint that gives the objects away)")
@@ -143,6 +148,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         ap.error("--object-yaw-names picks the yaws of --object-yaw-weight: it needs --object-yaw-weight > 0")
     if a.object_frames < 0 or (a.object_frames and a.object_vision_weight == 0):
         ap.error("--object-frames must be >= 0 and feeds the image-token read-out: it needs --object-vision-weight > 0")
+    if a.vision_only and not (a.object_frames and a.object_vision_weight and a.init):
+        ap.error("--vision-only trains the encoder on --object-frames' frames (the image-token read-out, "
+                 "--object-vision-weight > 0) and keeps the rest of --init: it needs all three")
     if a.object_frames_pool and not a.object_frames:
         ap.error("--object-frames-pool is where --object-frames' frames come from: it needs --object-frames > 0")
     for f in a.object_frames_pool or ():
@@ -418,14 +426,17 @@ def plot_losses(log: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    keys = ("ce", "fm") if any("ce" in r for r in log) else ("obj_frames", "obj_frames_yaw")  # --vision-only
+    titles = {"ce": "planner cross-entropy", "fm": "flow-matching loss", "obj_frames": "image read-out loss",
+              "obj_frames_yaw": "image read-out yaw error"}
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
-    s = [r["step"] for r in log if "ce" in r]
-    for i, key in enumerate(("ce", "fm")):
-        ax[i].plot(s, [r[key] for r in log if "ce" in r], label="train", lw=0.8)
+    for i, key in enumerate(keys):
+        t = [r for r in log if key in r]
+        ax[i].plot([r["step"] for r in t], [r[key] for r in t], label="train", lw=0.8)
         v = [r for r in log if f"val_{key}" in r]
         if v:
             ax[i].plot([r["step"] for r in v], [r[f"val_{key}"] for r in v], "o-", label="validation")
-        ax[i].set_title({"ce": "planner cross-entropy", "fm": "flow-matching loss"}[key])
+        ax[i].set_title(titles[key])
         ax[i].set_xlabel("step")
         ax[i].legend()
     fig.tight_layout()
@@ -503,6 +514,11 @@ def train(args: argparse.Namespace) -> Path:
         model.add_object_head(MAX_OBJECTS, args.object_weight, args.object_vision_weight, args.object_first_block,
                               args.object_yaw_weight)
     model.self_feed_prob = args.self_feed_prob
+    if args.vision_only:
+        if world > 1:
+            raise ValueError("--vision-only runs in one process (a few minutes on a CPU); start it without torchrun")
+        for name, p in model.named_parameters():
+            p.requires_grad = name.startswith(("planner.vision.", "object_head.vision."))
     lora = args.lora_rank if args.lora_rank is not None else (16 if args.config == "pi05" else 0)
     if lora:
         apply_lora(model, lora)
@@ -549,7 +565,7 @@ def train(args: argparse.Namespace) -> Path:
         if not main_proc:
             return
         args.out.mkdir(parents=True, exist_ok=True)
-        last = next((r for r in reversed(log) if "ce" in r), {})
+        last = next((r for r in reversed(log) if "loss" in r), {})
         val = next((r for r in reversed(log) if "val_loss" in r), {})
         save_checkpoint(args.out, model, fp16=args.fp16, state_dict=merged_state_dict(model) if lora else None,
                         metadata={**meta, "step": step, "train": last, "validation": val})
@@ -566,18 +582,25 @@ def train(args: argparse.Namespace) -> Path:
     t0 = time.perf_counter()
     for step in bar:
         data.planner.set_epoch(step)  # reseeds the ±1 observation shifts
-        bp = collate_subset(data.train["planner"], planner_batch(data, args, step, rank, world))
-        if args.object_frames:
-            bp["object_frames"] = data.object_frames(max(1, args.object_frames // world), args.seed, step, rank)
-        be = collate_subset(data.train["expert"], batch_indices(len(data.train["expert"]), args.batch_expert,
-                                                                step, args.seed + 1, rank, world))
-        out = net(bp, be, args.decoder)
+        frames = (data.object_frames(max(1, args.object_frames // world), args.seed, step, rank)
+                  if args.object_frames else None)
+        if args.vision_only:  # the image-token read-out alone: no planner or expert batch
+            model.object_log = {}
+            f = model.object_frames_loss(frames)
+            out = {"loss": model.object_vision_weight * f, "obj_frames": f.detach(), **model.object_log}
+        else:
+            bp = collate_subset(data.train["planner"], planner_batch(data, args, step, rank, world))
+            if frames is not None:
+                bp["object_frames"] = frames
+            be = collate_subset(data.train["expert"], batch_indices(len(data.train["expert"]), args.batch_expert,
+                                                                    step, args.seed + 1, rank, world))
+            out = net(bp, be, args.decoder)
         opt.zero_grad(set_to_none=True)
         out["loss"].backward()
         gnorm = torch.nn.utils.clip_grad_norm_(params, args.clip)
         opt.step()
         sched.step()
-        rec = {"step": step + 1, "loss": out["loss"].item(), "ce": out["ce"].item(), "fm": out["fm"].item(),
+        rec = {"step": step + 1, "loss": out["loss"].item(), **{k: out[k].item() for k in ("ce", "fm") if k in out},
                "lr": sched.get_last_lr()[0], "grad_norm": float(gnorm), "time_s": time.perf_counter() - t0}
         rec |= {k: out[k].item() for k in OBJECT_LOG if k in out}
         if world > 1:  # report the mean over ranks
@@ -592,7 +615,7 @@ def train(args: argparse.Namespace) -> Path:
                 if main_proc:
                     tqdm.write(f"step {step + 1}: " + " ".join(f"{k} {x:.4f}" for k, x in v.items()
                                                                 if k != "val_loss"))
-        bar.set_postfix(ce=f"{rec['ce']:.3f}", fm=f"{rec['fm']:.3f}", lr=f"{rec['lr']:.1e}",
+        bar.set_postfix(**{k: f"{rec[k]:.3f}" for k in ("ce", "fm") if k in rec}, lr=f"{rec['lr']:.1e}",
                         **{k: f"{rec[k]:.3f}" for k in OBJECT_LOG if k in rec})
         if (step + 1) % args.save_every == 0 or step + 1 == end:
             save(step + 1)
