@@ -438,7 +438,7 @@ def test_object_frames_pool_feeds_half_the_frames_and_logs_the_held_out_read_out
     assert len(val) == 4 and val[-1] < val[0]
 
 
-def test_vision_only_trains_the_encoder_and_keeps_every_other_weight(demo_root: Path, tmp_path: Path) -> None:
+def test_vision_only_trains_the_encoder_and_freeze_vision_keeps_it(demo_root: Path, tmp_path: Path) -> None:
     """--vision-only: the image read-out alone on the labelled frames; the checkpoint holds --init's weights
     but the vision encoder's, and the held-out layouts' read-out error falls."""
     data = labelled_copy(demo_root, tmp_path / "data")
@@ -460,3 +460,11 @@ def test_vision_only_trains_the_encoder_and_keeps_every_other_weight(demo_root: 
     val = [r["val_obj_frames"] for r in log if "val_obj_frames" in r]
     assert len(val) == 4 and val[-1] < 0.7 * val[0]
     assert (out / "losses.png").stat().st_size > 0
+    frozen = tmp_path / "frozen"  # the next stage: the plan and flow losses on top of that encoder, kept as it is
+    assert run(data, frozen, "--steps", "5", "--init", str(out), "--freeze-vision") == 0
+    kept, tuned = load_checkpoint(out).state_dict(), load_checkpoint(frozen).state_dict()
+    moved = {k for k in kept if not torch.equal(kept[k], tuned[k])}
+    assert moved and not any(k.startswith("planner.vision.") for k in moved)
+    with pytest.raises(SystemExit):  # a frozen encoder cannot learn the image read-out
+        train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--init", str(out), "--freeze-vision",
+                              *flags])

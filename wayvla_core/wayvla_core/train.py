@@ -125,6 +125,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                          "the image-token read-out (a pre-training stage before a fine-tune from its output: a "
                          "from-scratch encoder has no pretrained features that carry the objects' positions and "
                          "yaws); every other weight is saved as --init has it")
+    ap.add_argument("--freeze-vision", action="store_true",
+                    help="keep the planner's vision encoder as --init has it (e.g. after a --vision-only stage: "
+                         "the plan loss on a few thousand layouts would otherwise pull its features towards "
+                         "recognizing those layouts)")
     ap.add_argument("--object-first-block", action="store_true",
                     help="the plan-position localization loss on the first plan block only (its positions see the "
                          "prefix, no teacher-forced waypoint that gives the objects away)")
@@ -151,6 +155,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if a.vision_only and not (a.object_frames and a.object_vision_weight and a.init):
         ap.error("--vision-only trains the encoder on --object-frames' frames (the image-token read-out, "
                  "--object-vision-weight > 0) and keeps the rest of --init: it needs all three")
+    if a.freeze_vision and (a.vision_only or not a.init or a.object_vision_weight or a.object_frames):
+        ap.error("--freeze-vision keeps --init's encoder (needs --init) and contradicts --vision-only, "
+                 "--object-vision-weight and --object-frames (they train the encoder)")
     if a.object_frames_pool and not a.object_frames:
         ap.error("--object-frames-pool is where --object-frames' frames come from: it needs --object-frames > 0")
     for f in a.object_frames_pool or ():
@@ -519,6 +526,9 @@ def train(args: argparse.Namespace) -> Path:
             raise ValueError("--vision-only runs in one process (a few minutes on a CPU); start it without torchrun")
         for name, p in model.named_parameters():
             p.requires_grad = name.startswith(("planner.vision.", "object_head.vision."))
+    if args.freeze_vision:
+        for p in model.planner.vision.parameters():
+            p.requires_grad = False
     lora = args.lora_rank if args.lora_rank is not None else (16 if args.config == "pi05" else 0)
     if lora:
         apply_lora(model, lora)
