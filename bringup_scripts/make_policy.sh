@@ -38,8 +38,21 @@ finetune="${FINETUNE:-1}"
 visobj_segments="${VISOBJ_SEGMENTS:-900 2100}"        # 1: object positions read off the images (vision head)
 firstwin_segments="${FIRSTWIN_SEGMENTS:-800 2400@1600}"  # 2: only first windows, objects from the first block
 selffeed_segments="${SELFFEED_SEGMENTS:-1200 2700 3900}"  # 3: all windows again, half fed the planner's own blocks
+# Then the vision chain (VISION=0: none): VISION_EPISODES demos per task (the default's and more), LAYOUTS labelled
+# layouts per task (wayvla-sim-layouts), 4: the encoder alone on them (the banana's yaw decides the right arm's
+# wrist branch, and the planner's own encoder never learned it), 5: the planner and expert on that encoder, frozen,
+# 6: the same with every planner window fed its own decoded blocks (the plan's compounding errors).
+vision="${VISION:-1}"
+vision_episodes="${VISION_EPISODES:-512}"
+vision_data="${VISION_DATA:-$root/data/demos$vision_episodes}"
+layouts="${LAYOUTS:-8000}"
+layouts_file="${LAYOUTS_FILE:-$root/data/layouts$layouts.npz}"
+vision_segments="${VISION_SEGMENTS:-5000}"   # 4: encoder steps (128 frames each; ~5 min)
+visfz_segments="${VISFZ_SEGMENTS:-1500}"     # 5: planner + expert steps on the frozen encoder (~28 min)
+visfz_sf1_segments="${VISFZ_SF1_SEGMENTS:-1500}"  # 6: the same, --self-feed-prob 1 (~29 min)
 
 t0=$(date +%s)
+chain="" last_episodes=""  # the fine-tuning stages of the exported run and their demos per task, for its metadata
 # in_turn_or_side_by_side WHAT FUNC ITEM...: FUNC ITEM for every item, one after another (PARALLEL=1) or all
 # in the background, each logged to $runs/<item>.log; a failing item fails the whole command, naming it
 in_turn_or_side_by_side() {
@@ -112,7 +125,7 @@ train_stage() {
     fi
     resume=(); [ -f "$out/train_state.pt" ] && resume=(--resume)
     echo "make policy: training $name: schedule of $steps steps, to step $target"
-    python -m wayvla_core.train --config "$config" --data "$default_data" --out "$out" --init "$init" \
+    python -m wayvla_core.train --config "$config" --data "${stage_data:-$default_data}" --out "$out" --init "$init" \
       --decoder block_ar --conditioning ngm --steps "$steps" "${stop[@]}" --batch-planner "$batch" \
       --batch-expert "$batch" --seed "$seed" "$@" "${resume[@]}"
   done
@@ -154,11 +167,40 @@ if [ "$finetune" != 0 ] && [ "$export_from" = "$runs/block_ar_ngm_default" ] && 
   train_stage selffeed "$runs/firstwin" "$selffeed_segments" --lr 3e-4 --warmup 20 "${noise[@]}" \
     --first-window-frac 0.5 --self-feed-prob 0.5 --object-first-block "${objects[@]}" --save-every 100 --val-every 400
   export_from="$runs/selffeed" export_steps="$(final_step "$selffeed_segments")"
+  chain="visobj $visobj_segments; firstwin $firstwin_segments; selffeed $selffeed_segments"
+fi
+
+if [ "$vision" != 0 ] && [ "$export_from" = "$runs/selffeed" ] && reached "$export_from" "$export_steps"; then
+  mkdir -p "$vision_data"
+  for bag in "$default_data"/*/; do  # the default's demos, linked; then the seeds after them recorded
+    bag="${bag%/}"
+    [ -f "$bag/metadata.yaml" ] && [ ! -e "$vision_data/$(basename "$bag")" ] && ln -s "$(realpath "$bag")" "$vision_data/"
+  done
+  record_vision() {
+    wayvla-sim-demos --task "$1" --episodes "$vision_episodes" --seed-start "$seed_start" --out "$vision_data" \
+      --image-size "$image_size" --skip-existing
+  }
+  in_turn_or_side_by_side "recording the vision chain's demonstrations of" record_vision pepper_banana pepper_swap shelf_placement
+  wayvla-sim-demos --annotate --out "$vision_data"
+  # layouts from seed 30000: outside the demos' seeds and every task's evaluation seeds
+  size="$(python -c "from wayvla_core.models.configs import get_config; print(get_config('$config').image_size)")"
+  [ -f "$layouts_file" ] || wayvla-sim-layouts --task pepper_banana pepper_swap shelf_placement --count "$layouts" \
+    --seed-start 30000 --image-size "$image_size" --size "$size" --out "$layouts_file"
+  stage_data="$vision_data"
+  yaw=(--object-yaw-weight 1 --object-yaw-names banana)
+  train_stage vision "$runs/selffeed" "$vision_segments" --init-stats --vision-only --object-vision-weight 1 \
+    "${yaw[@]}" --object-frames 128 --object-frames-pool "$layouts_file" --lr 1e-3 --warmup 50 --val-every 500 --threads 2
+  frozen=(--init-stats --freeze-vision --lr 3e-4 --warmup 20 "${noise[@]}" --first-window-frac 0.5
+          --object-first-block --object-weight 3 "${yaw[@]}" --threads 2)
+  train_stage visfz "$runs/vision" "$visfz_segments" "${frozen[@]}" --self-feed-prob 0.5
+  train_stage visfz_sf1 "$runs/visfz" "$visfz_sf1_segments" "${frozen[@]}" --self-feed-prob 1.0
+  chain="$chain; then on $vision_episodes demos per task and $layouts layouts per task: vision $vision_segments; visfz $visfz_segments; visfz_sf1 $visfz_sf1_segments"
+  export_from="$runs/visfz_sf1" export_steps="$(final_step "$visfz_sf1_segments")" last_episodes="$vision_episodes"
 fi
 
 if reached "$export_from" "$export_steps"; then
   python "$root/bringup_scripts/export_default.py" "$export_from" "$export_to" "$root" "$seed_start" "$episodes" \
-    "$default_episodes" "$default_steps" "$steps" "visobj $visobj_segments; firstwin $firstwin_segments; selffeed $selffeed_segments"
+    "$default_episodes" "$default_steps" "$steps" "$chain" ${last_episodes:+"$last_episodes"}
 else
   echo "make policy: $export_from is not fully trained; the bundled default is unchanged"
 fi

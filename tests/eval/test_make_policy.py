@@ -23,7 +23,9 @@ def make_policy(tmp: Path, **env: str) -> subprocess.CompletedProcess:
     e = dict(os.environ, CONFIG="tiny", EPISODES="1", STEPS="2", BATCH="2", IMAGE_SIZE="32",
              DATA=str(tmp / "demos"), RUNS=str(tmp / "runs"), EXPORT_TO=str(tmp / "default"),
              DEFAULT_EPISODES="2", DEFAULT_STEPS="3", DEFAULT_DATA=str(tmp / "demos2"),
-             VISOBJ_SEGMENTS="2", FIRSTWIN_SEGMENTS="3@2", SELFFEED_SEGMENTS="2 3", **env)
+             VISOBJ_SEGMENTS="2", FIRSTWIN_SEGMENTS="3@2", SELFFEED_SEGMENTS="2 3", VISION_EPISODES="3",
+             VISION_DATA=str(tmp / "demos3"), LAYOUTS="60", LAYOUTS_FILE=str(tmp / "layouts.npz"),
+             VISION_SEGMENTS="3", VISFZ_SEGMENTS="2", VISFZ_SF1_SEGMENTS="2", **env)
     return subprocess.run(["bash", str(SCRIPT)], env=e, capture_output=True, text=True, timeout=600,
                           stdin=subprocess.DEVNULL)
 
@@ -49,20 +51,30 @@ def test_make_policy_trains_three_variants_and_exports_the_default(tmp_path: Pat
     firstwin = read_config(tmp_path / "runs" / "firstwin")["metadata"]
     assert firstwin["step"] == 2 and "--steps 3 --stop-at 2" in firstwin["command"]
     assert (tmp_path / "demos2" / "pepper_swap_0101" / "objects.json").is_file()
+    assert "--resume" in read_config(tmp_path / "runs" / "selffeed")["metadata"]["command"]  # its resumed segment
+    # the vision chain: 3 demos per task (the 2 linked), 60 layouts per task, the encoder alone, then the rest on it
+    assert (tmp_path / "demos3" / "shelf_placement_0102" / "objects.json").is_file()
+    assert (tmp_path / "demos3" / "pepper_banana_0101").is_symlink()
+    vision = read_config(tmp_path / "runs" / "vision")["metadata"]
+    assert vision["step"] == 3 and "--vision-only" in vision["command"] and "layouts.npz" in vision["command"]
+    assert not any("ce" in r for r in map(json.loads, (tmp_path / "runs" / "vision" / "train_log.jsonl")
+                                          .read_text().splitlines()))
     cfg = read_config(tmp_path / "default")
     meta = cfg["metadata"]
-    assert cfg["dtype"] == "float16" and meta["conditioning"] == "ngm" and meta["step"] == 3
-    assert "--self-feed-prob 0.5" in meta["command"] and "--resume" in meta["command"]  # the resumed segment
+    assert cfg["dtype"] == "float16" and meta["conditioning"] == "ngm" and meta["step"] == 2
+    assert "--self-feed-prob 1.0" in meta["command"] and "--freeze-vision" in meta["command"]
+    assert "visfz" in meta["command"]  # its --init
     assert meta["trained_from"].startswith("block_ar_ngm after 2 steps on 1 demos per task, then 3 steps on 2")
-    assert "selffeed 2 3" in meta["trained_from"] and meta["exported_from"].endswith("selffeed")
-    assert meta["demo_seeds"].startswith("100..101") and meta["command"].startswith("wayvla-")
+    assert "selffeed 2 3" in meta["trained_from"] and "vision 3; visfz 2; visfz_sf1 2" in meta["trained_from"]
+    assert meta["exported_from"].endswith("visfz_sf1")
+    assert meta["demo_seeds"].startswith("100..102") and meta["command"].startswith("wayvla-")
     assert str(ROOT) + "/" not in json.dumps(cfg["metadata"])  # repository-relative: the bundle is committed
     # everything is done already: kept, not redone
     again = make_policy(tmp_path)
     assert again.returncode == 0, again.stderr[-3000:]
     assert again.stdout.count("already trained for 2 steps") == 3
     assert "block_ar_ngm_default already at step 3" in again.stdout
-    assert again.stdout.count(" already at step ") == 5 and "make policy: training" not in again.stdout
+    assert again.stdout.count(" already at step ") == 8 and "make policy: training" not in again.stdout
     # a variant that cannot train fails the whole command, naming it
     bad = make_policy(tmp_path, VARIANTS="block_ar_ngm block_ar_bogus")
     assert bad.returncode != 0 and "block_ar_bogus failed" in bad.stderr
