@@ -1,8 +1,8 @@
 """Export a trained run as the bundled default checkpoint (fp16, repository-relative metadata); make_policy.sh's
 last step:
 
-    python bringup_scripts/export_default.py SRC DST ROOT SEED_START EPISODES DEFAULT_EPISODES DEFAULT_STEPS STEPS CHAIN \
-        [LAST_EPISODES]
+    python bringup_scripts/export_default.py SRC DST ROOT SEED_START EPISODES DEFAULT_EPISODES DEFAULT_STEPS \
+        STEPS CHAIN [LAST_EPISODES]
 
 SRC's directory name says how it was trained: `block_ar_ngm` (the variant as is), `block_ar_ngm_default` (trained
 DEFAULT_STEPS further on DEFAULT_EPISODES demos per task), or a fine-tuning stage after it, `selffeed` or

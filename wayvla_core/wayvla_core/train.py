@@ -414,12 +414,12 @@ def validate(model: WayvlaModel, data: Data, args: argparse.Namespace) -> dict[s
     out = {}
     if data.pool_val is not None and model.object_head is not None:  # the read-out on layouts it never trains on
         with torch.no_grad():
-            pool, losses, yaws = data.pool_val, [], []
+            pool, read_out, yaws = data.pool_val, [], []
             for b in range(0, len(pool["images"]), 256):
                 model.object_log = {}
-                losses.append(model.object_frames_loss({k: torch.from_numpy(v[b:b + 256]) for k, v in pool.items()}))
+                read_out.append(model.object_frames_loss({k: torch.from_numpy(v[b:b + 256]) for k, v in pool.items()}))
                 yaws += [model.object_log["obj_frames_yaw"]] if "obj_frames_yaw" in model.object_log else []
-            out["val_obj_frames"] = float(torch.stack(losses).mean())
+            out["val_obj_frames"] = float(torch.stack(read_out).mean())
             if yaws:
                 out["val_obj_frames_yaw"] = float(torch.stack(yaws).mean())
     model.train(was)
