@@ -212,9 +212,11 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.integration
-def test_workers_end_when_the_evaluation_is_killed(tmp_path):
+@pytest.mark.parametrize("delay_s", [0.0, 3.0], ids=["while-the-workers-import", "while-they-run"])
+def test_workers_end_when_the_evaluation_is_killed(tmp_path, delay_s: float):
     """A killed wayvla-eval (SIGKILL to the parent alone, as `kill` or a job runner does) leaves no worker
-    running episodes on the machine."""
+    running episodes on the machine, also when it dies before the workers have finished importing (they were
+    reparented then, and a worker that read its parent's pid itself watched the wrong one)."""
     proc = subprocess.Popen([sys.executable, "-m", "wayvla_sim_bridge.evaluate", "--checkpoint", "random-tiny",
                              "--task", TASK, "--seeds", "20", "--workers", "2"], stdin=subprocess.DEVNULL,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
@@ -226,7 +228,7 @@ def test_workers_end_when_the_evaluation_is_killed(tmp_path):
             workers = [c for c in child_pids(proc.pid)
                        if b"spawn_main" in (Path("/proc") / str(c) / "cmdline").read_bytes()]
         assert len(workers) >= 2, "the evaluation never started its two workers"
-        time.sleep(3.0)  # the workers are loading the policy or running episodes
+        time.sleep(delay_s)  # the workers are importing, loading the policy or running episodes
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         deadline = time.monotonic() + 15

@@ -334,12 +334,14 @@ def _exit_with_parent(parent: int, poll_s: float = 0.5) -> None:
     os._exit(1)
 
 
-def _init_worker(spec: str, decoder: str | None, cfg: EvalConfig, threads: int, watch_parent: bool = False) -> None:
+def _init_worker(spec: str, decoder: str | None, cfg: EvalConfig, threads: int, parent: int | None = None) -> None:
+    """``parent``: the evaluation's pid, passed from it rather than read here: a spawned worker imports for
+    seconds before this runs, and an evaluation killed meanwhile would leave it reparented, watching the wrong pid."""
     global _WORKER
     import torch
 
-    if watch_parent:
-        threading.Thread(target=_exit_with_parent, args=(os.getppid(),), name="parent-watch", daemon=True).start()
+    if parent is not None:
+        threading.Thread(target=_exit_with_parent, args=(parent,), name="parent-watch", daemon=True).start()
     torch.set_num_threads(threads)
     planner, executor, _ = load_policy(spec, decoder)
     _WORKER = EpisodeRunner(planner, executor, cfg)
@@ -378,7 +380,7 @@ def evaluate(spec: str, episodes: list[tuple[str, int]], cfg: EvalConfig, worker
             bar.set_postfix(success=sum(r["success"] for r in results.values()))
     else:
         with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init_worker,
-                                 initargs=(spec, decoder, cfg, 1, True)) as pool:
+                                 initargs=(spec, decoder, cfg, 1, os.getpid())) as pool:
             futs = {pool.submit(_run_one, t, s): i for i, (t, s) in enumerate(episodes)}
             for f in as_completed(futs):
                 results[futs[f]] = f.result()
