@@ -130,20 +130,26 @@ train_stage() {
       --batch-expert "$batch" --seed "$seed" "$@" "${resume[@]}"
   done
 }
+# grow_demos FROM TO N WHAT: TO holds links to FROM's complete bags, then the seeds up to N per task recorded
+grow_demos() {
+  local bag
+  grow_to="$2" grow_n="$3"
+  mkdir -p "$2"
+  for bag in "$1"/*/; do
+    bag="${bag%/}"
+    [ -f "$bag/metadata.yaml" ] && [ ! -e "$2/$(basename "$bag")" ] && ln -s "$(realpath "$bag")" "$2/"
+  done
+  in_turn_or_side_by_side "recording $4" record_grown pepper_banana pepper_swap shelf_placement
+}
+record_grown() {  # record_grown TASK: one task's seeds of grow_demos (a function of one item, for the side by side)
+  wayvla-sim-demos --task "$1" --episodes "$grow_n" --seed-start "$seed_start" --out "$grow_to" \
+    --image-size "$image_size" --skip-existing
+}
 # The bundled default: block_ar_ngm trained further on more layouts (the comparison of the three variants above
 # stays at the same data and steps). Its demos: links to the first EPISODES per task, then the rest recorded.
 export_from="$runs/block_ar_ngm"
 if [ "$default_steps" -gt 0 ] && finished "$runs/block_ar_ngm"; then
-  mkdir -p "$default_data"
-  for bag in "$data"/*/; do
-    bag="${bag%/}"
-    [ -f "$bag/metadata.yaml" ] && [ ! -e "$default_data/$(basename "$bag")" ] && ln -s "$(realpath "$bag")" "$default_data/"
-  done
-  record_default() {
-    wayvla-sim-demos --task "$1" --episodes "$default_episodes" --seed-start "$seed_start" --out "$default_data" \
-      --image-size "$image_size" --skip-existing
-  }
-  in_turn_or_side_by_side "recording the default's demonstrations of" record_default pepper_banana pepper_swap shelf_placement
+  grow_demos "$data" "$default_data" "$default_episodes" "the default's demonstrations of"
   export_from="$runs/block_ar_ngm_default"
   echo "make policy: the default: block_ar_ngm + $default_steps steps on $default_episodes demos per task"
   train_stage block_ar_ngm_default "$runs/block_ar_ngm" "$default_steps" --lr "$default_lr" --save-every 25 \
@@ -171,16 +177,7 @@ if [ "$finetune" != 0 ] && [ "$export_from" = "$runs/block_ar_ngm_default" ] && 
 fi
 
 if [ "$vision" != 0 ] && [ "$export_from" = "$runs/selffeed" ] && reached "$export_from" "$export_steps"; then
-  mkdir -p "$vision_data"
-  for bag in "$default_data"/*/; do  # the default's demos, linked; then the seeds after them recorded
-    bag="${bag%/}"
-    [ -f "$bag/metadata.yaml" ] && [ ! -e "$vision_data/$(basename "$bag")" ] && ln -s "$(realpath "$bag")" "$vision_data/"
-  done
-  record_vision() {
-    wayvla-sim-demos --task "$1" --episodes "$vision_episodes" --seed-start "$seed_start" --out "$vision_data" \
-      --image-size "$image_size" --skip-existing
-  }
-  in_turn_or_side_by_side "recording the vision chain's demonstrations of" record_vision pepper_banana pepper_swap shelf_placement
+  grow_demos "$default_data" "$vision_data" "$vision_episodes" "the vision chain's demonstrations of"
   wayvla-sim-demos --annotate --out "$vision_data"
   # layouts from seed 30000: outside the demos' seeds and every task's evaluation seeds
   size="$(python -c "from wayvla_core.models.configs import get_config; print(get_config('$config').image_size)")"

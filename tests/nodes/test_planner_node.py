@@ -40,7 +40,9 @@ def test_requests_during_a_decode_are_coalesced_to_the_newest_and_timings_are_re
             first_id = warm + 10
             for rid in range(first_id, first_id + 4):
                 pub.publish(PlanRequest(request_id=rid))
-                rec.spin(0.05)
+                # the first alone long enough that the worker has taken it before the rest arrive (at 50 ms a
+                # loaded machine's DDS once delivered it with the next, and the newest was taken instead)
+                rec.spin(0.5 if rid == first_id else 0.05)
             assert rec.wait_for(lambda: len(rec.plans) >= 2, timeout=15), procs[1].output()
             rec.spin(3.0)  # a third plan (an uncoalesced request) would arrive within this
         finally:
