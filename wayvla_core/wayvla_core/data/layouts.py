@@ -27,7 +27,7 @@ def load_layouts(path: Path | str) -> dict[str, np.ndarray]:
     """A ``wayvla-sim-layouts`` file, checked: ``images``, ``tasks``, ``seeds``, ``objects`` of one length."""
     try:
         with np.load(path) as f:
-            out = {k: f[k] for k in ("images", "tasks", "seeds", "objects")}
+            out = {k: f[k] for k in KEYS}
     except (OSError, ValueError, KeyError) as e:
         raise ValueError(f"{path} is not a wayvla-sim-layouts file (images, tasks, seeds, objects): {e}") from None
     n = len(out["images"])
