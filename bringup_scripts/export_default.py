@@ -6,7 +6,7 @@ last step:
 
 SRC's directory name says how it was trained: `block_ar_ngm` (the variant as is), `block_ar_ngm_default` (trained
 DEFAULT_STEPS further on DEFAULT_EPISODES demos per task), or a fine-tuning stage after it, `selffeed` or
-`visfz_sf1` (the stages CHAIN; LAST_EPISODES: demos per task of the last ones, default DEFAULT_EPISODES).
+`visfz_pb` (the stages CHAIN; LAST_EPISODES: demos per task of the last ones, default DEFAULT_EPISODES).
 """
 
 from __future__ import annotations

@@ -2,8 +2,9 @@
 # make policy: scripted sim demonstrations -> waypoint extraction (inside the dataset) -> training of the
 # `small` config (CONFIG=...) in the paper's three variants with the same data, initialization, seed and steps ->
 # the bundled default: the Block-AR + NGM run trained on (DEFAULT_STEPS more steps, on DEFAULT_EPISODES demos
-# per task: the first EPISODES and more), then fine-tuned in three stages (FINETUNE=0: none; below), exported as
-# fp16 safetensors. DEFAULT_STEPS=0 exports the variant as is.
+# per task: the first EPISODES and more), then fine-tuned in three stages (FINETUNE=0: none), the vision chain
+# (VISION=0: none) and the pepper_banana focus stage (FOCUS=0: none; all below), exported as fp16 safetensors.
+# DEFAULT_STEPS=0 exports the variant as is.
 #
 #   bringup_scripts/make_policy.sh            # everything, with the settings below
 #   EPISODES=48 STEPS=1500 VARIANTS="block_ar_ngm" bringup_scripts/make_policy.sh
@@ -41,7 +42,7 @@ selffeed_segments="${SELFFEED_SEGMENTS:-1200 2700 3900}"  # 3: all windows again
 # Then the vision chain (VISION=0: none): VISION_EPISODES demos per task (the default's and more), LAYOUTS labelled
 # layouts per task (wayvla-sim-layouts), 4: the encoder alone on them (the banana's yaw decides the right arm's
 # wrist branch, and the planner's own encoder never learned it), 5: the planner and expert on that encoder, frozen,
-# 6: the same with every planner window fed its own decoded blocks (the plan's compounding errors).
+# 6: the same with every planner window fed its own decoded blocks (the plan's compounding errors), 7: more of 6.
 vision="${VISION:-1}"
 vision_episodes="${VISION_EPISODES:-512}"
 vision_data="${VISION_DATA:-$root/data/demos$vision_episodes}"
@@ -50,6 +51,13 @@ layouts_file="${LAYOUTS_FILE:-$root/data/layouts$layouts.npz}"
 vision_segments="${VISION_SEGMENTS:-5000}"   # 4: encoder steps (128 frames each; ~5 min)
 visfz_segments="${VISFZ_SEGMENTS:-1500}"     # 5: planner + expert steps on the frozen encoder (~28 min)
 visfz_sf1_segments="${VISFZ_SF1_SEGMENTS:-1500}"  # 6: the same, --self-feed-prob 1 (~29 min)
+visfz_sf2_segments="${VISFZ_SF2_SEGMENTS:-2000}"  # 7: the same again, in another batch order (~34 min)
+# Then on pepper_banana's demos and half as many of pepper_swap's (shelf_placement, which no stage solved, left out):
+# pepper_banana gets two thirds of the batches instead of one (FOCUS=0: none).
+focus="${FOCUS:-1}"
+focus_swap="${FOCUS_SWAP:-$((vision_episodes / 2))}"
+focus_data="${FOCUS_DATA:-$root/data/demos_pb${vision_episodes}_ps$focus_swap}"
+visfz_pb_segments="${VISFZ_PB_SEGMENTS:-2000}"  # 8: visfz_sf2's flags on those demos (~30 min)
 
 t0=$(date +%s)
 chain="" last_episodes=""  # the fine-tuning stages of the exported run and their demos per task, for its metadata
@@ -141,6 +149,20 @@ grow_demos() {
   done
   in_turn_or_side_by_side "recording $4" record_grown pepper_banana pepper_swap shelf_placement
 }
+# focus_demos FROM TO N: TO holds links to FROM's pepper_banana bags and its first N pepper_swap ones (by seed)
+focus_demos() {
+  local bag k
+  mkdir -p "$2"
+  for bag in "$1"/pepper_banana_*/; do
+    bag="${bag%/}"
+    if [ ! -e "$2/$(basename "$bag")" ]; then ln -s "$(realpath "$bag")" "$2/"; fi
+  done
+  for ((k = seed_start; k < seed_start + $3; k++)); do
+    bag="$1/$(printf 'pepper_swap_%04d' "$k")"
+    if [ ! -d "$bag" ]; then echo "make policy: $bag is missing (FOCUS_SWAP=$3 > VISION_EPISODES?)" >&2; return 1; fi
+    if [ ! -e "$2/$(basename "$bag")" ]; then ln -s "$(realpath "$bag")" "$2/"; fi
+  done
+}
 record_grown() {  # record_grown TASK: one task's seeds of grow_demos (a function of one item, for the side by side)
   wayvla-sim-demos --task "$1" --episodes "$grow_n" --seed-start "$seed_start" --out "$grow_to" \
     --image-size "$image_size" --skip-existing
@@ -191,8 +213,18 @@ if [ "$vision" != 0 ] && [ "$export_from" = "$runs/selffeed" ] && reached "$expo
           --object-first-block --object-weight 3 "${yaw[@]}" --threads 2)
   train_stage visfz "$runs/vision" "$visfz_segments" "${frozen[@]}" --self-feed-prob 0.5
   train_stage visfz_sf1 "$runs/visfz" "$visfz_sf1_segments" "${frozen[@]}" --self-feed-prob 1.0
-  chain="$chain; then on $vision_episodes demos per task and $layouts layouts per task: vision $vision_segments; visfz $visfz_segments; visfz_sf1 $visfz_sf1_segments"
-  export_from="$runs/visfz_sf1" export_steps="$(final_step "$visfz_sf1_segments")" last_episodes="$vision_episodes"
+  # seed 1: visfz_sf1's flags and data in another batch order (seed 0 would draw visfz_sf1's batches again)
+  train_stage visfz_sf2 "$runs/visfz_sf1" "$visfz_sf2_segments" "${frozen[@]}" --self-feed-prob 1.0 --seed 1
+  chain="$chain; then on $vision_episodes demos per task and $layouts layouts per task: vision $vision_segments; visfz $visfz_segments; visfz_sf1 $visfz_sf1_segments; visfz_sf2 $visfz_sf2_segments"
+  export_from="$runs/visfz_sf2" export_steps="$(final_step "$visfz_sf2_segments")" last_episodes="$vision_episodes"
+fi
+
+if [ "$focus" != 0 ] && [ "$export_from" = "$runs/visfz_sf2" ] && reached "$export_from" "$export_steps"; then
+  focus_demos "$vision_data" "$focus_data" "$focus_swap"
+  stage_data="$focus_data"
+  train_stage visfz_pb "$runs/visfz_sf2" "$visfz_pb_segments" "${frozen[@]}" --self-feed-prob 1.0
+  chain="$chain; then on $vision_episodes pepper_banana and $focus_swap pepper_swap demos: visfz_pb $visfz_pb_segments"
+  export_from="$runs/visfz_pb" export_steps="$(final_step "$visfz_pb_segments")"
 fi
 
 if reached "$export_from" "$export_steps"; then
