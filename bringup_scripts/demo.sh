@@ -3,14 +3,16 @@
 # executor (bringup_scripts/sim_stack.sh) with a recorder, runs one episode to success or its step budget,
 # stops everything, and prints the bag's telemetry report; the timeline PNG is written beside the bag.
 #
-#   bringup_scripts/demo.sh [--task NAME] [--seed N] [--timeout S] [--mode wait|overlap] [sim_stack args...]
+#   bringup_scripts/demo.sh [--task NAME] [--seed N] [--timeout S] [--mode wait|overlap|plan] [sim_stack args...]
 #
-# Default: receding-horizon `overlap` with a 6-tick expert look-ahead, the setting that keeps the arms moving
-# (bench/duty_cycle.py); `--mode wait` is the paper's robot protocol (arms held while the planner works).
+# Default: `plan` (each plan executed to its end, then the next one decoded: the in-process evaluation's protocol,
+# the one the bundled policy is measured with) with a 6-tick expert look-ahead. `--mode overlap` (receding
+# horizon, the setting that keeps the arms moving most: bench/duty_cycle.py) also takes the look-ahead; `--mode
+# wait` is the paper's robot protocol (a new plan after each first segment, arms held while the planner works).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 . "$root/bringup_scripts/env.sh"
-task=pepper_banana seed=1000 timeout=240 mode=overlap extra=()
+task=pepper_banana seed=1000 timeout=240 mode=plan extra=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --task) task="$2"; shift ;;
@@ -28,7 +30,7 @@ policy="${ckpt#"$root"/}"
 [ -n "$ckpt" ] || policy="random-init tiny (no bundled checkpoint)"
 echo "demo: task $task seed $seed, replan_mode $mode, policy $policy, run in ${run_dir#"$root"/}"
 
-[ "$mode" = overlap ] && extra=(--executor-param lookahead_ticks:=6 "${extra[@]}")
+[ "$mode" != wait ] && extra=(--executor-param lookahead_ticks:=6 "${extra[@]}")
 "$root/bringup_scripts/sim_stack.sh" --task "$task" --seed "$seed" --mode "$mode" --record "$run_dir/bag" --logs "$run_dir" \
   "${extra[@]}" > "$run_dir/sim_stack.log" 2>&1 &
 stack=$!

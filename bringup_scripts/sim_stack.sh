@@ -2,7 +2,7 @@
 # sim_stack.sh: the whole stack in simulation — sim bridge, planner and executor (three processes, or
 # planner + executor co-located in one), a task reset (which sets the instruction), until Ctrl-C.
 #
-#   bringup_scripts/sim_stack.sh [--colocated] [--task NAME] [--seed N] [--mode wait|overlap]
+#   bringup_scripts/sim_stack.sh [--colocated] [--task NAME] [--seed N] [--mode wait|overlap|plan]
 #       [--duration SECONDS] [--record DIR] [--logs DIR]
 #       [--sim-param k:=v]... [--planner-param k:=v]... [--executor-param k:=v]...
 #

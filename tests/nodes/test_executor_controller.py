@@ -104,6 +104,23 @@ def test_overlap_mode_keeps_moving_on_the_current_plan_and_switches_at_a_boundar
     check_limits(rig.commands)
 
 
+def test_plan_mode_runs_every_segment_of_a_plan_then_requests_the_next() -> None:
+    rig = Rig("plan", expert_ticks=3, plan_ticks=4, lookahead=4, d=6, k=3)
+    rig.step(150)
+    moving = [(rid, wi) for ph, rid, wi, _ in rig.statuses if ph == "moving"]
+    plans = sorted({rid for rid, _ in moving})
+    assert len(plans) >= 3 and rig.requests == sorted(rig.requests)
+    # each finished plan ran all its 3 segments, 6 ticks each, in order; one request per plan
+    for rid in plans[:-1]:
+        assert [wi for r, wi in moving if r == rid] == [0] * 6 + [1] * 6 + [2] * 6, rid
+    assert len(rig.requests) == len(plans) or len(rig.requests) == len(plans) + 1
+    # the arms wait for the planner once per plan (after its last segment), not after its first; the look-ahead
+    # hides the expert between segments
+    s = rig.phase_string()
+    assert re.fullmatch(r"P+E*(M{18}P+E*)+M*P*E*", s), s
+    check_limits(rig.commands)
+
+
 def test_lookahead_hides_the_expert_latency_in_overlap_mode() -> None:
     rig_no = Rig("overlap", expert_ticks=4, plan_ticks=6, d=8)
     rig_la = Rig("overlap", expert_ticks=4, plan_ticks=6, d=8, lookahead=6)

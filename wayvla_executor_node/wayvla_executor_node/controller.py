@@ -5,7 +5,9 @@ Execution semantics (paper §4.1, DESIGN.md "Execution semantics"):
   D actions are streamed one per tick through the ruckig smoother;
 - receding horizon: a new plan is requested as soon as the first segment of the current plan has been
   executed. `wait` holds the arms until it arrives (the paper's robot protocol); `overlap` goes on with
-  the current plan's next segments and switches to the new plan at the next segment boundary;
+  the current plan's next segments and switches to the new plan at the next segment boundary; `plan`
+  executes every segment of a plan and requests the next one when it is used up (the in-process evaluation's
+  protocol, `wayvla-eval --replan plan`: the arms hold while the planner works, once per plan);
 - an ended (d = 0) plan whose waypoints are used up, or an empty plan, leads to a new request;
 - look-ahead (optional): the next segment's expert starts `lookahead_ticks` before the current segment
   ends, from the state the current segment is commanded to reach (its last action);
@@ -34,7 +36,7 @@ from wayvla_executor_node.smoothing import Smoother
 from wayvla_executor_node.validation import PlanLimits, PlanRejected, validate_plan
 
 MOVING, WAITING_PLAN, WAITING_EXPERT, HOLDING, IDLE = "moving", "waiting_plan", "waiting_expert", "holding", "idle"
-REPLAN_MODES = ("wait", "overlap")
+REPLAN_MODES = ("wait", "overlap", "plan")
 # Holds after which the current plan is resumed (if short) rather than replaced by a new one.
 PAUSE_REASONS = ("stale_joint_states", "stopped_sim")
 
@@ -338,10 +340,10 @@ class Controller:
         self._log.append(f"plan {rid}: {len(plan.waypoints)} waypoints, ends={plan.ends}")
 
     def _launch_next(self, now: float, seg: _Segment, lookahead: bool) -> None:
-        """Submit the expert for the segment after `seg`: the incoming plan's first, else (overlap) the next one."""
+        """Submit the expert for the segment after `seg`: the incoming plan's first, else (overlap, plan) the next."""
         if self.incoming is not None:
             rid, plan, index = self.incoming[0], self.incoming[1], 0
-        elif self.cfg.replan_mode == "overlap" and self.plan is not None and seg.request_id == self.plan_id:
+        elif self.cfg.replan_mode in ("overlap", "plan") and self.plan is not None and seg.request_id == self.plan_id:
             rid, plan, index = self.plan_id, self.plan, seg.index + 1
         else:
             return  # wait mode: the next segment belongs to a plan that has not arrived
@@ -399,7 +401,7 @@ class Controller:
         self.segment = None
         request = None
         first = seg.index == 0 and seg.request_id == self.plan_id
-        if first and not self.requested_after_first:
+        if first and not self.requested_after_first and self.cfg.replan_mode != "plan":
             self.requested_after_first = True
             if self.incoming is None and not self.sent_ids:
                 request = self._request(now)  # receding horizon: the first segment is done

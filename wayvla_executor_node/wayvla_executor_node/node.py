@@ -30,7 +30,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from wayvla_core.profiles import get_profile, profile_names
 from wayvla_core.types import Observation
-from wayvla_executor_node.controller import Controller, ControllerConfig, ExpertJob, ExpertResult
+from wayvla_executor_node.controller import REPLAN_MODES, Controller, ControllerConfig, ExpertJob, ExpertResult
 from wayvla_executor_node.validation import PlanLimits
 from wayvla_msgs.msg import ExecutorState, PlanRejection, PlanRequest, WaypointPlan
 from wayvla_ros.convert import ConversionError, image_to_rgb, joint_positions, seconds_from_stamp
@@ -56,7 +56,8 @@ PARAMS = [
           "'tiny'; or python:MODULE:FUNCTION"),
     Param("profile", "dual_arm", "robot profile", choices=tuple(profile_names())),
     Param("control_rate_hz", 30.0, "control loop rate", min=1.0, max=1000.0),
-    Param("replan_mode", "wait", "receding-horizon replanning mode", choices=("wait", "overlap")),
+    Param("replan_mode", "wait", "wait / overlap: receding-horizon replanning (after each plan's first segment); "
+          "plan: after the plan is used up", choices=REPLAN_MODES),
     Param("lookahead_ticks", 0, "start the next segment's expert this many ticks before the segment ends; 0 = off",
           min=0, max=32),
     Param("smoother_lead_ticks", 3, "ruckig is steered to the expert's action this many ticks ahead (arriving at "
