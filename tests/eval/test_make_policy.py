@@ -32,7 +32,7 @@ def make_policy(tmp: Path, **env: str) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.integration
-@pytest.mark.timeout(600)  # eleven tiny training runs and their data, twice
+@pytest.mark.timeout(600)  # a dozen tiny training runs and their data, then all of it again (kept)
 def test_make_policy_trains_three_variants_and_exports_the_default(tmp_path: Path) -> None:
     r = make_policy(tmp_path)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
