@@ -246,7 +246,7 @@ class EpisodeRunner:
         self.policy_s = 0.0
         self._plan_prefix = None
         clock = [0.0]
-        mode = "overlap" if cfg.replan == "plan" else "wait"  # overlap + a plan held back until used up = replan
+        mode = "plan" if cfg.replan == "plan" else "wait"  # the executor's protocols: after the plan / receding
         ccfg = ControllerConfig(dt=1.0 / self.profile.control_hz, replan_mode=mode, planner_timeout_s=math.inf)
         ctl = Controller(ccfg, self.limits, self.plan_limits, self._submit, clock=lambda: clock[0])
         dt, spc = 1.0 / self.profile.control_hz, sim.steps_per_control
@@ -265,11 +265,9 @@ class EpisodeRunner:
                 if not np.all(np.isfinite(q)):
                     raise FloatingPointError("the simulation produced non-finite joint positions")
                 ctl.on_joint_state(q, sim.time)
-                used_up = ctl.segment is None and ctl.incoming is None and \
-                    (ctl.plan is None or ctl.wp_index >= len(ctl.plan.waypoints))
                 if pending is not None and pending not in ctl.sent_ids:
                     pending = None  # the controller dropped the request (a hold); it asks anew when it resumes
-                if pending is not None and clock[0] >= retry_at and (cfg.replan == "receding" or used_up):
+                if pending is not None and clock[0] >= retry_at:
                     try:
                         accepted = self._deliver(ctl, pending)
                     except Exception as e:  # noqa: BLE001 - reported as the episode's failure
