@@ -64,6 +64,16 @@ class Probe:
     def reset(self, task: str, seed: int) -> ResetTask.Response:
         return self.call(self.reset_client, ResetTask.Request(task=task, seed=seed))
 
+    def counters_once(self, key: str, base: dict[str, float], want: float, timeout: float = 10.0) -> dict[str, float]:
+        """Counters once `key` has grown by `want` since `base`, or at `timeout`: reliable QoS delivers every
+        command, though a loaded machine may take a while to hand over the last ones."""
+        deadline = time.monotonic() + timeout
+        while True:
+            self.spin(0.2)
+            _, counters = self.status()
+            if counters[key] - base[key] >= want or time.monotonic() > deadline:
+                return counters
+
     def latest_q(self) -> np.ndarray:
         return joint_positions(self.joint_states[-1][1], NAMES)
 
@@ -134,15 +144,8 @@ def test_joint_states_follow_streamed_commands(bridge: tuple[Probe, NodeProcess]
     others = [i for i, n in enumerate(NAMES) if n not in target and not n.endswith("gripper")]
     assert np.max(np.abs(q[others] - q0[others])) < 0.03, "uncommanded joints must keep their targets"
     assert np.max(np.abs(joint_positions(recent[-1], NAMES)[:14] - joint_positions(recent[-10], NAMES)[:14])) < 0.01
-    # reliable QoS: every command sent arrives, though a loaded machine may take a while to hand over the last ones
-    deadline = time.monotonic() + 10.0
-    while True:
-        probe.spin(0.2)
-        _, counters = probe.status()
-        accepted = counters["commands_accepted"] - before["commands_accepted"]
-        if accepted >= probe.sent - sent0 or time.monotonic() > deadline:
-            break
-    assert accepted == probe.sent - sent0 > 30
+    counters = probe.counters_once("commands_accepted", before, probe.sent - sent0)
+    assert counters["commands_accepted"] - before["commands_accepted"] == probe.sent - sent0 > 30
     assert counters["commands_rejected"] == 0 and counters["targets_clamped"] == 0
 
 
@@ -175,8 +178,7 @@ def test_malformed_commands_are_rejected_counted_and_survived(bridge: tuple[Prob
     for msg in bad:
         probe.command_pub.publish(msg)
         probe.spin(0.05)
-    probe.spin(0.5)
-    _, after = probe.status()
+    after = probe.counters_once("commands_rejected", before, len(bad))
     assert after["commands_rejected"] - before["commands_rejected"] == len(bad), proc.output()
     assert after["commands_accepted"] == before["commands_accepted"]
     assert np.max(np.abs(probe.latest_q()[:14] - q_before[:14])) < 0.02, "a rejected command moved the robot"
@@ -185,8 +187,7 @@ def test_malformed_commands_are_rejected_counted_and_survived(bridge: tuple[Prob
     j = NAMES.index("left_joint_7")
     sent0 = probe.sent
     probe.stream(lambda: joint_state_msg(["left_joint_7", "left_gripper"], np.array([hi[j] + 1.0, 0.5])), seconds=1.5)
-    probe.spin(0.2)
-    _, clamped = probe.status()
+    clamped = probe.counters_once("targets_clamped", after, 2 * (probe.sent - sent0))
     assert clamped["targets_clamped"] - after["targets_clamped"] == 2 * (probe.sent - sent0)
     q = probe.latest_q()
     assert hi[j] - 0.05 < q[j] <= hi[j] + 0.01 and q[NAMES.index("left_gripper")] <= hi[14] + 0.002
