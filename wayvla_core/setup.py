@@ -21,7 +21,8 @@ setup(
     entry_points={
         "console_scripts": [
             'wayvla-waypoints = wayvla_core.waypoints_cli:main',
-            'wayvla-train = wayvla_core.train:main'
+            'wayvla-train = wayvla_core.train:main',
+            'wayvla-average = wayvla_core.average:main'
         ],
     },
 )

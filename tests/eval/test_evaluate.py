@@ -181,6 +181,20 @@ def test_cli_reports_success_rate_and_failures(capsys):
     assert "sub-goals reached: pepper grasped 0/1" in text and "closest TCP (median): pepper " in text
 
 
+def test_tuning_seeds_and_denoise_steps_are_the_ones_asked_for(capsys):
+    from wayvla_sim_bridge import evaluate
+
+    assert main(["--checkpoint", "random-tiny", "--task", TASK, "--seeds", "2", "--seed-start", "9000",
+                 "--step-budget", "10", "--workers", "1", "--denoise-steps", "3", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert [e["seed"] for e in rep["episodes"]] == [9000, 9001] and rep["config"]["denoise_steps"] == 3
+    assert evaluate._WORKER.executor.steps == 3  # the worker's expert integrates with 3 Euler steps
+    with pytest.raises(SystemExit, match="miss pepper_banana's evaluation seeds 1000..1049"):
+        main(["--checkpoint", "random-tiny", "--task", TASK, "--seeds", "5", "--seed-start", "996"])
+    with pytest.raises(ValueError, match="denoise_steps must be >= 1"):
+        EvalConfig(denoise_steps=0)
+
+
 def test_bad_arguments_are_explained():
     with pytest.raises(SystemExit, match="unknown task"):
         main(["--checkpoint", "random-tiny", "--task", "nope", "--seeds", "1"])

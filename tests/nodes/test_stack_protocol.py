@@ -45,7 +45,8 @@ def test_plans_flow_commands_stream_and_phases_follow_the_protocol(tmp_path: Pat
         procs = [node("wayvla_sim_bridge", "sim_bridge", SIM, env, tmp_path / "sim.log"),
                  node("wayvla_planner_node", "planner", ["checkpoint:=tiny"], env, tmp_path / "planner.log"),
                  node("wayvla_executor_node", "executor", ["checkpoint:=tiny", f"replan_mode:={mode}",
-                                                           f"trajectory_topic:={TRAJECTORY[mode]}"], env,
+                                                           f"trajectory_topic:={TRAJECTORY[mode]}",
+                                                           "denoise_steps:=4"], env,
                       tmp_path / "executor.log")]
         try:
             logs = lambda: "\n".join(p.output()[-3000:] for p in procs)  # noqa: E731
@@ -58,6 +59,7 @@ def test_plans_flow_commands_stream_and_phases_follow_the_protocol(tmp_path: Pat
         finally:
             stop_all(procs)
     assert not rec.violations, rec.violations[:3]
+    assert "denoise_steps=4" in (tmp_path / "executor.log").read_text(errors="replace")  # the expert's Euler steps
     window = [(t, m) for t, m in rec.states if t >= t0]
     # 30 Hz: the executor's ticks (its own stamps) are one period apart. Intervals over 1.5 periods are a state
     # this subscriber lost or a tick the 2-core CI machine starved (four ROS processes share it; rcl timers skip a

@@ -78,6 +78,8 @@ PARAMS = [
           "empty = off (e.g. /position_joint_trajectory_controller/joint_trajectory). With '{arm}' in it, one "
           "topic per arm (left/right), each with that arm's joints (and gripper): one controller per arm"),
     Param("trajectory_include_grippers", False, "include the gripper joints in the JointTrajectory"),
+    Param("denoise_steps", 0, "Euler steps of the expert's flow (latency against accuracy); 0 = the checkpoint's "
+          "num_denoise_steps", min=0, max=1000),
     Param("seed", 0, "seed of a random-init model and of the sampled delays", min=0),
     Param("torch_threads", 1, "torch CPU threads for the expert", min=1, max=64),
 ]
@@ -92,6 +94,12 @@ class ExecutorNode(Node):
         self.expert = policy if policy is not None else load_interruptibly(lambda: make_policies(
             p["checkpoint"], ("executor",), p["profile"], p["seed"], p["torch_threads"])["executor"], self.context)
         p["cameras"] = resolve_cameras(self.expert, p["cameras"])
+        if p["denoise_steps"]:
+            if hasattr(self.expert, "steps"):
+                self.expert.steps = p["denoise_steps"]
+            else:
+                self.get_logger().warning(f"denoise_steps {p['denoise_steps']} ignored: the policy "
+                                          f"{type(self.expert).__name__} has no Euler steps to set")
         self.delay = LatencyInjection(p["expert_delay_ms"], p["expert_delay_jitter_ms"], p["expert_delay_mode"],
                                       p["seed"] + 1)
         self.dt = 1.0 / p["control_rate_hz"]
@@ -134,7 +142,8 @@ class ExecutorNode(Node):
         self.timer = self.create_timer(self.dt, self._tick, callback_group=MutuallyExclusiveCallbackGroup())
         self.get_logger().info(
             f"executor serving /wayvla/plan -> {p['command_topic']} at {p['control_rate_hz']:.0f} Hz "
-            f"(replan_mode={p['replan_mode']}, lookahead_ticks={p['lookahead_ticks']}"
+            f"(replan_mode={p['replan_mode']}, lookahead_ticks={p['lookahead_ticks']}, "
+            f"denoise_steps={getattr(self.expert, 'steps', 'n/a')}"
             + (f", trajectory on {', '.join(t for t, _, _ in self.trajectory_pubs)}" if self.trajectory_pubs else "")
             + (f", expert delay {p['expert_delay_ms']:.0f} ms ({p['expert_delay_mode']})" if self.delay.active else "")
             + ")")

@@ -103,6 +103,7 @@ class EvalConfig:
     image_size: int = 224  # rendered camera size (the demonstrations' size); the policy resizes
     planner: str = "policy"  # PLANNERS
     executor: str = "policy"  # EXECUTORS
+    denoise_steps: int | None = None  # the expert's Euler steps; None = the checkpoint's num_denoise_steps
 
     def __post_init__(self) -> None:
         if self.replan not in REPLAN:
@@ -113,6 +114,8 @@ class EvalConfig:
             raise ValueError(f"executor must be one of {EXECUTORS}, got {self.executor!r}")
         if self.step_budget is not None and self.step_budget < 1:
             raise ValueError(f"step_budget must be >= 1, got {self.step_budget}")
+        if self.denoise_steps is not None and self.denoise_steps < 1:
+            raise ValueError(f"denoise_steps must be >= 1, got {self.denoise_steps}")
 
 
 def interpolate_actions(state: np.ndarray, waypoint, horizon: int, profile) -> np.ndarray:
@@ -342,6 +345,8 @@ def _init_worker(spec: str, decoder: str | None, cfg: EvalConfig, threads: int, 
         threading.Thread(target=_exit_with_parent, args=(parent,), name="parent-watch", daemon=True).start()
     torch.set_num_threads(threads)
     planner, executor, _ = load_policy(spec, decoder)
+    if cfg.denoise_steps is not None:
+        executor.steps = cfg.denoise_steps
     _WORKER = EpisodeRunner(planner, executor, cfg)
 
 
@@ -349,7 +354,9 @@ def _run_one(task: str, seed: int) -> dict:
     return _WORKER.run(task, seed)
 
 
-def episode_list(tasks: list[str], n_seeds: int) -> list[tuple[str, int]]:
+def episode_list(tasks: list[str], n_seeds: int, seed_start: int | None = None) -> list[tuple[str, int]]:
+    """The first ``n_seeds`` of each task's fixed evaluation seeds, or, with ``seed_start``, the seeds
+    ``seed_start ..`` instead (tuning seeds: inference settings chosen on them do not fit the benchmark)."""
     from wayvla_sim_bridge.tasks import TASKS, make_task
 
     out = []
@@ -357,9 +364,17 @@ def episode_list(tasks: list[str], n_seeds: int) -> list[tuple[str, int]]:
         if t not in TASKS:
             raise SystemExit(f"unknown task {t!r}; known tasks: {', '.join(TASKS)} (or 'all')")
         seeds = make_task(t).eval_seeds
-        if not 1 <= n_seeds <= len(seeds):
-            raise SystemExit(f"--seeds must be in 1..{len(seeds)} (task {t} has {len(seeds)} fixed evaluation seeds)")
-        out += [(t, s) for s in seeds[:n_seeds]]
+        if seed_start is None:
+            if not 1 <= n_seeds <= len(seeds):
+                raise SystemExit(f"--seeds must be in 1..{len(seeds)} (task {t} has {len(seeds)} fixed "
+                                 "evaluation seeds)")
+            out += [(t, s) for s in seeds[:n_seeds]]
+            continue
+        tuning = range(seed_start, seed_start + n_seeds)
+        if seed_start < 0 or n_seeds < 1 or set(tuning) & set(seeds):
+            raise SystemExit(f"--seed-start {seed_start} --seeds {n_seeds}: tuning seeds must be >= 0 and miss "
+                             f"{t}'s evaluation seeds {seeds[0]}..{seeds[-1]}")
+        out += [(t, s) for s in tuning]
     return out
 
 
@@ -445,6 +460,8 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
                          "segment")
     ap.add_argument("--step-budget", type=int, default=None, help="control steps per episode (default: the task's)")
     ap.add_argument("--image-size", type=int, default=224, help="rendered camera size, px (the demos' size)")
+    ap.add_argument("--denoise-steps", type=int, default=None,
+                    help="the expert's Euler steps (default: the checkpoint's num_denoise_steps)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -452,6 +469,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkpoint", required=True, help="checkpoint directory, or random-tiny[:suffix|naive|ngm]")
     ap.add_argument("--task", nargs="+", required=True, help="task name(s), or 'all'")
     ap.add_argument("--seeds", type=int, default=50, help="the first N of each task's fixed evaluation seeds")
+    ap.add_argument("--seed-start", type=int, default=None,
+                    help="run the N seeds from this one instead of the evaluation seeds (tuning seeds; pick them "
+                         "outside the demos' seeds too)")
     ap.add_argument("--decoder", default=None, choices=("block_ar", "token_ar"),
                     help="default: the checkpoint's training decoder")
     ap.add_argument("--erase-endpoint", action="store_true", help="q~_i := s_i for every segment (for U)")
@@ -466,8 +486,9 @@ def main(argv: list[str] | None = None) -> int:
     from wayvla_sim_bridge.tasks import TASKS
 
     tasks = list(TASKS) if a.task == ["all"] else a.task
-    cfg = EvalConfig(a.replan, a.erase_endpoint, a.step_budget, a.image_size, a.planner, a.executor)
-    episodes = episode_list(tasks, a.seeds)
+    cfg = EvalConfig(a.replan, a.erase_endpoint, a.step_budget, a.image_size, a.planner, a.executor,
+                     a.denoise_steps)
+    episodes = episode_list(tasks, a.seeds, a.seed_start)
     _, _, info = load_policy(a.checkpoint, a.decoder)  # fails fast on a bad checkpoint, before any worker starts
     results = evaluate(a.checkpoint, episodes, cfg, a.workers, a.decoder)
     summary = summarize(results)

@@ -166,6 +166,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for (_planner, executor, info), label in zip(policies, row_labels(infos), strict=True):
         m = executor.model
+        if a.denoise_steps is not None:
+            executor.steps = a.denoise_steps
         if (m.cfg.action_horizon, m.profile.action_dim) != (D, A):
             raise SystemExit(f"{info.spec}: action horizon/dims {(m.cfg.action_horizon, m.profile.action_dim)} differ "
                              f"from the first checkpoint's {(D, A)}; compare models of one profile and horizon")
@@ -177,9 +179,11 @@ def main(argv: list[str] | None = None) -> int:
                "per_segment": f.per_segment, "retention": None, "SR_intact": None, "U_pp": None, "closed_loop": None}
         if episodes:
             kw = dict(workers=a.workers, decoder=info.decoder)
-            intact = evaluate(info.spec, episodes, EvalConfig(a.replan, False, a.step_budget, a.image_size, a.planner),
+            intact = evaluate(info.spec, episodes, EvalConfig(a.replan, False, a.step_budget, a.image_size, a.planner,
+                                                               denoise_steps=a.denoise_steps),
                               **kw, desc=f"{label}: intact")
-            erased = evaluate(info.spec, episodes, EvalConfig(a.replan, True, a.step_budget, a.image_size, a.planner),
+            erased = evaluate(info.spec, episodes, EvalConfig(a.replan, True, a.step_budget, a.image_size, a.planner,
+                                                               denoise_steps=a.denoise_steps),
                               **kw, desc=f"{label}: erased")
             u = utility(intact, erased)
             row.update(SR_intact=u["SR_intact"], U_pp=u["U_pp"], closed_loop=u,
