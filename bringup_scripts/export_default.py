@@ -6,7 +6,7 @@ last step:
 
 SRC's directory name says how it was trained: `block_ar_ngm` (the variant as is), `block_ar_ngm_default` (trained
 DEFAULT_STEPS further on DEFAULT_EPISODES demos per task), or a fine-tuning stage after it, `selffeed` or
-`visfz_pb` (the stages CHAIN; LAST_EPISODES: demos per task of the last ones, default DEFAULT_EPISODES).
+`visfz_pb_avg` (the stages CHAIN; LAST_EPISODES: demos per task of the last ones, default DEFAULT_EPISODES).
 """
 
 from __future__ import annotations
@@ -33,9 +33,12 @@ def main(argv: list[str]) -> int:
                                 f"then {default_steps} steps")
     if further and chain:  # selffeed and the stages after it
         meta["trained_from"] += f" on {default_episodes}, then the fine-tuning stages (schedules) {chain}"
-    cmd = meta.get("command", "").split()
-    if cmd and cmd[0].endswith(("train.py", "wayvla-train")):
-        meta["command"] = " ".join(["wayvla-train", *cmd[1:]])
+    for m in (meta, *meta.get("averaged_from", [])):  # the installed script's path -> its command name
+        cmd = m.get("command", "").split()
+        if cmd and cmd[0].endswith(("train.py", "wayvla-train")):
+            m["command"] = " ".join(["wayvla-train", *cmd[1:]])
+        elif cmd and cmd[0].endswith("wayvla-average"):
+            m["command"] = " ".join(["wayvla-average", *cmd[1:]])
     # paths relative to the repository: the checkpoint is committed and must not name this machine
     meta = json.loads(json.dumps(meta).replace(root.rstrip("/") + "/", ""))
     save_checkpoint(dst, model, fp16=True, metadata=meta)

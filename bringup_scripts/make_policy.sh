@@ -3,7 +3,8 @@
 # `small` config (CONFIG=...) in the paper's three variants with the same data, initialization, seed and steps ->
 # the bundled default: the Block-AR + NGM run trained on (DEFAULT_STEPS more steps, on DEFAULT_EPISODES demos
 # per task: the first EPISODES and more), then fine-tuned in three stages (FINETUNE=0: none), the vision chain
-# (VISION=0: none) and the pepper_banana focus stage (FOCUS=0: none; all below), exported as fp16 safetensors.
+# (VISION=0: none) and the pepper_banana focus stages (FOCUS=0: none; all below), the mean of the last two's
+# weights exported as fp16 safetensors.
 # DEFAULT_STEPS=0 exports the variant as is.
 #
 #   bringup_scripts/make_policy.sh            # everything, with the settings below
@@ -58,6 +59,9 @@ focus="${FOCUS:-1}"
 focus_swap="${FOCUS_SWAP:-$((vision_episodes / 2))}"
 focus_data="${FOCUS_DATA:-$root/data/demos_pb${vision_episodes}_ps$focus_swap}"
 visfz_pb_segments="${VISFZ_PB_SEGMENTS:-2000}"  # 8: visfz_sf2's flags on those demos (~30 min)
+visfz_pb2_segments="${VISFZ_PB2_SEGMENTS:-1500}"  # 9: more of 8 in another batch order (~23 min); then the
+# bundled default is the mean of 8's and 9's weights (wayvla-average; AVERAGE=0: 9 as it is)
+average="${AVERAGE:-1}"
 
 t0=$(date +%s)
 chain="" last_episodes=""  # the fine-tuning stages of the exported run and their demos per task, for its metadata
@@ -223,11 +227,17 @@ if [ "$focus" != 0 ] && [ "$export_from" = "$runs/visfz_sf2" ] && reached "$expo
   focus_demos "$vision_data" "$focus_data" "$focus_swap"
   stage_data="$focus_data"
   train_stage visfz_pb "$runs/visfz_sf2" "$visfz_pb_segments" "${frozen[@]}" --self-feed-prob 1.0
-  chain="$chain; then on $vision_episodes pepper_banana and $focus_swap pepper_swap demos: visfz_pb $visfz_pb_segments"
-  export_from="$runs/visfz_pb" export_steps="$(final_step "$visfz_pb_segments")"
+  train_stage visfz_pb2 "$runs/visfz_pb" "$visfz_pb2_segments" "${frozen[@]}" --self-feed-prob 1.0 --seed 1
+  chain="$chain; then on $vision_episodes pepper_banana and $focus_swap pepper_swap demos: visfz_pb $visfz_pb_segments; visfz_pb2 $visfz_pb2_segments"
+  export_from="$runs/visfz_pb2" export_steps="$(final_step "$visfz_pb2_segments")"
+  if [ "$average" != 0 ] && reached "$export_from" "$export_steps"; then
+    wayvla-average "$runs/visfz_pb" "$runs/visfz_pb2" --out "$runs/visfz_pb_avg"
+    chain="$chain; the mean of visfz_pb's and visfz_pb2's weights"
+    export_from="$runs/visfz_pb_avg"
+  fi
 fi
 
-if reached "$export_from" "$export_steps"; then
+if [ "$export_from" = "$runs/visfz_pb_avg" ] || reached "$export_from" "$export_steps"; then
   python "$root/bringup_scripts/export_default.py" "$export_from" "$export_to" "$root" "$seed_start" "$episodes" \
     "$default_episodes" "$default_steps" "$steps" "$chain" ${last_episodes:+"$last_episodes"}
 else
