@@ -181,18 +181,24 @@ def test_cli_reports_success_rate_and_failures(capsys):
     assert "sub-goals reached: pepper grasped 0/1" in text and "closest TCP (median): pepper " in text
 
 
-def test_tuning_seeds_and_denoise_steps_are_the_ones_asked_for(capsys):
+def test_tuning_seeds_and_inference_settings_are_the_ones_asked_for(capsys):
     from wayvla_sim_bridge import evaluate
 
     assert main(["--checkpoint", "random-tiny", "--task", TASK, "--seeds", "2", "--seed-start", "9000",
-                 "--step-budget", "10", "--workers", "1", "--denoise-steps", "3", "--json"]) == 0
+                 "--step-budget", "10", "--workers", "1", "--denoise-steps", "3", "--waypoint-pull", "0.5",
+                 "--temperature", "0.7", "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert [e["seed"] for e in rep["episodes"]] == [9000, 9001] and rep["config"]["denoise_steps"] == 3
-    assert evaluate._WORKER.executor.steps == 3  # the worker's expert integrates with 3 Euler steps
+    w = evaluate._WORKER  # the worker's expert integrates with 3 Euler steps, its planner samples at 0.7
+    assert (w.executor.steps, w.executor.waypoint_pull, w.planner.temperature) == (3, 0.5, 0.7)
     with pytest.raises(SystemExit, match="miss pepper_banana's evaluation seeds 1000..1049"):
         main(["--checkpoint", "random-tiny", "--task", TASK, "--seeds", "5", "--seed-start", "996"])
     with pytest.raises(ValueError, match="denoise_steps must be >= 1"):
         EvalConfig(denoise_steps=0)
+    with pytest.raises(ValueError, match="waypoint_pull must be in"):
+        EvalConfig(waypoint_pull=2.0)
+    with pytest.raises(ValueError, match="temperature must be in"):
+        EvalConfig(temperature=-1.0)
 
 
 def test_bad_arguments_are_explained():

@@ -228,3 +228,41 @@ def test_executor_noise_is_reproducible_only_when_seeded():
     state = torch.get_rng_state()
     random_init("tiny", "dual_arm", seed=1)
     assert torch.equal(state, torch.get_rng_state())  # building a policy leaves the global RNG alone
+
+
+def test_sampled_plans_are_reproducible_by_seed_and_greedy_ones_do_not_sample():
+    m = trained_like(seed=3)
+    obs = observation(m)
+
+    def plan(temperature: float, seed: int) -> list:
+        p = Planner(m, temperature=temperature, seed=seed).plan(obs)
+        return [(tuple(np.round(w.q, 6)), tuple(w.gripper_closed), w.duration) for w in p.waypoints]
+
+    assert plan(1.0, 7) == plan(1.0, 7)  # the planner's own generator, not torch's global one
+    assert len({str(plan(1.0, s)) for s in range(4)}) > 1
+    assert plan(0.0, 1) == plan(0.0, 2)
+
+
+def test_waypoint_pull_ends_the_segment_at_the_waypoint_and_keeps_the_grippers():
+    m = trained_like(seed=4)
+    ex = Executor(m, seed=0)
+    obs = observation(m)
+    wp = waypoint(m, obs)
+    free = ex.actions(obs, None, obs.state, wp)
+    ex.generator.manual_seed(0)
+    ex.waypoint_pull = 1.0
+    pulled = ex.actions(obs, None, obs.state, wp)
+    n, d = m.profile.n_config, wp.duration
+    assert np.abs(free[d - 1, :n] - wp.q).max() > 1e-3  # an untrained expert misses the waypoint
+    np.testing.assert_allclose(pulled[d - 1:, :n] - free[d - 1:, :n], np.broadcast_to(wp.q - free[d - 1, :n],
+                                                                                       (free.shape[0] - d + 1, n)))
+    np.testing.assert_allclose(pulled[d - 1, :n], wp.q)
+    np.testing.assert_allclose(pulled[0, :n] - free[0, :n], (wp.q - free[d - 1, :n]) / d)  # ramped in
+    np.testing.assert_array_equal(pulled[:, n:], free[:, n:])
+    ex.generator.manual_seed(0)
+    ex.waypoint_pull = 0.5
+    half = ex.actions(obs, None, obs.state, wp)
+    np.testing.assert_allclose(half[d - 1, :n], (free[d - 1, :n] + wp.q) / 2)
+    ex.waypoint_pull = 1.5
+    with pytest.raises(ValueError, match="waypoint pull must be in"):
+        ex.actions(obs, None, obs.state, wp)

@@ -119,10 +119,15 @@ class Planner(_PolicyBase):
     """Observation + instruction -> Plan, with Block-AR (default) or Token-AR decoding."""
 
     def __init__(self, model: WayvlaModel, device: str | torch.device = "cpu", decoder: str = "block_ar",
-                 temperature: float = 0.0, lock: threading.Lock | None = None):
+                 temperature: float = 0.0, lock: threading.Lock | None = None, seed: int | None = None):
         super().__init__(model, device, lock)
         self.decoder = self._check(decoder)
         self.temperature = temperature
+        self.generator = torch.Generator(device=self.device)  # the sampled bins at temperature > 0
+        if seed is not None:
+            self.generator.manual_seed(seed)
+        else:
+            self.generator.seed()
         self.last_prefix: CachedPrefix | None = None
 
     @staticmethod
@@ -146,7 +151,7 @@ class Planner(_PolicyBase):
             orig = pm.prefill
             pm.prefill = lambda inp: captured.append(orig(inp)) or captured[-1]  # keep the prefix for the executor
             try:
-                res = pm.decode(x, decoder, temperature=self.temperature)
+                res = pm.decode(x, decoder, temperature=self.temperature, generator=self.generator)
             finally:
                 del pm.prefill
         if captured:
@@ -154,13 +159,27 @@ class Planner(_PolicyBase):
         return res.plans[0]
 
 
+def pull_to_waypoint(actions: np.ndarray, q: np.ndarray, d: int, pull: float) -> np.ndarray:
+    """The expert's joint actions moved by ``pull`` x its endpoint error (q - a_d), ramped in over the d steps
+    (0 at the start, the full shift from step d on): pull 1 ends the segment at q exactly, keeping the expert's
+    path shape; 0 leaves the actions as they are. Grippers untouched."""
+    if not 0.0 <= pull <= 1.0:
+        raise ValueError(f"waypoint pull must be in [0, 1], got {pull}")
+    n = q.shape[0]
+    ramp = np.minimum(1.0, np.arange(1, actions.shape[0] + 1) / d)[:, None]  # [D, 1]
+    out = actions.copy()
+    out[:, :n] += pull * ramp * (q - actions[d - 1, :n])
+    return out
+
+
 class Executor(_PolicyBase):
     """(observation, instruction, s_i, w_i) -> the expert's D actions in robot units."""
 
     def __init__(self, model: WayvlaModel, device: str | torch.device = "cpu", steps: int | None = None,
-                 seed: int | None = None, lock: threading.Lock | None = None):
+                 seed: int | None = None, lock: threading.Lock | None = None, waypoint_pull: float = 0.0):
         super().__init__(model, device, lock)
         self.steps = steps or model.cfg.num_denoise_steps
+        self.waypoint_pull = waypoint_pull  # see pull_to_waypoint
         self.generator = torch.Generator(device=self.device)
         if seed is not None:
             self.generator.manual_seed(seed)  # reproducible ε
@@ -232,4 +251,5 @@ class Executor(_PolicyBase):
                 self.steps,
             )
         self.last_timing = {"prefix_s": t1 - t0, "denoise_s": time.perf_counter() - t1}
-        return out[0].cpu().numpy().astype(np.float64)
+        a = out[0].cpu().numpy().astype(np.float64)
+        return pull_to_waypoint(a, q, d, self.waypoint_pull) if self.waypoint_pull else a

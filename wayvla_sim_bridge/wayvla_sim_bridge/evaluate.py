@@ -104,6 +104,8 @@ class EvalConfig:
     planner: str = "policy"  # PLANNERS
     executor: str = "policy"  # EXECUTORS
     denoise_steps: int | None = None  # the expert's Euler steps; None = the checkpoint's num_denoise_steps
+    temperature: float = 0.0  # the planner's sampling temperature; 0 = greedy
+    waypoint_pull: float = 0.0  # the expert's endpoint pulled this far to its waypoint (policy.pull_to_waypoint)
 
     def __post_init__(self) -> None:
         if self.replan not in REPLAN:
@@ -116,6 +118,10 @@ class EvalConfig:
             raise ValueError(f"step_budget must be >= 1, got {self.step_budget}")
         if self.denoise_steps is not None and self.denoise_steps < 1:
             raise ValueError(f"denoise_steps must be >= 1, got {self.denoise_steps}")
+        if not 0.0 <= self.temperature <= 10.0:
+            raise ValueError(f"temperature must be in [0, 10], got {self.temperature}")
+        if not 0.0 <= self.waypoint_pull <= 1.0:
+            raise ValueError(f"waypoint_pull must be in [0, 1], got {self.waypoint_pull}")
 
 
 def interpolate_actions(state: np.ndarray, waypoint, horizon: int, profile) -> np.ndarray:
@@ -242,6 +248,8 @@ class EpisodeRunner:
         self._oracle_start, self._oracle_done, self._oracle_rid = 0, 0, None
         budget = cfg.step_budget or sim.task.step_budget
         self.executor.generator.manual_seed(int(seed))  # the same flow noise for intact and erased runs of a seed
+        if hasattr(self.planner, "generator"):
+            self.planner.generator.manual_seed(int(seed))  # and the same sampled plans (temperature > 0)
         self.counts = dict(plans=0, plans_rejected=0, waypoints=0, segments=0, prefix_reused=0, nan_actions=0,
                            expert_errors=0, clamped_commands=0)
         self.errors: list[str] = []
@@ -347,6 +355,8 @@ def _init_worker(spec: str, decoder: str | None, cfg: EvalConfig, threads: int, 
     planner, executor, _ = load_policy(spec, decoder)
     if cfg.denoise_steps is not None:
         executor.steps = cfg.denoise_steps
+    planner.temperature = cfg.temperature
+    executor.waypoint_pull = cfg.waypoint_pull
     _WORKER = EpisodeRunner(planner, executor, cfg)
 
 
@@ -462,6 +472,9 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--image-size", type=int, default=224, help="rendered camera size, px (the demos' size)")
     ap.add_argument("--denoise-steps", type=int, default=None,
                     help="the expert's Euler steps (default: the checkpoint's num_denoise_steps)")
+    ap.add_argument("--temperature", type=float, default=0.0, help="the planner's sampling temperature; 0 = greedy")
+    ap.add_argument("--waypoint-pull", type=float, default=0.0,
+                    help="move the expert's actions this fraction of their endpoint error toward each waypoint (0..1)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -487,7 +500,7 @@ def main(argv: list[str] | None = None) -> int:
 
     tasks = list(TASKS) if a.task == ["all"] else a.task
     cfg = EvalConfig(a.replan, a.erase_endpoint, a.step_budget, a.image_size, a.planner, a.executor,
-                     a.denoise_steps)
+                     a.denoise_steps, a.temperature, a.waypoint_pull)
     episodes = episode_list(tasks, a.seeds, a.seed_start)
     _, _, info = load_policy(a.checkpoint, a.decoder)  # fails fast on a bad checkpoint, before any worker starts
     results = evaluate(a.checkpoint, episodes, cfg, a.workers, a.decoder)
