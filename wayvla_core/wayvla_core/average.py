@@ -3,9 +3,10 @@ model soup", Wortsman et al. 2022; the runs must share their model, normalizatio
 
     wayvla-average --out runs/policy/visfz_pb_avg runs/policy/visfz_pb runs/policy/visfz_pb2
 
-Two stages of the same fine-tuning end in one basin; their mean sits nearer its middle than either end, which a
-closed-loop policy shows as fewer near-misses (README, "Trained policies"). The mean is taken in fp32 whatever the
-inputs' dtype; ``--fp16`` writes it as fp16.
+Two stages of the same fine-tuning end in one basin, and their mean sits nearer its middle than either end; whether
+that shows in closed loop is measured, not assumed (README, "Trained policies": the bundled mean against
+`visfz_pb` on tuning and eval seeds). The mean is taken in fp32 whatever the inputs' dtype; ``--fp16`` writes it
+as fp16.
 """
 
 from __future__ import annotations
