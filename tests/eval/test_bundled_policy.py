@@ -28,7 +28,11 @@ def test_bundled_checkpoint_is_the_trained_block_ar_ngm_policy() -> None:
     cfg = read_config(ckpt)
     meta = cfg["metadata"]
     assert (meta["decoder"], meta["conditioning"], meta["config"]) == ("block_ar", "ngm", "small")
-    assert meta["command"].startswith("wayvla-train ") and meta["git_revision"]
+    assert meta["git_revision"]
+    # trained by wayvla-train, or the mean of such runs (wayvla-average: each run's own command kept)
+    runs = meta["averaged_from"] if meta["command"].startswith("wayvla-average ") else [meta]
+    assert runs and all(r["command"].startswith("wayvla-train ") for r in runs)
+    assert all("--decoder block_ar" in r["command"] and "--conditioning ngm" in r["command"] for r in runs)
     assert cfg["dtype"] == "float16"
     assert "/work/" not in json.dumps(meta)  # committed: no paths of the machine it was trained on
     assert (ckpt / "model.safetensors").stat().st_size < 12 * 2**20
