@@ -472,9 +472,6 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--image-size", type=int, default=224, help="rendered camera size, px (the demos' size)")
     ap.add_argument("--denoise-steps", type=int, default=None,
                     help="the expert's Euler steps (default: the checkpoint's num_denoise_steps)")
-    ap.add_argument("--temperature", type=float, default=0.0, help="the planner's sampling temperature; 0 = greedy")
-    ap.add_argument("--waypoint-pull", type=float, default=0.0,
-                    help="move the expert's actions this fraction of their endpoint error toward each waypoint (0..1)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -495,6 +492,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--executor", default="policy", choices=EXECUTORS,
                     help="interpolate: linear interpolation to each waypoint instead of the expert (ablation)")
     add_common_args(ap)
+    ap.add_argument("--temperature", type=float, default=0.0, help="the planner's sampling temperature; 0 = greedy")
+    ap.add_argument("--waypoint-pull", type=float, default=0.0,
+                    help="move the expert's actions this fraction of their endpoint error toward each waypoint (0..1)")
     a = ap.parse_args(argv)
     from wayvla_sim_bridge.tasks import TASKS
 
