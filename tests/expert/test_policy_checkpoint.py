@@ -266,3 +266,22 @@ def test_waypoint_pull_ends_the_segment_at_the_waypoint_and_keeps_the_grippers()
     ex.waypoint_pull = 1.5
     with pytest.raises(ValueError, match="waypoint pull must be in"):
         ex.actions(obs, None, obs.state, wp)
+
+
+def test_averaged_flow_samples_are_the_mean_of_single_draws_in_one_batched_call():
+    """Executor(samples=N): one batched expert call whose actions are the mean of the N single-draw chunks (the
+    same noises, each through the one-sample path); fixed noise stays one draw; N < 1 is refused."""
+    m = trained_like(seed=5)
+    obs = observation(m)
+    wp = waypoint(m, obs)
+    ex = Executor(m, seed=3, samples=4)
+    mean = ex.actions(obs, None, obs.state, wp)
+    eps = torch.randn((4, 32, 16), generator=torch.Generator().manual_seed(3)).numpy()  # the draws it made
+    one = Executor(m, samples=1)
+    singles = np.stack([one.actions(obs, None, obs.state, wp, noise=e) for e in eps])
+    np.testing.assert_allclose(mean, singles.mean(0), atol=1e-5)
+    assert np.abs(singles - singles.mean(0)).max() > 1e-3  # the draws differ: the mean is not any one of them
+    np.testing.assert_allclose(ex.actions(obs, None, obs.state, wp, noise=eps[0]), singles[0], atol=1e-5)
+    with pytest.raises(ValueError, match="samples must be >= 1"):
+        Executor(m, samples=0)
+

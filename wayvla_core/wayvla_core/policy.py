@@ -176,10 +176,14 @@ class Executor(_PolicyBase):
     """(observation, instruction, s_i, w_i) -> the expert's D actions in robot units."""
 
     def __init__(self, model: WayvlaModel, device: str | torch.device = "cpu", steps: int | None = None,
-                 seed: int | None = None, lock: threading.Lock | None = None, waypoint_pull: float = 0.0):
+                 seed: int | None = None, lock: threading.Lock | None = None, waypoint_pull: float = 0.0,
+                 samples: int = 1):
         super().__init__(model, device, lock)
+        if samples < 1:
+            raise ValueError(f"samples must be >= 1, got {samples}")
         self.steps = steps or model.cfg.num_denoise_steps
         self.waypoint_pull = waypoint_pull  # see pull_to_waypoint
+        self.samples = samples  # flow samples averaged per call: the mean chunk has less of the noise's scatter
         self.generator = torch.Generator(device=self.device)
         if seed is not None:
             self.generator.manual_seed(seed)  # reproducible ε
@@ -237,19 +241,23 @@ class Executor(_PolicyBase):
             if tuple(eps.shape) != shape:
                 raise ValueError(f"noise must have shape {shape}, got {tuple(eps.shape)}")
             eps = eps[None]
-        else:
-            eps = torch.randn((1, *shape), generator=self.generator, device=self.device)
-        dev = self.device
+        dev, n = self.device, 1 if eps is not None else self.samples  # fixed noise: one draw, as given
+        if eps is None:
+            eps = torch.randn((n, *shape), generator=self.generator, device=dev)
+        # n draws in one batched call: the prefix K/V broadcast along the batch, the goal repeated
+        cache = prefix.cache if n == 1 else replace(
+            prefix.cache, kv=[(k.expand(n, -1, -1, -1), v.expand(n, -1, -1, -1)) for k, v in prefix.cache.kv],
+            pad=prefix.cache.pad.expand(n, -1))
         with self.lock, torch.inference_mode():
             out = self.model.sample_actions(
-                prefix.cache,
-                torch.as_tensor(np.asarray(state, dtype=np.float32).reshape(1, -1), device=dev),
-                torch.as_tensor(q[None], dtype=torch.float32, device=dev),
-                torch.as_tensor(g[None], device=dev),
-                torch.tensor([d], device=dev),
+                cache,
+                torch.as_tensor(np.asarray(state, dtype=np.float32).reshape(1, -1), device=dev).expand(n, -1),
+                torch.as_tensor(q[None], dtype=torch.float32, device=dev).expand(n, -1),
+                torch.as_tensor(g[None], device=dev).expand(n, -1),
+                torch.tensor([d] * n, device=dev),
                 eps,
                 self.steps,
-            )
+            )  # [n, D, A]
         self.last_timing = {"prefix_s": t1 - t0, "denoise_s": time.perf_counter() - t1}
-        a = out[0].cpu().numpy().astype(np.float64)
+        a = out.mean(0).cpu().numpy().astype(np.float64)  # the mean of the flow samples
         return pull_to_waypoint(a, q, d, self.waypoint_pull) if self.waypoint_pull else a

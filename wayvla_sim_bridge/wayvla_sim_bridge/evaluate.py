@@ -106,6 +106,7 @@ class EvalConfig:
     denoise_steps: int | None = None  # the expert's Euler steps; None = the checkpoint's num_denoise_steps
     temperature: float = 0.0  # the planner's sampling temperature; 0 = greedy
     waypoint_pull: float = 0.0  # the expert's endpoint pulled this far to its waypoint (policy.pull_to_waypoint)
+    expert_samples: int = 1  # flow samples averaged per expert call (Executor.samples)
 
     def __post_init__(self) -> None:
         if self.replan not in REPLAN:
@@ -122,6 +123,8 @@ class EvalConfig:
             raise ValueError(f"temperature must be in [0, 10], got {self.temperature}")
         if not 0.0 <= self.waypoint_pull <= 1.0:
             raise ValueError(f"waypoint_pull must be in [0, 1], got {self.waypoint_pull}")
+        if not 1 <= self.expert_samples <= 64:
+            raise ValueError(f"expert_samples must be in 1..64, got {self.expert_samples}")
 
 
 def interpolate_actions(state: np.ndarray, waypoint, horizon: int, profile) -> np.ndarray:
@@ -357,6 +360,7 @@ def _init_worker(spec: str, decoder: str | None, cfg: EvalConfig, threads: int, 
         executor.steps = cfg.denoise_steps
     planner.temperature = cfg.temperature
     executor.waypoint_pull = cfg.waypoint_pull
+    executor.samples = cfg.expert_samples
     _WORKER = EpisodeRunner(planner, executor, cfg)
 
 
@@ -436,7 +440,8 @@ def summarize(results: list[dict]) -> dict:
 def format_report(info: PolicyInfo, cfg: EvalConfig, results: list[dict], summary: dict) -> str:
     lines = [f"wayvla-eval: {info.spec} ({info.config}, {info.conditioning} conditioning, {info.decoder})",
              f"path: {PATH}; replan={cfg.replan}" + ("; endpoint erased (q~ := s)" if cfg.erase_endpoint else "")
-             + f"; planner={cfg.planner}, executor={cfg.executor}"]
+             + f"; planner={cfg.planner}, executor={cfg.executor}"
+             + (f", expert flow samples averaged: {cfg.expert_samples}" if cfg.expert_samples > 1 else "")]
     for t, s in summary.items():
         if t in ("all", "timing"):
             continue
@@ -495,12 +500,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--temperature", type=float, default=0.0, help="the planner's sampling temperature; 0 = greedy")
     ap.add_argument("--waypoint-pull", type=float, default=0.0,
                     help="move the expert's actions this fraction of their endpoint error toward each waypoint (0..1)")
+    ap.add_argument("--expert-samples", type=int, default=1,
+                    help="average this many flow samples per expert call, in one batched call (default 1, the "
+                         "paper's single draw)")
     a = ap.parse_args(argv)
     from wayvla_sim_bridge.tasks import TASKS
 
     tasks = list(TASKS) if a.task == ["all"] else a.task
     cfg = EvalConfig(a.replan, a.erase_endpoint, a.step_budget, a.image_size, a.planner, a.executor,
-                     a.denoise_steps, a.temperature, a.waypoint_pull)
+                     a.denoise_steps, a.temperature, a.waypoint_pull, a.expert_samples)
     episodes = episode_list(tasks, a.seeds, a.seed_start)
     _, _, info = load_policy(a.checkpoint, a.decoder)  # fails fast on a bad checkpoint, before any worker starts
     results = evaluate(a.checkpoint, episodes, cfg, a.workers, a.decoder)
