@@ -4,7 +4,8 @@
 # the bundled default: the Block-AR + NGM run trained on (DEFAULT_STEPS more steps, on DEFAULT_EPISODES demos
 # per task: the first EPISODES and more), then fine-tuned in three stages (FINETUNE=0: none), the vision chain
 # (VISION=0: none) and the pepper_banana focus stages (FOCUS=0: none; all below), the mean of the last two's
-# weights exported as fp16 safetensors.
+# weights, its fp16 export trained on pepper_banana's demos alone (PB_ONLY=0: none), that run exported as fp16
+# safetensors.
 # DEFAULT_STEPS=0 exports the variant as is.
 #
 #   bringup_scripts/make_policy.sh            # everything, with the settings below
@@ -60,8 +61,13 @@ focus_swap="${FOCUS_SWAP:-$((vision_episodes / 2))}"
 focus_data="${FOCUS_DATA:-$root/data/demos_pb${vision_episodes}_ps$focus_swap}"
 visfz_pb_segments="${VISFZ_PB_SEGMENTS:-2000}"  # 8: visfz_sf2's flags on those demos (~30 min)
 visfz_pb2_segments="${VISFZ_PB2_SEGMENTS:-1500}"  # 9: more of 8 in another batch order (~23 min); then the
-# bundled default is the mean of 8's and 9's weights (wayvla-average; AVERAGE=0: 9 as it is)
+# next stage starts from the mean of 8's and 9's weights (wayvla-average; AVERAGE=0: 9 as it is, bundled)
 average="${AVERAGE:-1}"
+# 10: that mean's fp16 export (the bundle of an earlier stop) trained on pepper_banana's demos alone (PB_ONLY=0: none,
+# the mean is bundled; the README's tuning-seed table tells why this is the default now)
+pb_only="${PB_ONLY:-1}"
+pbonly_data="${PBONLY_DATA:-$root/data/demos_pb$vision_episodes}"
+visfz_pbonly_segments="${VISFZ_PBONLY_SEGMENTS:-1500}"  # (~50 min)
 
 t0=$(date +%s)
 chain="" last_episodes=""  # the fine-tuning stages of the exported run and their demos per task, for its metadata
@@ -167,6 +173,14 @@ focus_demos() {
     if [ ! -e "$2/$(basename "$bag")" ]; then ln -s "$(realpath "$bag")" "$2/"; fi
   done
 }
+pb_demos() {  # pb_demos FROM TO: TO holds links to FROM's pepper_banana bags
+  local bag
+  mkdir -p "$2"
+  for bag in "$1"/pepper_banana_*/; do
+    bag="${bag%/}"
+    if [ ! -e "$2/$(basename "$bag")" ]; then ln -s "$(realpath "$bag")" "$2/"; fi
+  done
+}
 record_grown() {  # record_grown TASK: one task's seeds of grow_demos (a function of one item, for the side by side)
   wayvla-sim-demos --task "$1" --episodes "$grow_n" --seed-start "$seed_start" --out "$grow_to" \
     --image-size "$image_size" --skip-existing
@@ -234,6 +248,17 @@ if [ "$focus" != 0 ] && [ "$export_from" = "$runs/visfz_sf2" ] && reached "$expo
     wayvla-average "$runs/visfz_pb" "$runs/visfz_pb2" --out "$runs/visfz_pb_avg"
     chain="$chain; the mean of visfz_pb's and visfz_pb2's weights"
     export_from="$runs/visfz_pb_avg"
+  fi
+  if [ "$pb_only" != 0 ] && [ "$export_from" = "$runs/visfz_pb_avg" ]; then
+    pb_demos "$vision_data" "$pbonly_data"
+    stage_data="$pbonly_data"
+    base="$runs/visfz_pb_avg_fp16"  # the stage starts from the mean's fp16 export, as the bundle's run did
+    [ -f "$base/config.json" ] || python "$root/bringup_scripts/export_default.py" "$export_from" "$base" \
+      "$root" "$seed_start" "$episodes" "$default_episodes" "$default_steps" "$steps" "$chain" "$vision_episodes"
+    # seed 2: another batch order than visfz_pb (0) and visfz_pb2 (1)
+    train_stage visfz_pbonly "$base" "$visfz_pbonly_segments" "${frozen[@]}" --self-feed-prob 1.0 --seed 2
+    chain="$chain; then its fp16 export on the $vision_episodes pepper_banana demos alone: visfz_pbonly $visfz_pbonly_segments"
+    export_from="$runs/visfz_pbonly" export_steps="$(final_step "$visfz_pbonly_segments")"
   fi
 fi
 
