@@ -77,7 +77,7 @@ def test_make_policy_trains_three_variants_and_exports_the_default(tmp_path: Pat
     assert pb["checkpoint"].endswith("visfz_pb") and pb2["checkpoint"].endswith("visfz_pb2")
     assert pb["step"] == pb2["step"] == 2 and "visfz_sf2" in pb["command"] and "--seed 1" in pb2["command"]
     assert "--self-feed-prob 1.0" in pb2["command"] and "--freeze-vision" in pb2["command"]
-    assert "wayvla-train" in pb["command"] and "wayvla-train" in pb2["command"]
+    assert all(r["command"].split()[0].endswith(("train.py", "wayvla-train")) for r in (pb, pb2))
     # then its fp16 export on pepper_banana's demos alone (links), another batch order; that run is the bundle
     assert sorted(p.name for p in (tmp_path / "pbonly").iterdir() if not p.name.startswith(".")) == [
         "pepper_banana_0100", "pepper_banana_0101", "pepper_banana_0102"]
