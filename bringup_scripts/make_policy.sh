@@ -162,11 +162,7 @@ grow_demos() {
 # focus_demos FROM TO N: TO holds links to FROM's pepper_banana bags and its first N pepper_swap ones (by seed)
 focus_demos() {
   local bag k
-  mkdir -p "$2"
-  for bag in "$1"/pepper_banana_*/; do
-    bag="${bag%/}"
-    if [ ! -e "$2/$(basename "$bag")" ]; then ln -s "$(realpath "$bag")" "$2/"; fi
-  done
+  pb_demos "$1" "$2"
   for ((k = seed_start; k < seed_start + $3; k++)); do
     bag="$1/$(printf 'pepper_swap_%04d' "$k")"
     if [ ! -d "$bag" ]; then echo "make policy: $bag is missing (FOCUS_SWAP=$3 > VISION_EPISODES?)" >&2; return 1; fi
