@@ -25,8 +25,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from wayvla_core.profiles import get_profile
+
 ROOT = Path(__file__).resolve().parents[1]
-CAMERAS = ("external", "left_wrist", "right_wrist")
+CAMERAS = get_profile("dual_arm").camera_names
 
 
 def publisher(seconds: float, count_file: str) -> None:

@@ -13,8 +13,8 @@ import time
 import numpy as np
 from tqdm import tqdm
 
-from wayvla_sim_bridge.scripted import run_episode
-from wayvla_sim_bridge.sim import TASKS, DualArmSim
+from wayvla_sim.scripted import run_episode
+from wayvla_sim.sim import TASKS, DualArmSim
 
 
 def main() -> None:

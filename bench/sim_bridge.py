@@ -24,8 +24,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
+from wayvla_core.profiles import get_profile  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
-CAMERAS = ("external", "left_wrist", "right_wrist")
+CAMERAS = get_profile("dual_arm").camera_names
 
 
 def spread(x: list[float] | np.ndarray, fmt: str = ".1f") -> str:
@@ -34,7 +36,7 @@ def spread(x: list[float] | np.ndarray, fmt: str = ".1f") -> str:
 
 
 def bench_physics_and_render(image_size: int, repeats: int) -> None:
-    from wayvla_sim_bridge.sim import TASKS, DualArmSim
+    from wayvla_sim.sim import TASKS, DualArmSim
 
     sim = DualArmSim(image_size=image_size)
     for task in TASKS:

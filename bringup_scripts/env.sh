@@ -17,7 +17,7 @@ COLCON_CURRENT_PREFIX="$_wayvla_root/install" . "$_wayvla_root/install/local_set
 [ -n "$_wayvla_nounset" ] && set -u
 unset _wayvla_nounset
 # Command-line tools that ament_python installs beside the node executables.
-for _wayvla_pkg in wayvla_telemetry wayvla_sim_bridge; do
+for _wayvla_pkg in wayvla_telemetry; do
   case ":$PATH:" in *":$_wayvla_root/install/$_wayvla_pkg/lib/$_wayvla_pkg:"*) ;;
     *) export PATH="$_wayvla_root/install/$_wayvla_pkg/lib/$_wayvla_pkg:$PATH" ;; esac
 done

@@ -51,7 +51,7 @@ fi
 
 export AMENT_PREFIX_PATH="$venv" CMAKE_PREFIX_PATH="$venv"
 export PATH="$venv/bin:$PATH"
-packages=(wayvla_msgs wayvla_core wayvla_ros wayvla_planner_node wayvla_executor_node wayvla_sim_bridge wayvla_telemetry)
+packages=(wayvla_msgs wayvla_core wayvla_sim wayvla_eval wayvla_ros wayvla_planner_node wayvla_executor_node wayvla_sim_bridge wayvla_telemetry wayvla_bringup)
 step "colcon build (${packages[*]})"
 "$venv/bin/colcon" --log-base log build --symlink-install --base-paths "${packages[@]}" \
   --event-handlers console_cohesion- summary- status- \

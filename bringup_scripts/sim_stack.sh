@@ -70,7 +70,7 @@ if [ -n "$record" ]; then
   fi
 fi
 if [ $colocated = 1 ]; then
-  start colocated wayvla_executor_node colocated --ros-args "${planner_args[@]}" "${executor_args[@]}"
+  start colocated wayvla_bringup colocated --ros-args "${planner_args[@]}" "${executor_args[@]}"
 else
   start planner wayvla_planner_node planner --ros-args "${planner_args[@]}"
   start executor wayvla_executor_node executor --ros-args "${executor_args[@]}"

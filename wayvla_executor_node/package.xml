@@ -15,7 +15,6 @@
   <depend>wayvla_msgs</depend>
   <depend>wayvla_core</depend>
   <depend>wayvla_ros</depend>
-  <depend>wayvla_planner_node</depend>
 
 
   <test_depend>python3-pytest</test_depend>

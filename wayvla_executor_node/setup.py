@@ -20,7 +20,6 @@ setup(
     entry_points={
         "console_scripts": [
             'executor = wayvla_executor_node.node:main',
-            'colocated = wayvla_executor_node.colocated:main',
         ],
     },
 )

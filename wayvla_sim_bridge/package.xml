@@ -3,7 +3,7 @@
 <package format="3">
   <name>wayvla_sim_bridge</name>
   <version>0.1.0</version>
-  <description>MuJoCo emulation of the dual AR5-5 robot: MJCF, tasks with success checks, scripted demonstrations, and the bridge node.</description>
+  <description>The sim bridge node: the MuJoCo emulation of the dual AR5-5 robot (wayvla_sim) on ROS topics and services.</description>
   <maintainer email="dev@wayvla.invalid">wayvla developers</maintainer>
   <license>Apache-2.0</license>
 
@@ -14,8 +14,8 @@
   <depend>rosgraph_msgs</depend>
   <depend>wayvla_msgs</depend>
   <depend>wayvla_core</depend>
+  <depend>wayvla_sim</depend>
   <depend>wayvla_ros</depend>
-  <exec_depend>wayvla_executor_node</exec_depend>
 
 
   <test_depend>python3-pytest</test_depend>

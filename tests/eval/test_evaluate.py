@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 import torch
 
-from tests.ros_helpers import child_pids
-from wayvla_sim_bridge.evaluate import EpisodeRunner, EvalConfig, load_policy, main
+from tests.support.ros_helpers import child_pids
+from wayvla_eval.evaluate import EpisodeRunner, RolloutConfig, load_policy, main
 
 torch.set_num_threads(1)
 TASK, BUDGET = "pepper_banana", 70
@@ -26,7 +26,7 @@ FIELDS = {"task", "seed", "success", "failure", "steps", "plans", "segments", "p
 
 @pytest.fixture(scope="module")
 def policy():
-    return load_policy("random-tiny")
+    return load_policy("random:tiny")
 
 
 def recording(executor):
@@ -43,7 +43,7 @@ def recording(executor):
 
 def test_episode_runs_within_limits_and_replans_after_the_plan(policy):
     planner, executor, _ = policy
-    runner = EpisodeRunner(planner, executor, EvalConfig(step_budget=BUDGET))
+    runner = EpisodeRunner(planner, executor, RolloutConfig(step_budget=BUDGET))
     calls = recording(executor)
     try:
         r = runner.run(TASK, 1000)
@@ -67,7 +67,7 @@ def test_episode_runs_within_limits_and_replans_after_the_plan(policy):
 
 def test_receding_horizon_and_endpoint_erasure(policy):
     planner, executor, _ = policy
-    runner = EpisodeRunner(planner, executor, EvalConfig(replan="receding", erase_endpoint=True, step_budget=BUDGET))
+    runner = EpisodeRunner(planner, executor, RolloutConfig(replan="receding", erase_endpoint=True, step_budget=BUDGET))
     calls = recording(executor)
     try:
         r = runner.run(TASK, 1001)
@@ -84,7 +84,7 @@ def test_the_oracle_plan_executed_by_interpolation_solves_the_task(policy, task)
     # plan validation, with each segment a straight line to its waypoint: the execution path itself must be able
     # to solve every task. (With the old smoother, which lagged the action stream by up to 0.15 rad, this failed.)
     planner, executor, _ = policy
-    runner = EpisodeRunner(planner, executor, EvalConfig(planner="scripted", executor="interpolate"))
+    runner = EpisodeRunner(planner, executor, RolloutConfig(planner="scripted", executor="interpolate"))
     calls = recording(executor)
     try:
         r = runner.run(task, 1000)
@@ -99,7 +99,8 @@ def test_the_oracle_plan_executed_by_interpolation_solves_the_task(policy, task)
 def test_the_oracle_goes_on_from_the_first_waypoint_not_executed(policy):
     # receding horizon runs one segment per plan: the oracle's next plan starts at the following waypoint
     planner, executor, _ = policy
-    runner = EpisodeRunner(planner, executor, EvalConfig(replan="receding", planner="scripted", executor="interpolate"))
+    cfg = RolloutConfig(replan="receding", planner="scripted", executor="interpolate")
+    runner = EpisodeRunner(planner, executor, cfg)
     ran, submit = [], runner._submit
     runner._submit = lambda job: (ran.append(job.waypoint), submit(job))[1]
     r = runner.run(TASK, 1000)
@@ -111,18 +112,18 @@ def test_the_oracle_goes_on_from_the_first_waypoint_not_executed(policy):
 
 
 def test_the_ablations_are_named_in_the_report(capsys):
-    assert main(["--checkpoint", "random-tiny", "--task", TASK, "--seeds", "1", "--workers", "1", "--step-budget", "20",
+    assert main(["--checkpoint", "random:tiny", "--task", TASK, "--seeds", "1", "--workers", "1", "--step-budget", "20",
                  "--planner", "scripted", "--executor", "interpolate"]) == 0
     assert "planner=scripted, executor=interpolate" in capsys.readouterr().out
     with pytest.raises(ValueError, match="planner must be one of"):
-        EvalConfig(planner="oracle")
+        RolloutConfig(planner="oracle")
     with pytest.raises(ValueError, match="executor must be one of"):
-        EvalConfig(executor="linear")
+        RolloutConfig(executor="linear")
 
 
 def test_failure_kinds(policy):
     planner, executor, _ = policy
-    runner = EpisodeRunner(planner, executor, EvalConfig(step_budget=40))
+    runner = EpisodeRunner(planner, executor, RolloutConfig(step_budget=40))
     orig_plan = planner.plan
 
     def bad_plan(obs, *a, **k):  # a plan whose first waypoint is far outside the joint limits
@@ -137,7 +138,7 @@ def test_failure_kinds(policy):
         del planner.plan
     assert r["failure"] == "invalid_plan" and r["plans_rejected"] >= 1 and r["segments"] == 0
     executor.actions = lambda *a, **k: np.full((32, 16), np.nan)
-    runner.cfg = EvalConfig(step_budget=15)
+    runner.cfg = RolloutConfig(step_budget=15)
     try:
         r = runner.run(TASK, 1002)
     finally:
@@ -167,14 +168,14 @@ def test_failure_kinds(policy):
 
 def test_cli_reports_success_rate_and_failures(capsys):
     # two worker processes (spawned), results back in seed order
-    assert main(["--checkpoint", "random-tiny", "--task", TASK, "--seeds", "2", "--step-budget", "40",
+    assert main(["--checkpoint", "random:tiny", "--task", TASK, "--seeds", "2", "--step-budget", "40",
                  "--workers", "2", "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["mode"] == "in_process" and rep["policy"]["conditioning"] == "ngm"
     s = rep["summary"][TASK]
     assert s["episodes"] == 2 and s["successes"] + sum(s["failures"].values()) == 2
     assert [e["seed"] for e in rep["episodes"]] == [1000, 1001]
-    assert main(["--checkpoint", "random-tiny", "--task", TASK, "--seeds", "1", "--step-budget", "30",
+    assert main(["--checkpoint", "random:tiny", "--task", TASK, "--seeds", "1", "--step-budget", "30",
                  "--workers", "1"]) == 0
     text = capsys.readouterr().out
     assert "path: in-process" in text and "success 0/1" in text and text.strip().endswith("%")
@@ -182,9 +183,9 @@ def test_cli_reports_success_rate_and_failures(capsys):
 
 
 def test_tuning_seeds_and_inference_settings_are_the_ones_asked_for(capsys):
-    from wayvla_sim_bridge import evaluate
+    from wayvla_eval import evaluate
 
-    assert main(["--checkpoint", "random-tiny", "--task", TASK, "--seeds", "2", "--seed-start", "9000",
+    assert main(["--checkpoint", "random:tiny", "--task", TASK, "--seeds", "2", "--seed-start", "9000",
                  "--step-budget", "10", "--workers", "1", "--denoise-steps", "3", "--waypoint-pull", "0.5",
                  "--temperature", "0.7", "--expert-samples", "3", "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
@@ -192,22 +193,22 @@ def test_tuning_seeds_and_inference_settings_are_the_ones_asked_for(capsys):
     w = evaluate._WORKER  # the worker's expert integrates with 3 Euler steps, its planner samples at 0.7
     assert (w.executor.steps, w.executor.waypoint_pull, w.planner.temperature, w.executor.samples) == (3, 0.5, 0.7, 3)
     with pytest.raises(SystemExit, match="miss pepper_banana's evaluation seeds 1000..1049"):
-        main(["--checkpoint", "random-tiny", "--task", TASK, "--seeds", "5", "--seed-start", "996"])
+        main(["--checkpoint", "random:tiny", "--task", TASK, "--seeds", "5", "--seed-start", "996"])
     with pytest.raises(ValueError, match="denoise_steps must be >= 1"):
-        EvalConfig(denoise_steps=0)
+        RolloutConfig(denoise_steps=0)
     with pytest.raises(ValueError, match="waypoint_pull must be in"):
-        EvalConfig(waypoint_pull=2.0)
+        RolloutConfig(waypoint_pull=2.0)
     with pytest.raises(ValueError, match="temperature must be in"):
-        EvalConfig(temperature=-1.0)
+        RolloutConfig(temperature=-1.0)
     with pytest.raises(ValueError, match="expert_samples must be in 1..64"):
-        EvalConfig(expert_samples=0)
+        RolloutConfig(expert_samples=0)
 
 
 def test_bad_arguments_are_explained():
     with pytest.raises(SystemExit, match="unknown task"):
-        main(["--checkpoint", "random-tiny", "--task", "nope", "--seeds", "1"])
+        main(["--checkpoint", "random:tiny", "--task", "nope", "--seeds", "1"])
     with pytest.raises(SystemExit, match="--seeds must be"):
-        main(["--checkpoint", "random-tiny", "--task", TASK, "--seeds", "51"])
+        main(["--checkpoint", "random:tiny", "--task", TASK, "--seeds", "51"])
     with pytest.raises(SystemExit, match="not a checkpoint directory"):
         main(["--checkpoint", "/nonexistent", "--task", TASK, "--seeds", "1"])
 
@@ -215,7 +216,7 @@ def test_bad_arguments_are_explained():
 def test_sub_goals_that_differ_by_seed_are_counted_over_the_episodes_that_have_them(capsys):
     """shelf_placement picks two of its three blocks per seed: each block's sub-goals are reported out of the
     episodes that ask for it (a summary keyed by the first episode's blocks crashed the whole evaluation)."""
-    assert main(["--checkpoint", "random-tiny", "--task", "shelf_placement", "--seeds", "6", "--step-budget", "2",
+    assert main(["--checkpoint", "random:tiny", "--task", "shelf_placement", "--seeds", "6", "--step-budget", "2",
                  "--workers", "1", "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
     s = rep["summary"]["shelf_placement"]
@@ -239,7 +240,7 @@ def test_workers_end_when_the_evaluation_is_killed(tmp_path, delay_s: float):
     """A killed wayvla-eval (SIGKILL to the parent alone, as `kill` or a job runner does) leaves no worker
     running episodes on the machine, also when it dies before the workers have finished importing (they were
     reparented then, and a worker that read its parent's pid itself watched the wrong one)."""
-    proc = subprocess.Popen([sys.executable, "-m", "wayvla_sim_bridge.evaluate", "--checkpoint", "random-tiny",
+    proc = subprocess.Popen([sys.executable, "-m", "wayvla_eval.evaluate", "--checkpoint", "random:tiny",
                              "--task", TASK, "--seeds", "20", "--workers", "2"], stdin=subprocess.DEVNULL,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     workers: list[int] = []

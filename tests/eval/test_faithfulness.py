@@ -11,10 +11,10 @@ import pytest
 import torch
 
 from wayvla_core.metrics import FrozenSegment
-from wayvla_sim_bridge.evaluate import load_policy
-from wayvla_sim_bridge.faithfulness import held_out_keys, main, make_act
+from wayvla_eval.evaluate import load_policy
+from wayvla_eval.faithfulness import held_out_keys, main, make_act
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "plans"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "core" / "plans"))
 from plans_synthetic import write_episode_bag  # noqa: E402
 
 torch.set_num_threads(1)
@@ -29,7 +29,7 @@ def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_table_with_suffix_reference_and_closed_loop(demos, capsys):
-    argv = ["--checkpoint", "random-tiny:suffix", "--checkpoint", "random-tiny", "--data", str(demos),
+    argv = ["--checkpoint", "random:tiny:suffix", "--checkpoint", "random:tiny", "--data", str(demos),
             "--segments", "4", "--seeds", "1", "--step-budget", "30", "--workers", "1"]
     assert main([*argv, "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
@@ -51,7 +51,7 @@ def test_table_with_suffix_reference_and_closed_loop(demos, capsys):
 
 def test_closed_loop_with_the_oracle_plans(demos, capsys):
     # U of the expert alone: the scripted expert's plans, intact and with every endpoint erased (q~ := s)
-    argv = ["--checkpoint", "random-tiny", "--data", str(demos), "--segments", "2", "--seeds", "1",
+    argv = ["--checkpoint", "random:tiny", "--data", str(demos), "--segments", "2", "--seeds", "1",
             "--step-budget", "40", "--workers", "1", "--planner", "scripted", "--json"]
     assert main(argv) == 0
     rep = json.loads(capsys.readouterr().out)
@@ -61,10 +61,10 @@ def test_closed_loop_with_the_oracle_plans(demos, capsys):
 
 
 def test_fixed_noise_makes_the_study_repeatable_and_the_noise_matters(demos):
-    _, executor, _ = load_policy("random-tiny:suffix")
+    _, executor, _ = load_policy("random:tiny:suffix")
     act = make_act(executor)
     from wayvla_core.data.dataset import DemoDataset
-    from wayvla_sim_bridge.faithfulness import frozen_segments
+    from wayvla_eval.faithfulness import frozen_segments
 
     cfg = executor.model.cfg
     ds = DemoDataset(demos, kind="expert", image_size=cfg.image_size, cameras=cfg.cameras, progress=False)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from wayvla_core.profiles import get_profile
-from wayvla_sim_bridge.plan_accuracy import accuracy, main
+from wayvla_eval.plan_accuracy import accuracy, main
 
 
 def _res(policy: np.ndarray, oracle: np.ndarray, swapped: np.ndarray) -> dict:
@@ -36,7 +36,7 @@ def test_metrics_on_known_plans():
 
 
 def test_cli_prints_the_figures(capsys):
-    assert main(["--checkpoint", "random-tiny", "--seeds", "2", "--image-size", "64"]) == 0
+    assert main(["--checkpoint", "random:tiny", "--seeds", "2", "--image-size", "64"]) == 0
     out = capsys.readouterr().out.strip().splitlines()
     assert out[-1].startswith("first plan error / layout-blind error: ")
     assert any(line.startswith("layout sensitivity") and line.endswith(" cm") for line in out)
@@ -44,4 +44,4 @@ def test_cli_prints_the_figures(capsys):
     assert sum(line.startswith("block ") and "TCP error" in line for line in out) == blocks
     assert sum(line.startswith("block ") and line.endswith(" deg)") and "closing-yaw" in line for line in out) == blocks
     with pytest.raises(SystemExit):
-        main(["--checkpoint", "random-tiny", "--seeds", "1"])
+        main(["--checkpoint", "random:tiny", "--seeds", "1"])

@@ -17,11 +17,11 @@ from rosbags.typesys import Stores, get_typestore
 
 from wayvla_core.robots import dual_ar5_5 as robot
 from wayvla_ros.convert import decode_jpeg
-from wayvla_sim_bridge import demos
-from wayvla_sim_bridge.sim import TASKS
+from wayvla_sim import demos
+from wayvla_sim.sim import TASKS
 
 ROOT = Path(__file__).resolve().parents[2]
-CLI = ROOT / "install" / "wayvla_sim_bridge" / "lib" / "wayvla_sim_bridge" / "wayvla-sim-demos"
+CLI = ROOT / "install" / "wayvla_sim" / "bin" / "wayvla-sim-demos"
 CAMERAS = ("external", "left_wrist", "right_wrist")
 EXPECTED_TYPES = {
     "/joint_states": "sensor_msgs/msg/JointState",
@@ -109,7 +109,7 @@ def test_objects_json_holds_the_targets_initial_positions_and_annotate_backfills
     """The auxiliary localization labels: the task's target objects where the reset put them; `--annotate`
     writes the same for an episode recorded without them, and the dataset reads them until the first grasp."""
     from wayvla_core.data.dataset import MAX_OBJECTS, DemoDataset, load_object_labels
-    from wayvla_sim_bridge.sim import DualArmSim
+    from wayvla_sim.sim import DualArmSim
 
     objects = json.loads((episode / "objects.json").read_text())
     written = objects["initial_positions_m"]
@@ -155,15 +155,15 @@ def test_takeover_demo_records_the_expert_from_where_the_policy_left_the_arms(tm
     on: the bag starts there, not at the reset pose, the expert finishes the task from it, and episode.json says
     which policy ran and for how long."""
     from wayvla_core.data.episode import load_episode
-    from wayvla_sim_bridge.evaluate import EpisodeRunner, EvalConfig, load_policy
-    from wayvla_sim_bridge.sim import DualArmSim
+    from wayvla_eval.evaluate import EpisodeRunner, RolloutConfig, load_policy
+    from wayvla_sim.sim import DualArmSim
 
-    planner, executor, _ = load_policy("random-tiny")
-    cfg = EvalConfig(image_size=48, planner="scripted", executor="interpolate")
+    planner, executor, _ = load_policy("random:tiny")
+    cfg = RolloutConfig(image_size=48, planner="scripted", executor="interpolate")
     runner = EpisodeRunner(planner, executor, cfg, sim_cameras=CAMERAS)
-    rec, res = demos.record_takeover_episode(runner, "random-tiny", "pepper_banana", 3, 40, tmp_path, camera_hz=5)
+    rec, res = demos.record_takeover_episode(runner, "random:tiny", "pepper_banana", 3, 40, tmp_path, camera_hz=5)
     assert res["handed_over"] and res["steps"] == 40 and not res["success"]
-    assert rec is not None and rec.success and rec.takeover == {"policy": "random-tiny", "policy_steps": 40}
+    assert rec is not None and rec.success and rec.takeover == {"policy": "random:tiny", "policy_steps": 40}
     path = demos.takeover_dir(tmp_path, "pepper_banana", 3, 40)
     assert path.name == "pepper_banana_0003_t040"
     info = json.loads((path / "episode.json").read_text())
@@ -186,10 +186,10 @@ def test_takeover_demo_records_the_expert_from_where_the_policy_left_the_arms(tm
 
 def test_takeover_cli_refuses_bad_step_ranges_and_eval_seeds(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     assert demos.main(["--task", "pepper_banana", "--episodes", "1", "--out", str(tmp_path), "--takeover",
-                       "random-tiny", "--takeover-steps", "5", "50"]) == 2
+                       "random:tiny", "--takeover-steps", "5", "50"]) == 2
     assert "--takeover-steps needs 10 <= LO <= HI" in capsys.readouterr().err
     first_eval = min(TASKS["pepper_banana"].eval_seeds)
     assert demos.main(["--task", "pepper_banana", "--episodes", "1", "--out", str(tmp_path), "--takeover",
-                       "random-tiny", "--seed-start", str(first_eval)]) == 2
+                       "random:tiny", "--seed-start", str(first_eval)]) == 2
     assert "evaluation seeds" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())

@@ -17,7 +17,7 @@ from wayvla_core.data.dataset import decode_resize, object_labels
 from wayvla_core.data.layouts import load_layouts
 
 ROOT = Path(__file__).resolve().parents[2]
-BIN = ROOT / "install" / "wayvla_sim_bridge" / "lib" / "wayvla_sim_bridge"
+BIN = ROOT / "install" / "wayvla_sim" / "bin"
 
 
 def cli(name: str, *args: str) -> subprocess.CompletedProcess:
@@ -56,7 +56,7 @@ def test_layouts_match_the_demos_first_frame_and_objects(tmp_path: Path) -> None
 
 
 def test_cli_refuses_eval_seeds_an_existing_file_and_bad_sizes(tmp_path: Path) -> None:
-    from wayvla_sim_bridge.layouts import main
+    from wayvla_sim.layouts import main
 
     out = tmp_path / "l.npz"
     assert main(["--task", "pepper_banana", "--count", "5", "--seed-start", "998", "--out", str(out)]) == 2

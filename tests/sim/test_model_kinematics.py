@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from wayvla_core.robots import dual_ar5_5 as robot
-from wayvla_sim_bridge.kinematics import DualArmKinematics, top_down_pose
-from wayvla_sim_bridge.model import scene_xml
-from wayvla_sim_bridge.sim import TASKS, DualArmSim
+from wayvla_sim.kinematics import DualArmKinematics, top_down_pose
+from wayvla_sim.model import scene_xml
+from wayvla_sim.sim import TASKS, DualArmSim
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from wayvla_core.robots import dual_ar5_5 as robot
-from wayvla_sim_bridge.scripted import ScriptedExpert, run_episode
-from wayvla_sim_bridge.sim import TASKS, DualArmSim
+from wayvla_sim.scripted import ScriptedExpert, run_episode
+from wayvla_sim.sim import TASKS, DualArmSim
 
 OBJECTS = {"pepper_banana": ("pepper", "banana"), "pepper_swap": ("red_pepper", "green_pepper"),
            "shelf_placement": None}
@@ -75,7 +75,7 @@ def test_a_pick_that_starts_low_corrects_at_its_height_instead_of_rising_back() 
     """Takeover demos start where a policy left the arm, often below the pre-grasp height: the expert's recovery
     moves there (no lower than MIN_CLEARANCE above the grasp) rather than back up to the pre-grasp pose, which a
     policy trained on it would learn as hovering. From the reset pose (high above) the keys are the usual."""
-    from wayvla_sim_bridge.scripted import MIN_CLEARANCE, PRE_GRASP, pick_place
+    from wayvla_sim.scripted import MIN_CLEARANCE, PRE_GRASP, pick_place
 
     obj, place = np.array([0.4, 0.2, 0.04]), np.array([0.1, 0.4, 0.05])
     usual = pick_place("left", obj, 0.0, 1e-3, 0.04, place, None, np.pi, 0.07)

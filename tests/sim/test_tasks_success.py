@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from wayvla_sim_bridge.sim import TASKS, DualArmSim
+from wayvla_sim.sim import TASKS, DualArmSim
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
-from tests.ros_helpers import NodeProcess, ros_test_node, spin_until
+from tests.support.ros_helpers import NodeProcess, ros_test_node, spin_until
 from wayvla_msgs.msg import PlanRequest
 from wayvla_ros.qos import RELIABLE, SENSOR
 from wayvla_telemetry.recorder import offered_qos

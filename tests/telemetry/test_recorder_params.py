@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.ros_helpers import ROS2_RUN
+from tests.support.ros_helpers import ROS2_RUN
 
 
 @pytest.mark.parametrize(("args", "words"), [

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from rosbags.rosbag2 import Reader
 
-from tests.ros_helpers import ROOT, NodeProcess, node_names, ros_test_node, spin_until
+from tests.support.ros_helpers import ROOT, NodeProcess, node_names, ros_test_node, spin_until
 from wayvla_telemetry.typestore import Types
 
 HERE = Path(__file__).resolve().parent

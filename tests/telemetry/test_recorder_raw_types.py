@@ -15,7 +15,7 @@ import pytest
 from rosbags.rosbag2 import Reader
 from ruamel.yaml import YAML
 
-from tests.ros_helpers import NodeProcess, node_names, ros_test_node, spin_until
+from tests.support.ros_helpers import NodeProcess, node_names, ros_test_node, spin_until
 from wayvla_telemetry.cli import main as cli
 
 HERE = Path(__file__).resolve().parent

@@ -12,7 +12,7 @@ import pytest
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
-from tests.ros_helpers import ros_test_node
+from tests.support.ros_helpers import ros_test_node
 
 HERE = Path(__file__).resolve().parent
 

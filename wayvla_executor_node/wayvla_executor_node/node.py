@@ -28,33 +28,24 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from wayvla_core.profiles import get_profile, profile_names
+from wayvla_core.control.controller import REPLAN_MODES, Controller, ControllerConfig, ExpertJob, ExpertResult
+from wayvla_core.control.validation import PlanLimits
+from wayvla_core.profiles import get_profile
 from wayvla_core.types import Observation
-from wayvla_executor_node.controller import REPLAN_MODES, Controller, ControllerConfig, ExpertJob, ExpertResult
-from wayvla_executor_node.validation import PlanLimits
 from wayvla_msgs.msg import ExecutorState, PlanRejection, PlanRequest, WaypointPlan
 from wayvla_ros.convert import ConversionError, image_to_rgb, joint_positions, seconds_from_stamp
 from wayvla_ros.fast_exit import load_interruptibly, main_fast
 from wayvla_ros.latency import MODES, LatencyInjection
-from wayvla_ros.params import Param, declare_params
+from wayvla_ros.params import Param, declare_params, policy_params
 from wayvla_ros.policy_factory import make_policies, resolve_cameras
 from wayvla_ros.qos import LATCHED, RELIABLE, SENSOR
 
-CAMERAS = ("external", "left_wrist", "right_wrist")
 # Plans are rare, but every one must be validated and counted even when many arrive at once.
 PLAN_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
                       durability=DurabilityPolicy.VOLATILE)
 
 
-def _cameras_ok(v: list[str]) -> str | None:
-    bad = [c for c in v if c not in CAMERAS]
-    return f"unknown cameras {bad}; choose from {list(CAMERAS)} (or none: the checkpoint's own)" if bad else None
-
-
-PARAMS = [
-    Param("checkpoint", "", "checkpoint directory; empty = the bundled default (else a random-init tiny model); "
-          "'tiny'; or python:MODULE:FUNCTION"),
-    Param("profile", "dual_arm", "robot profile", choices=tuple(profile_names())),
+PARAMS = policy_params("expert") + [
     Param("control_rate_hz", 30.0, "control loop rate", min=1.0, max=1000.0),
     Param("replan_mode", "wait", "wait / overlap: receding-horizon replanning (after each plan's first segment); "
           "plan: after the plan is used up", choices=REPLAN_MODES),
@@ -71,8 +62,6 @@ PARAMS = [
     Param("expert_delay_jitter_ms", 0.0, "std of the sampled expert delay; 0 = fixed, ms", min=0.0, max=60000.0),
     Param("expert_delay_mode", "add", "add: sleep the delay after the expert; pad: until expert + sleep = delay",
           choices=MODES),
-    Param("cameras", [], "camera names fed to the expert, in order; empty = the checkpoint's own (none for a "
-          "state-only expert)", check=_cameras_ok),
     Param("command_topic", "/wayvla/joint_command", "sensor_msgs/JointState command stream"),
     Param("trajectory_topic", "", "also publish trajectory_msgs/JointTrajectory (one point per tick) here; "
           "empty = off (e.g. /position_joint_trajectory_controller/joint_trajectory). With '{arm}' in it, one "
@@ -80,8 +69,6 @@ PARAMS = [
     Param("trajectory_include_grippers", False, "include the gripper joints in the JointTrajectory"),
     Param("denoise_steps", 0, "Euler steps of the expert's flow (latency against accuracy); 0 = the checkpoint's "
           "num_denoise_steps", min=0, max=1000),
-    Param("seed", 0, "seed of a random-init model and of the sampled delays", min=0),
-    Param("torch_threads", 1, "torch CPU threads for the expert", min=1, max=64),
 ]
 
 

@@ -19,38 +19,24 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import String
 
-from wayvla_core.profiles import get_profile, profile_names
+from wayvla_core.profiles import get_profile
 from wayvla_core.types import Observation, Plan
 from wayvla_msgs.msg import PlanRequest, WaypointPlan
 from wayvla_ros.convert import ConversionError, image_to_rgb, joint_positions, seconds_from_stamp
 from wayvla_ros.fast_exit import load_interruptibly, main_fast
 from wayvla_ros.latency import MODES, LatencyInjection
-from wayvla_ros.params import Param, declare_params
+from wayvla_ros.params import Param, declare_params, policy_params
 from wayvla_ros.plan_msgs import plan_to_msg
 from wayvla_ros.policy_factory import make_policies, resolve_cameras
 from wayvla_ros.qos import LATCHED, RELIABLE, SENSOR
 
-CAMERAS = ("external", "left_wrist", "right_wrist")
-
-
-def _cameras_ok(v: list[str]) -> str | None:
-    bad = [c for c in v if c not in CAMERAS]
-    return f"unknown cameras {bad}; choose from {list(CAMERAS)}" if bad else None
-
-
-PARAMS = [
-    Param("checkpoint", "", "checkpoint directory; empty = the bundled default (else a random-init tiny model); "
-          "'tiny'; or python:MODULE:FUNCTION"),
-    Param("profile", "dual_arm", "robot profile", choices=tuple(profile_names())),
+PARAMS = policy_params("planner") + [
     Param("decoder", "block_ar", "plan decoder", choices=("block_ar", "token_ar")),
-    Param("cameras", [], "camera names fed to the model, in order; empty = the checkpoint's own", check=_cameras_ok),
     Param("temperature", 0.0, "sampling temperature; 0 = greedy", min=0.0, max=10.0),
     Param("injected_delay_ms", 0.0, "latency added to every plan (latency studies), ms", min=0.0, max=60000.0),
     Param("injected_delay_jitter_ms", 0.0, "std of the sampled injected delay; 0 = fixed, ms", min=0.0, max=60000.0),
     Param("injected_delay_mode", "add", "add: sleep the delay after decoding; pad: sleep until decode + sleep = delay",
           choices=MODES),
-    Param("seed", 0, "seed of a random-init model and of the sampled delays", min=0),
-    Param("torch_threads", 1, "torch CPU threads for decoding", min=1, max=64),
     Param("command_topic", "/wayvla/joint_command", "the executor's sensor_msgs/JointState commands: the planner "
           "reads the commanded gripper state from them (a gripper closed on an object measures open)"),
 ]
@@ -80,7 +66,7 @@ class PlannerNode(Node):
         self.instruction = ""
         self._stop = False
         sensors = MutuallyExclusiveCallbackGroup()
-        for cam in CAMERAS:
+        for cam in self.profile.camera_names:
             self.create_subscription(Image, f"/camera/{cam}/image_raw",
                                      lambda msg, cam=cam: self._images.__setitem__(cam, msg), SENSOR,
                                      callback_group=sensors)

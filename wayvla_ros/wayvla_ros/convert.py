@@ -10,11 +10,12 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 
-import cv2
 import numpy as np
 from builtin_interfaces.msg import Time
 from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_msgs.msg import Header
+
+from wayvla_core import images
 
 # Bytes per pixel of the encodings we read; others are refused with a message naming them.
 _CHANNELS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
@@ -126,18 +127,18 @@ def image_to_rgb(msg: Image) -> np.ndarray:
 
 def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
     """JPEG bytes of an (H, W, 3) uint8 RGB array."""
-    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    if not ok:
-        raise ConversionError(f"JPEG encoding failed for an array of shape {rgb.shape}")
-    return buf.tobytes()
+    try:
+        return images.encode_jpeg(rgb, quality)
+    except ValueError as e:
+        raise ConversionError(str(e)) from None
 
 
 def decode_jpeg(data: bytes | bytearray | memoryview | np.ndarray) -> np.ndarray:
     """(H, W, 3) uint8 RGB from JPEG (or PNG) bytes."""
-    bgr = cv2.imdecode(np.frombuffer(bytes(data), dtype=np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ConversionError("compressed image data could not be decoded (not a JPEG/PNG?)")
-    return np.ascontiguousarray(bgr[..., ::-1])
+    try:
+        return images.decode_jpeg(data)
+    except ValueError as e:
+        raise ConversionError(str(e)) from None
 
 
 def compressed_image_msg(rgb: np.ndarray, stamp: Time | float = 0.0, frame_id: str = "",

@@ -34,6 +34,33 @@ _TYPES = {
 }
 
 
+def _camera_names() -> tuple[str, ...]:
+    from wayvla_core.profiles import get_profile, profile_names
+
+    return tuple(dict.fromkeys(c for n in profile_names() for c in get_profile(n).camera_names))
+
+
+def _cameras_ok(v: list[str]) -> str | None:
+    names = _camera_names()
+    bad = [c for c in v if c not in names]
+    return f"unknown cameras {bad}; choose from {list(names)} (or none: the checkpoint's own)" if bad else None
+
+
+def policy_params(role: str) -> list[Param]:
+    """The parameters every node that runs a policy declares (planner, executor, co-located runner)."""
+    from wayvla_core.policy_spec import GRAMMAR
+    from wayvla_core.profiles import profile_names
+
+    return [
+        Param("checkpoint", "", f"the policy: {GRAMMAR}"),
+        Param("profile", "dual_arm", "robot profile", choices=tuple(profile_names())),
+        Param("cameras", [], f"camera names fed to the {role}, in order; empty = the checkpoint's own",
+              check=_cameras_ok),
+        Param("seed", 0, "seed of a random-init model and of the sampled delays", min=0),
+        Param("torch_threads", 1, f"torch CPU threads for the {role}", min=1, max=64),
+    ]
+
+
 class ParameterError(ValueError):
     """A parameter has a value the node cannot run with."""
 

@@ -26,15 +26,16 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import String
 
+from wayvla_core.profiles import get_profile
 from wayvla_msgs.srv import ResetTask, TaskStatus
 from wayvla_ros.convert import ConversionError, image_msg, joint_state_msg, joint_targets, stamp_from_seconds
 from wayvla_ros.params import Param, declare_params
 from wayvla_ros.qos import LATCHED, RELIABLE, SENSOR
 from wayvla_ros.run import main_for
-from wayvla_sim_bridge.realtime import MirrorRenderer, SimRunner
-from wayvla_sim_bridge.sim import TASKS, DualArmSim
+from wayvla_sim.realtime import MirrorRenderer, SimRunner
+from wayvla_sim.sim import TASKS, DualArmSim
 
-CAMERAS = ("external", "left_wrist", "right_wrist")
+CAMERAS = get_profile("dual_arm").camera_names
 
 
 def _check_cameras(value: list) -> str | None:

@@ -1,0 +1,1 @@
+"""The executor's ROS-free control: segment state machine, ruckig smoothing, plan validation."""

@@ -1,0 +1,18 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>wayvla_eval</name>
+  <version>0.1.0</version>
+  <description>ROS-free evaluation in simulation: closed-loop success, the faithfulness study (S, B, U), plan accuracy.</description>
+  <maintainer email="dev@wayvla.invalid">wayvla developers</maintainer>
+  <license>Apache-2.0</license>
+
+  <depend>wayvla_core</depend>
+  <depend>wayvla_sim</depend>
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

@@ -1,0 +1,323 @@
+"""Scripted experts for the three tasks: pinocchio IK for pre-grasp / grasp / lift / place poses, ruckig
+(community, offline ``Ruckig(dofs, dt)`` + per-step ``update``) for jerk-limited 14-joint trajectories at 30 Hz.
+
+An expert reads the object poses from the sim once at the start (privileged state, as a human teleoperator
+would see them), plans keyframes for both arms, and yields one 16-vector position command per 30 Hz control
+step (14 arm joints, rad; 2 gripper widths, m).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+from ruckig import InputParameter, OutputParameter, Result, Ruckig
+
+from wayvla_core.robots import dual_ar5_5 as robot
+from wayvla_sim.kinematics import DualArmKinematics, top_down_pose
+
+CONTROL_HZ = 30.0
+OPEN, CLOSED = robot.GRIPPER_STROKE_M, 0.0
+SPEED = 0.5  # fraction of the description's velocity / acceleration / jerk limits used by the expert
+PRE_GRASP = 0.12  # pre-grasp height above the grasp, m
+MIN_CLEARANCE = 0.04  # lowest pre-grasp height of a pick that starts low (a takeover), m
+CARRY_Z = 0.20  # TCP height while carrying, m (clears box walls, the shelf and the other objects)
+_KIN: DualArmKinematics | None = None
+
+
+def kinematics() -> DualArmKinematics:
+    global _KIN
+    if _KIN is None:
+        _KIN = DualArmKinematics()
+    return _KIN
+
+
+@dataclass
+class Key:
+    """One keyframe: both arms' joint targets, both gripper widths, control steps to hold after arriving."""
+
+    q: np.ndarray  # (14,)
+    grip: np.ndarray  # (2,)
+    hold: int = 0
+
+
+@dataclass
+class ArmKey:
+    """One arm's keyframe: a TCP target (pos, closing yaw) or None = the arm's home pose."""
+
+    pos: np.ndarray | None
+    yaw: float
+    grip: float
+    hold: int = 0
+
+
+def _wrap_near(yaw: float, ref: float, period: float) -> float:
+    """The angle equivalent to ``yaw`` modulo ``period`` closest to ``ref``."""
+    return float(yaw + period * np.round((ref - yaw) / period))
+
+
+def grasp_period(task, name: str) -> float:
+    """The grasp symmetry period about z of target ``name`` (2 pi / ``Task.yaw_symmetry``, the one the object
+    read-outs learn); a tiny one where the yaw does not matter, so that the arm's natural yaw is taken."""
+    n = task.yaw_symmetry(name)
+    return 2 * np.pi / n if n else 1e-3
+
+
+def natural_yaw(side: str, pos) -> float:
+    """Closing direction the arm reaches without twisting its wrist: perpendicular to the base->target ray."""
+    base = robot.MOUNTS[robot.ARM_SIDES.index(side)].xyz
+    return float(np.arctan2(pos[1] - base[1], pos[0] - base[0]) + np.pi / 2)
+
+
+def pick_place(side: str, obj_pos, obj_yaw: float, sym: float, grasp_z: float, place_pos, place_yaw: float | None,
+               place_sym: float, release_z: float, carry_z: float = CARRY_Z, park=None,
+               grasp_ref_yaw: float | None = None, tcp_z: float | None = None) -> list[ArmKey]:
+    """Keyframes of one pick-and-place. ``sym``: the object's grasp symmetry period about z (pi for a bar, pi/2 for
+    a cube, small for a cylinder); grasp closes across the object's local x axis rotated by pi/2.
+    ``place_yaw`` None = any orientation (use the natural one). ``park``: (pos) to hold at before placing.
+    ``grasp_ref_yaw``: preferred closing direction (default: the arm's natural one). ``tcp_z``: the TCP's height
+    now; a pick that starts below the pre-grasp height (a takeover mid-descent) corrects its xy at that height, no
+    lower than ``MIN_CLEARANCE`` above the grasp, instead of rising back first (what a policy would learn from the
+    recovery: to hover)."""
+    obj_pos = np.asarray(obj_pos, float)
+    ref = natural_yaw(side, obj_pos) if grasp_ref_yaw is None else grasp_ref_yaw
+    g_yaw = _wrap_near(obj_yaw + np.pi / 2, ref, sym)
+    above_z = grasp_z + PRE_GRASP if tcp_z is None else float(np.clip(tcp_z, grasp_z + MIN_CLEARANCE,
+                                                                        grasp_z + PRE_GRASP))
+    above = np.array([obj_pos[0], obj_pos[1], above_z])
+    grasp = np.array([obj_pos[0], obj_pos[1], grasp_z])
+    lift = np.array([obj_pos[0], obj_pos[1], carry_z])
+    place_pos = np.asarray(place_pos, float)
+    p_nat = natural_yaw(side, place_pos)
+    # the object turns with the gripper: object yaw at place = obj_yaw + (p_yaw - g_yaw)
+    p_yaw = p_nat if place_yaw is None else _wrap_near(place_yaw + np.pi / 2, p_nat, place_sym)
+    keys = [ArmKey(above, g_yaw, OPEN), ArmKey(grasp, g_yaw, OPEN, hold=4), ArmKey(grasp, g_yaw, CLOSED, hold=12),
+            ArmKey(lift, g_yaw, CLOSED)]
+    if park is not None:
+        keys.append(ArmKey(np.asarray(park, float), natural_yaw(side, park), CLOSED))
+    keys += [ArmKey(np.array([place_pos[0], place_pos[1], carry_z]), p_yaw, CLOSED),
+             ArmKey(np.array([place_pos[0], place_pos[1], release_z]), p_yaw, CLOSED, hold=4),
+             ArmKey(np.array([place_pos[0], place_pos[1], release_z]), p_yaw, OPEN, hold=10),
+             ArmKey(np.array([place_pos[0], place_pos[1], carry_z]), p_yaw, OPEN)]
+    return keys
+
+
+class PlanError(RuntimeError):
+    pass
+
+
+def solve_arm(side: str, keys: list[ArmKey], q_start: np.ndarray) -> list[tuple[np.ndarray, float, int]]:
+    """IK each keyframe of one arm, chained (each seeded by the previous solution) -> [(q7, grip, hold)]."""
+    kin = kinematics()
+    arm = slice(0, 7) if side == "left" else slice(7, 14)
+    home = robot.home_configuration()[:14]
+    q = np.array(q_start, float)
+    out = []
+    for k in keys:
+        if k.pos is None:
+            q[arm] = home[arm]
+        else:
+            seed = q.copy()
+            best = None
+            for yaw in (k.yaw, k.yaw + np.pi, k.yaw - np.pi):  # the gripper is symmetric under a half turn
+                if best is not None and yaw != k.yaw and best[1] < 1e-3:
+                    break
+                qs, err = kin.ik(side, top_down_pose(k.pos, yaw), seed, home)
+                # prefer small error, then small joint motion
+                score = err + 0.002 * np.abs(qs[arm] - seed[arm]).sum()
+                if best is None or score < best[2]:
+                    best = (qs, err, score)
+            if best[1] > 2e-3:
+                raise PlanError(f"{side} arm cannot reach {np.round(k.pos, 3)} (IK error {best[1] * 1000:.1f} mm)")
+            q = best[0]
+        out.append((q[arm].copy(), k.grip, k.hold))
+    return out
+
+
+def merge(q_start: np.ndarray, grip_start: np.ndarray, left: list | None = None,
+          right: list | None = None) -> list[Key]:
+    """Run two arms' solved keyframes in parallel (the shorter list holds its last keyframe)."""
+    left, right = left or [], right or []
+    n = max(len(left), len(right))
+    q = np.array(q_start, float)
+    grip = np.array(grip_start, float)
+    keys = []
+    for i in range(n):
+        hold = 0
+        for j, lst in enumerate((left, right)):
+            if i < len(lst):
+                qa, g, h = lst[i]
+                q[7 * j:7 * j + 7] = qa
+                grip[j] = g
+                hold = max(hold, h)
+        keys.append(Key(q.copy(), grip.copy(), hold))
+    return keys
+
+
+def home_keys(side: str) -> list[ArmKey]:
+    return [ArmKey(None, 0.0, OPEN)]
+
+
+class ScriptedExpert:
+    """Plans from the sim's current state; ``next_command(t_step)`` / iteration yields 30 Hz (16,) commands."""
+
+    def __init__(self, sim, task_name: str) -> None:
+        if task_name not in PLANNERS:
+            raise ValueError(f"no scripted expert for task {task_name!r}; known: {', '.join(PLANNERS)}")
+        self.sim = sim
+        q0 = sim.command()
+        self.keys: list[Key] = PLANNERS[task_name](sim, q0[:14], q0[14:])
+        self._q0 = q0
+        self._it = self._commands()
+        self._t = 0
+        self._last: np.ndarray | None = None
+
+    def _commands(self) -> Iterator[np.ndarray]:
+        dt = 1.0 / CONTROL_HZ
+        otg = Ruckig(14, dt)
+        inp, out = InputParameter(14), OutputParameter(14)
+        inp.max_velocity = SPEED * robot.velocity_limits()
+        inp.max_acceleration = SPEED * robot.acceleration_limits()
+        inp.max_jerk = SPEED * robot.jerk_limits()
+        inp.current_position = self._q0[:14]
+        inp.current_velocity = np.zeros(14)
+        inp.current_acceleration = np.zeros(14)
+        pos = np.array(self._q0[:14])
+        for k in self.keys:
+            inp.target_position = k.q
+            inp.target_velocity = np.zeros(14)
+            inp.target_acceleration = np.zeros(14)
+            while True:
+                res = otg.update(inp, out)
+                if res not in (Result.Working, Result.Finished):
+                    raise PlanError(f"ruckig failed: {res}")
+                pos = np.array(out.new_position)
+                out.pass_to_input(inp)
+                yield np.concatenate([pos, k.grip])
+                if res == Result.Finished:
+                    break
+            for _ in range(k.hold):
+                yield np.concatenate([pos, k.grip])
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        return self._it
+
+    def next_command(self, t_step: int) -> np.ndarray | None:
+        """The command for control step ``t_step`` (0, 1, 2, ... in order); None once the script is done."""
+        if t_step != self._t:
+            raise ValueError(f"next_command expects consecutive steps; expected {self._t}, got {t_step}")
+        self._t += 1
+        self._last = next(self._it, None)
+        return self._last
+
+
+# --- per-task planners ------------------------------------------------------------------------------------------
+
+def tcp_height(sim, side: str) -> float:
+    """The arm's TCP height now, m (at the reset pose far above every pre-grasp height)."""
+    return float(sim.tcp_pose(side)[0][2])
+
+
+def _plan_pepper_banana(sim, q0, g0) -> list[Key]:
+    t, d = sim.task, sim.data
+    pep, ban = t.body_pos(d, "pepper"), t.body_pos(d, "banana")
+    lb, rb = t.layout["left_box"], t.layout["right_box"]
+    left = pick_place("left", pep, 0.0, grasp_period(t, "pepper"), 0.038, lb, None, np.pi,
+                      release_z=0.008 + 0.035 + 0.03, tcp_z=tcp_height(sim, "left"))
+    right = pick_place("right", ban, t.body_yaw(d, "banana"), grasp_period(t, "banana"), 0.035, rb, 0.0, np.pi,
+                       release_z=0.008 + 0.017 + 0.03, tcp_z=tcp_height(sim, "right"))
+    L = solve_arm("left", left + home_keys("left"), q0)
+    R = solve_arm("right", right + home_keys("right"), q0)
+    return merge(q0, g0, L, R) + [Key(np.concatenate([L[-1][0], R[-1][0]]), np.full(2, OPEN), hold=10)]
+
+
+def _plan_pepper_swap(sim, q0, g0) -> list[Key]:
+    t, d = sim.task, sim.data
+    lay = t.layout
+    left_obj = "red_pepper" if lay["red_start"] == "left_plate" else "green_pepper"
+    right_obj = "green_pepper" if left_obj == "red_pepper" else "red_pepper"
+    pl, pr = t.body_pos(d, left_obj), t.body_pos(d, right_obj)
+    lp, rp = lay["left_plate"], lay["right_plate"]
+    rz = 0.008 + 0.035 + 0.025
+    lk = pick_place("left", pl, 0.0, grasp_period(t, left_obj), 0.046, rp, None, np.pi, rz,
+                    tcp_z=tcp_height(sim, "left"))
+    rk = pick_place("right", pr, 0.0, grasp_period(t, right_obj), 0.046, lp, None, np.pi, rz,
+                    tcp_z=tcp_height(sim, "right"))
+    park_l, park_r = np.array([-0.17, 0.36, CARRY_Z]), np.array([-0.17, -0.36, CARRY_Z])
+    # phase 1 (parallel): both arms pick and carry to their parking spots
+    ln = [k for k in lk[:4]] + [ArmKey(park_l, natural_yaw("left", park_l), CLOSED)]
+    rn = [k for k in rk[:4]] + [ArmKey(park_r, natural_yaw("right", park_r), CLOSED)]
+    L1, R1 = solve_arm("left", ln, q0), solve_arm("right", rn, q0)
+    keys = merge(q0, g0, L1, R1)
+    q, g = keys[-1].q, keys[-1].grip
+    # phase 2: left places onto the right plate and goes home; phase 3: right places onto the left plate
+    L2 = solve_arm("left", lk[4:] + home_keys("left"), q)
+    keys += merge(q, g, L2, None)
+    q, g = keys[-1].q, keys[-1].grip
+    R2 = solve_arm("right", rk[4:] + home_keys("right"), q)
+    keys += merge(q, g, None, R2)
+    return keys + [Key(keys[-1].q, np.full(2, OPEN), hold=10)]
+
+
+def _plan_shelf(sim, q0, g0) -> list[Key]:
+    t, d = sim.task, sim.data
+    lay = t.layout
+    a, b = lay["active"]
+    # the block whose compartment is further left (+y) goes to the left arm
+    lc, rc = (a, b) if lay["cells"][a][1] > lay["cells"][b][1] else (b, a)
+    plans = {}
+    release = t.shelf_height + 0.022 + 0.032 + 0.013  # block bottom ~3 cm above the board
+    carry = 0.21
+    for side, c in (("left", lc), ("right", rc)):
+        p = t.body_pos(d, f"{c}_block")
+        # close along y (sideways) so the open pads do not reach towards the shelf in front of the blocks
+        plans[side] = pick_place(side, p, t.body_yaw(d, f"{c}_block"), grasp_period(t, f"{c}_block"), 0.035,
+                                 lay["cells"][c], None, np.pi / 2, release, carry_z=carry, grasp_ref_yaw=np.pi / 2)
+    pl, pr = t.body_pos(d, f"{lc}_block"), t.body_pos(d, f"{rc}_block")
+    if pl[1] > pr[1] - 0.02:  # no crossing: both arms work at once
+        L = solve_arm("left", plans["left"] + home_keys("left"), q0)
+        R = solve_arm("right", plans["right"] + home_keys("right"), q0)
+        keys = merge(q0, g0, L, R)
+    else:  # the arms' paths would cross: one after the other
+        L = solve_arm("left", plans["left"] + home_keys("left"), q0)
+        keys = merge(q0, g0, L, None)
+        R = solve_arm("right", plans["right"] + home_keys("right"), keys[-1].q)
+        keys += merge(keys[-1].q, keys[-1].grip, None, R)
+    return keys + [Key(keys[-1].q, np.full(2, OPEN), hold=10)]
+
+
+PLANNERS: dict[str, Callable] = {"pepper_banana": _plan_pepper_banana, "pepper_swap": _plan_pepper_swap,
+                                 "shelf_placement": _plan_shelf}
+
+
+def run_episode(sim, task: str, seed: int, on_step: Callable[[int, np.ndarray], None] | None = None
+                ) -> tuple[bool, int]:
+    """Reset ``sim`` to (task, seed), run the scripted expert at 30 Hz until it is done or the task's step budget
+    is spent. ``on_step(step_index, command)`` is called each control step before the command is applied
+    (so a recorder sees the state the command was computed from). Returns (success, control steps)."""
+    sim.reset(task, seed)
+    return run_from_here(sim, task, on_step)
+
+
+def run_from_here(sim, task: str, on_step: Callable[[int, np.ndarray], None] | None = None,
+                  budget: int | None = None) -> tuple[bool, int]:
+    """The scripted expert from the sim's current state (objects where they are now, arms at their last command),
+    for at most ``budget`` control steps (default: the task's step budget); as ``run_episode`` otherwise. A plan
+    that cannot be made from here (an unreachable pose) is a failed episode of 0 steps."""
+    try:
+        expert = ScriptedExpert(sim, task)
+    except PlanError:
+        return False, 0
+    budget = sim.task.step_budget if budget is None else budget
+    n = sim.steps_per_control
+    steps = 0
+    for cmd in expert:
+        if steps >= budget:
+            break
+        if on_step is not None:
+            on_step(steps, cmd)
+        sim.set_command(cmd)
+        sim.step(n)
+        steps += 1
+    return sim.success(), steps
