@@ -15,6 +15,14 @@ Execution semantics (paper §4.1, DESIGN.md "Execution semantics"):
   it hold (ruckig braking to zero velocity) and it recovers when the inputs return; a measured state far
   from the command (the robot is blocked, or was moved by a reset) makes it bring the command to the
   robot within the limits and replan from there. No command ever steps beyond the velocity limit.
+- a plan arrived: one path whatever the phase. `on_plan` validates it and, if it answers an open request,
+  keeps it as the incoming plan; the tick takes the incoming plan at the first moment nothing is executing
+  (a segment boundary, waiting, or the tick that ends a hold). A hold never throws it away: the plan that ends
+  a hold (the answer to the request repeated after a planner timeout, or to the one sent after a NaN or a
+  failed expert, or one that arrived while the joint states were stale, the sim stopped or the executor
+  disabled) is the plan executed next. Only plans whose observation is no longer true are dropped: those asked
+  for before a tracking error (the robot is elsewhere), and those asked for before a hold longer than
+  `keep_plan_s` (tests/core/control/test_holds.py).
 
 The caller (the ROS node, or a test) drives it: `on_joint_state`, `on_plan`, `set_enabled`, and `tick`
 once per control period; the expert runs behind `submit`, a function returning a Future.
@@ -141,6 +149,7 @@ class Controller:
         self.plan_id = 0
         self.wp_index = 0
         self.incoming: tuple[int, Plan] | None = None  # accepted, not started (overlap: waits for a boundary)
+        self.incoming_asked_s = -np.inf  # when the incoming plan's request was sent (its observation's age)
         self.requested_after_first = False  # the receding-horizon request for the current plan went out
         # expert and segment
         self.job: ExpertJob | None = None
@@ -174,9 +183,12 @@ class Controller:
             return str(e)
         if request_id not in self.sent_ids or request_id <= max(self.plan_id, self.incoming[0] if self.incoming else 0):
             return None  # not ours, or older than what we have: ignored, not an error
+        asked = self.sent_ids[request_id]
+        if self.fault == "planner_timeout":
+            self.sent_ids.clear()  # the other open requests repeat the question this plan answers
         for rid in [r for r in self.sent_ids if r <= request_id]:
             del self.sent_ids[rid]
-        self.incoming = (request_id, plan)
+        self.incoming, self.incoming_asked_s = (request_id, plan), asked
         if self.fault in ("planner_timeout", "nan_action", "expert_error"):
             self._log.append(f"recovered from {self.fault}: plan {request_id} arrived")
             self.fault = ""
@@ -203,15 +215,7 @@ class Controller:
             reason = "tracking_error"
             self._log.append("measured state far from the command: holding, then replanning from the measured state")
         if reason:
-            if not self.holding:
-                self.holding = True
-                st.holds += 1
-                self._log.append(f"holding: {reason}")
-                self.hold_since = now
-                if reason in PAUSE_REASONS:
-                    self._pause_execution()  # a short gap in the inputs: the plan stays, the segment restarts
-                else:
-                    self._drop_execution()
+            self._hold(reason, now)
             if reason == "planner_timeout" and now - self.last_request_s > self.cfg.planner_timeout_s:
                 request = self._request(now)  # keep asking: a restarted planner answers the newest
             st.phase, st.hold_reason = HOLDING, reason
@@ -223,16 +227,7 @@ class Controller:
                 return self._out(command, request)
             return self._out(self.smoother.hold(), request)
         if self.holding:  # inputs are back
-            self.holding = False
-            resume_plan = st.hold_reason in PAUSE_REASONS and self.plan is not None \
-                and now - self.hold_since <= self.cfg.keep_plan_s
-            st.hold_reason = ""
-            if resume_plan:
-                self._log.append(f"resuming plan {self.plan_id} at waypoint {self.wp_index} from the measured state")
-            else:
-                self._log.append("resuming with a new plan")
-                self._drop_execution()
-                request = self._request(now)
+            request = self._leave_hold(now)
         elif self.plan is None and self.incoming is None and not self.sent_ids:
             request = self._request(now)  # start-up: first request
 
@@ -271,10 +266,7 @@ class Controller:
 
     def tick_fault(self, request: int | None) -> TickOutput:
         st = self.status
-        if not self.holding:
-            self.holding = True
-            st.holds += 1
-            self._log.append(f"holding: {self.fault}")
+        self._hold(self.fault, self.clock())
         st.phase, st.hold_reason, st.segment_tick = HOLDING, self.fault, 0
         if not self.sent_ids:
             request = self._request(self.clock())
@@ -309,17 +301,57 @@ class Controller:
         self.last_request_s = now
         return rid
 
+    def _hold(self, reason: str, now: float) -> None:
+        """Hold (or go on holding) for `reason`. A gap in the inputs (PAUSE_REASONS) keeps the plan and restarts
+        its segment; any other reason drops the plan. The open requests and an incoming plan stay (the one that
+        arrives or is answered during the hold is executed after it), except after a tracking error: the robot is
+        not where they were planned from."""
+        if not self.holding:
+            self.holding = True
+            self.status.holds += 1
+            self._log.append(f"holding: {reason}")
+            self.hold_since = now
+        if reason in PAUSE_REASONS:
+            self._pause_execution()  # a short gap in the inputs: the plan stays, the segment restarts
+        else:
+            self._drop_plan()
+            if reason == "tracking_error":
+                self._forget_requests()
+
+    def _leave_hold(self, now: float) -> int | None:
+        """The inputs are back: go on with the plan that arrived during the hold, or the paused plan (a short gap),
+        or the open request; ask for a new plan only when there is none. Returns a request to send, if any."""
+        self.holding = False
+        was, self.status.hold_reason = self.status.hold_reason, ""
+        short = now - self.hold_since <= self.cfg.keep_plan_s
+        if not short:
+            self._forget_requests(before=self.hold_since)  # planned from observations older than keep_plan_s
+        if not (was in PAUSE_REASONS and short):
+            self._drop_plan()
+        if self.incoming is not None:
+            self._log.append(f"resuming with plan {self.incoming[0]}, which arrived during the hold")
+        elif self.plan is not None:
+            self._log.append(f"resuming plan {self.plan_id} at waypoint {self.wp_index} from the measured state")
+        elif self.sent_ids:
+            self._log.append(f"resuming: waiting for the answer to request {max(self.sent_ids)}")
+        else:
+            self._log.append("resuming with a new plan")
+            return self._request(now)
+        return None
+
+    def _forget_requests(self, before: float = np.inf) -> None:
+        """Forget the open requests sent before `before`, and the incoming plan if its request was (a late answer
+        to them is ignored)."""
+        if self.incoming is not None and self.incoming_asked_s < before:
+            self.incoming = None
+        for rid in [r for r, t in self.sent_ids.items() if t < before]:
+            del self.sent_ids[rid]
+
     def _pause_execution(self) -> None:
         """Stop the segment and any expert work (their start state is no longer true); keep the plan."""
         if self.segment is not None:
             self.wp_index = self.segment.index  # the interrupted waypoint runs again, from the measured state
         self.segment, self.job, self.future = None, None, None
-
-    def _drop_execution(self) -> None:
-        """Forget the plan, the segment and any expert work (their start state is no longer true)."""
-        self.plan, self.incoming, self.segment, self.job, self.future = None, None, None, None, None
-        self.wp_index = 0
-        self.sent_ids.clear()  # a late answer to an old request is not used after a hold
 
     def _maybe_switch_plan(self) -> None:
         """Take the incoming plan now if nothing is being executed (a boundary, or waiting)."""
@@ -393,6 +425,7 @@ class Controller:
                                 horizon=acts.copy() if np.all(np.isfinite(acts)) else acts[:d].copy())
 
     def _drop_plan(self) -> None:
+        """Forget the plan, the segment and any expert work (their start state is no longer true)."""
         self.plan, self.segment, self.job, self.future = None, None, None, None
         self.wp_index = 0
 
