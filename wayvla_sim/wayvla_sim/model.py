@@ -11,7 +11,7 @@ Simulation choices (why):
 - ``cone="elliptic"``, ``impratio=10``, ``condim=4`` on pads and objects (torsional friction): objects held
   by friction alone do not slip or spin out of the pads (MuJoCo's recommended settings for grasping).
 - Lights ``castshadow="false"`` and ``<quality shadowsize="0" offsamples="0"/>``: shadows and multisampling
-  dominate llvmpipe rendering cost (DESIGN.md: 116 ms -> 5 ms per 224x224 frame).
+  dominate llvmpipe rendering cost (docs/environment.md: 116 ms -> 5 ms per 224x224 frame).
 - Collision groups: objects and fixtures collide with everything; arm links and fingers collide with objects,
   fixtures and the table top, never with each other (no self-collision model) nor with their pedestals.
 """
