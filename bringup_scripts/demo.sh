@@ -25,7 +25,7 @@ while [ $# -gt 0 ]; do
 done
 run_dir="$root/runs/demo_$(date +%Y%m%d_%H%M%S)"
 mkdir -p "$run_dir/bag"
-ckpt=$(python -c 'from wayvla_ros.policy_factory import default_checkpoint as d; print(d() or "")')
+ckpt=$(python -c 'from wayvla_core.policy_spec import default_checkpoint as d; print(d() or "")')
 policy="${ckpt#"$root"/}"
 [ -n "$ckpt" ] || policy="random-init tiny (no bundled checkpoint)"
 echo "demo: task $task seed $seed, replan_mode $mode, policy $policy, run in ${run_dir#"$root"/}"

@@ -16,7 +16,7 @@ from wayvla_core.policy import Executor, Planner
 from wayvla_core.profiles import get_profile
 from wayvla_core.types import Observation
 from wayvla_ros.plan_msgs import plan_to_msg
-from wayvla_ros.policy_factory import default_checkpoint
+from wayvla_core.policy_spec import default_checkpoint
 from wayvla_sim.sim import DualArmSim
 
 ROOT = Path(__file__).resolve().parents[2]
