@@ -1,5 +1,8 @@
-"""run_episode.py [--timeout S] [--result JSON]: follow the running sim task until it succeeds or its step
-budget is spent (polling /sim/task_status), printing progress; writes the outcome as JSON."""
+"""run_episode.py [--timeout S] [--startup-timeout S] [--result JSON]: follow the running sim task until it succeeds
+or its step budget is spent (polling /sim/task_status), printing progress; writes the outcome as JSON.
+
+The wall-clock limit starts when the executor publishes its first state (the policy nodes are up): on a loaded
+machine loading the models can take longer than a short episode, and that wait is bounded by --startup-timeout."""
 
 from __future__ import annotations
 
@@ -10,25 +13,39 @@ import time
 from pathlib import Path
 
 import rclpy
+from rclpy.qos import qos_profile_sensor_data
 
+from wayvla_msgs.msg import ExecutorState
 from wayvla_msgs.srv import TaskStatus
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--timeout", type=float, default=300.0, help="wall-clock limit, s")
+    ap.add_argument("--startup-timeout", type=float, default=180.0,
+                    help="wall-clock limit for the executor's first state, s")
     ap.add_argument("--result", type=Path, help="write the outcome here as JSON")
     a = ap.parse_args()
     rclpy.init()
     node = rclpy.create_node("run_episode")
     cli = node.create_client(TaskStatus, "/sim/task_status")
-    t0 = time.monotonic()
+    states: list[ExecutorState] = []
+    node.create_subscription(ExecutorState, "/wayvla/executor_state", states.append, qos_profile_sensor_data)
     outcome = {"success": False, "reason": "no answer from /sim/task_status"}
     last_print = -10.0
     try:
         if not cli.wait_for_service(timeout_sec=60.0):
             print("run_episode: /sim/task_status did not appear within 60 s", file=sys.stderr)
             return 1
+        t_start = time.monotonic()
+        while not states and time.monotonic() - t_start < a.startup_timeout:
+            rclpy.spin_once(node, timeout_sec=0.1)
+        if not states:
+            print(f"run_episode: no /wayvla/executor_state within {a.startup_timeout:.0f} s (is the executor up? "
+                  "see its log)", file=sys.stderr)
+            return 1
+        print(f"run_episode: the executor is up after {time.monotonic() - t_start:.1f} s", flush=True)
+        t0 = time.monotonic()
         while time.monotonic() - t0 < a.timeout:
             fut = cli.call_async(TaskStatus.Request())
             deadline = time.monotonic() + 5.0
