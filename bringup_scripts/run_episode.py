@@ -1,8 +1,10 @@
 """run_episode.py [--timeout S] [--startup-timeout S] [--result JSON]: follow the running sim task until it succeeds
 or its step budget is spent (polling /sim/task_status), printing progress; writes the outcome as JSON.
 
-The wall-clock limit starts when the executor publishes its first state (the policy nodes are up): on a loaded
-machine loading the models can take longer than a short episode, and that wait is bounded by --startup-timeout."""
+The episode starts when the stack is up: at the executor's first state the task is reset to its own task and seed
+(/sim/reset), so the sim time spent while the models load (long on a loaded machine) costs no step budget, and the
+wall-clock limit starts then; the wait for the executor is bounded by --startup-timeout (--no-reset keeps the sim's
+clock running from its start)."""
 
 from __future__ import annotations
 
@@ -16,7 +18,31 @@ import rclpy
 from rclpy.qos import qos_profile_sensor_data
 
 from wayvla_msgs.msg import ExecutorState
-from wayvla_msgs.srv import TaskStatus
+from wayvla_msgs.srv import ResetTask, TaskStatus
+
+
+def call(node, client, request, timeout_s: float = 10.0):
+    fut = client.call_async(request)
+    deadline = time.monotonic() + timeout_s
+    while not fut.done() and time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.1)
+    return fut.result()
+
+
+def restart_task(node) -> bool:
+    """Reset the sim to the task and seed it runs: the episode's steps count from now."""
+    st = call(node, node.create_client(TaskStatus, "/sim/task_status"), TaskStatus.Request())
+    reset = node.create_client(ResetTask, "/sim/reset")
+    if st is None or not reset.wait_for_service(timeout_sec=10.0):
+        print("run_episode: the sim bridge did not answer /sim/task_status or /sim/reset", file=sys.stderr)
+        return False
+    res = call(node, reset, ResetTask.Request(task=st.task, seed=st.seed))
+    if res is None or not res.success:
+        print(f"run_episode: resetting {st.task}/{st.seed} failed: {res.message if res else 'no answer'}",
+              file=sys.stderr)
+        return False
+    print(f"run_episode: {st.task}/{st.seed} reset; the episode starts now", flush=True)
+    return True
 
 
 def main() -> int:
@@ -24,6 +50,7 @@ def main() -> int:
     ap.add_argument("--timeout", type=float, default=300.0, help="wall-clock limit, s")
     ap.add_argument("--startup-timeout", type=float, default=180.0,
                     help="wall-clock limit for the executor's first state, s")
+    ap.add_argument("--no-reset", action="store_true", help="do not reset the task when the executor is up")
     ap.add_argument("--result", type=Path, help="write the outcome here as JSON")
     a = ap.parse_args()
     rclpy.init()
@@ -45,6 +72,8 @@ def main() -> int:
                   "see its log)", file=sys.stderr)
             return 1
         print(f"run_episode: the executor is up after {time.monotonic() - t_start:.1f} s", flush=True)
+        if not a.no_reset and not restart_task(node):
+            return 1
         t0 = time.monotonic()
         while time.monotonic() - t0 < a.timeout:
             fut = cli.call_async(TaskStatus.Request())
