@@ -180,8 +180,7 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
                     help="episodes in parallel processes (default min(2, cores))")
     ap.add_argument("--replan", default="plan", choices=REPLAN,
-                    help="plan: decode a new plan after the plan is executed (paper, sim); receding: after its first "
-                         "segment")
+                    help="plan: a new plan when the plan is used up (paper, sim); receding: after its first segment")
     ap.add_argument("--step-budget", type=int, default=None, help="control steps per episode (default: the task's)")
     ap.add_argument("--image-size", type=int, default=224, help="rendered camera size, px (the demos' size)")
     ap.add_argument("--denoise-steps", type=int, default=None,
@@ -195,8 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--task", nargs="+", required=True, help="task name(s), or 'all'")
     ap.add_argument("--seeds", type=int, default=50, help="the first N of each task's fixed evaluation seeds")
     ap.add_argument("--seed-start", type=int, default=None,
-                    help="run the N seeds from this one instead of the evaluation seeds (tuning seeds; pick them "
-                         "outside the demos' seeds too)")
+                    help="run N tuning seeds from this one instead of the evaluation seeds")
     ap.add_argument("--decoder", default=None, choices=("block_ar", "token_ar"),
                     help="default: the checkpoint's training decoder")
     ap.add_argument("--erase-endpoint", action="store_true", help="q~_i := s_i for every segment (for U)")
@@ -211,8 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--waypoint-pull", type=float, default=0.0,
                     help="move the expert's actions this fraction of their endpoint error toward each waypoint (0..1)")
     ap.add_argument("--expert-samples", type=int, default=1,
-                    help="average this many flow samples per expert call, in one batched call (default 1, the "
-                         "paper's single draw)")
+                    help="flow samples averaged per expert call (default 1: the paper's single draw)")
     a = ap.parse_args(argv)
     from wayvla_sim.tasks import TASKS
 

@@ -109,19 +109,16 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="wayvla-faithfulness", description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", action="append", required=True,
                     help="policy spec (a checkpoint directory or random:<config>[:mode]); repeat for the table's rows")
-    ap.add_argument("--data", type=Path, required=True, help="demonstration directory (the training data, or held-out "
-                                                               "demos)")
+    ap.add_argument("--data", type=Path, required=True, help="demonstration directory (training or held-out demos)")
     ap.add_argument("--segments", type=int, default=64, help="frozen segments (paper: 64)")
     ap.add_argument("--seeds", type=int, default=50, help="closed-loop seeds per task for SR_intact and U (0: skip)")
     ap.add_argument("--tasks", nargs="+", default=["pepper_banana"], help="closed-loop task(s), or 'all'")
     ap.add_argument("--noise-seed", type=int, default=0, help="seed of the fixed flow noise and the segment choice")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads of the open-loop part (closed-loop workers "
-                                                            "use one each)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads of the open-loop part")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON report to this file")
     ap.add_argument("--planner", default="policy", choices=PLANNERS,
-                    help="closed loop: the checkpoint's planner, or the oracle plans (scripted: U of the expert alone, "
-                         "when the planner does not succeed)")
+                    help="closed loop: the checkpoint's planner, or the oracle plans (U of the expert alone)")
     add_common_args(ap)
     a = ap.parse_args(argv)
     for spec in a.checkpoint:

@@ -223,8 +223,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--task", help="task name")
     ap.add_argument("--episodes", type=int, help="number of episodes (consecutive seeds)")
     ap.add_argument("--annotate", action="store_true",
-                    help="record nothing: write the objects.json (target objects' initial positions and yaws) of "
-                         "every episode under --out that lacks one or its yaws")
+                    help="record nothing: write the missing objects.json (initial object poses) under --out")
     ap.add_argument("--out", type=Path, required=True, help="output directory (one sub-directory per episode)")
     ap.add_argument("--seed-start", type=int, default=0,
                     help="first seed (default 0); seeds must avoid the task's evaluation seeds (refused if not)")
@@ -233,18 +232,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--joint-rate", type=float, default=100.0, help="joint states per simulated second")
     ap.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality, 1..100")
     ap.add_argument("--takeover", metavar="CHECKPOINT", default=None,
-                    help="takeover demos (DAgger): each episode first runs this checkpoint's policy (in-process, as "
-                         "wayvla-eval) for --takeover-steps, then records the scripted expert from where the policy "
-                         "left the arms, as <task>_<seed>_t<steps>; nothing is recorded of the policy's part")
+                    help="DAgger: run this policy for --takeover-steps, then record the scripted expert from there")
     ap.add_argument("--takeover-steps", type=int, nargs=2, metavar=("LO", "HI"), default=(15, 60),
-                    help="control steps the policy runs first, drawn per seed in [LO, HI]; it hands over earlier "
-                         "when it closes a gripper. The default 15 60 lands on the approach: the bundled run "
-                         "(selffeed) first closes a gripper at step 46-78 (p10-p90) of pepper_banana, and a handover "
-                         "at the grasp would teach the expert's lift back to its pre-grasp pose there instead of "
-                         "closing")
+                    help="policy steps before the handover, drawn per seed in [LO, HI] (earlier at a grasp)")
     ap.add_argument("--overwrite", action="store_true", help="replace episode directories that exist")
     ap.add_argument("--skip-existing", action="store_true",
-                    help="keep complete episodes that exist (a bag with metadata.yaml) and record only the others")
+                    help="keep complete episodes that exist and record only the others")
     return ap.parse_args(argv)
 
 

@@ -52,8 +52,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--task", nargs="+", required=True, help="task name(s)")
     ap.add_argument("--count", type=int, required=True, help="layouts per task (consecutive seeds)")
     ap.add_argument("--seed-start", type=int, required=True,
-                    help="first seed; the seeds must avoid every task's evaluation seeds (refused if not) and should "
-                         "avoid the demos' (their layouts are in training already)")
+                    help="first seed (outside every task's evaluation seeds, and best outside the demos')")
     ap.add_argument("--out", type=Path, required=True, help="output .npz file")
     ap.add_argument("--size", type=int, default=56, help="stored image size, px (the config's image_size)")
     ap.add_argument("--image-size", type=int, default=224, help="rendered size, px (the demos' camera size)")
