@@ -118,8 +118,32 @@ def read_config(path: Path | str) -> dict:
     return cfg
 
 
+def check_weights_file(f: Path) -> None:
+    """Raise CheckpointError if `f` is shorter than its safetensors header says (a truncated copy or download) or
+    has no safetensors header at all; the message gives both sizes."""
+    size = f.stat().st_size
+    with open(f, "rb") as fh:
+        head = fh.read(8)
+        n = int.from_bytes(head, "little") if len(head) == 8 else -1
+        if n < 2 or n > size - 8:
+            why = "too short for a safetensors header" if n < 0 else f"its first 8 bytes announce a {n}-byte header"
+            raise CheckpointError(f"{f} is corrupted: {size} bytes, {why} (truncated, or not a safetensors file); "
+                                  "re-save or re-copy it")
+        try:
+            header = json.loads(fh.read(n))
+            end = max((int(v["data_offsets"][1]) for k, v in header.items() if k != "__metadata__"), default=0)
+        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError, KeyError, TypeError, IndexError,
+                ValueError) as e:
+            raise CheckpointError(f"{f} is corrupted: not a safetensors file (its header does not parse: {e}); "
+                                  "re-save or re-copy it") from None
+    if size < 8 + n + end:
+        raise CheckpointError(f"{f} is corrupted: truncated to {size} bytes, its header describes {8 + n + end}; "
+                              "re-save or re-copy it")
+
+
 def read_weights(path: Path | str) -> dict[str, torch.Tensor]:
     f = Path(path) / WEIGHTS
+    check_weights_file(f)
     try:
         return load_file(str(f))
     except (SafetensorError, OSError, ValueError, RuntimeError) as e:
@@ -160,6 +184,7 @@ def load_checkpoint(path: Path | str, device: str | torch.device = "cpu", text_t
         stats = NormStats.from_dict(cfg["norm_stats"])
     except ValueError as e:
         raise CheckpointError(f"{Path(path) / CONFIG}: bad norm_stats ({e})") from None
+    weights = read_weights(path)  # a truncated or corrupted file is said before a model is built for it
     tr = cfg.get("training", {})
     text = cfg.get("tokenizer", {}).get("text", {})
     if text_tokenizer is None and text.get("kind") == "SentencePieceTokenizer":
@@ -172,6 +197,10 @@ def load_checkpoint(path: Path | str, device: str | torch.device = "cpu", text_t
     model = WayvlaModel(mcfg, stats, np.asarray(cfg["sigma_delta"]), text_tokenizer=text_tokenizer,
                         fm_weight=tr.get("fm_weight", 1.7), knowledge_insulation=tr.get("knowledge_insulation", False))
     # expert.gate_offset: absent from checkpoints written before it existed, which all used the default (1)
-    load_into(model, read_weights(path), source=str(Path(path) / WEIGHTS), may_lack=("expert.gate_offset",))
+    try:
+        load_into(model, weights, source=str(Path(path) / WEIGHTS), may_lack=("expert.gate_offset",))
+    except CheckpointError as e:  # the weights of another model than config.json's
+        raise CheckpointError(f"{e}; {Path(path) / CONFIG} describes config {mcfg.name!r}, conditioning "
+                              f"{mcfg.conditioning!r}") from None
     model.checkpoint_metadata = cfg.get("metadata", {})
     return model.to(device).eval()

@@ -2,13 +2,18 @@
 once; the nodes' injected_delay_ms / expert_delay_ms pad it to any latency), plugged in through
 `checkpoint:=python:wayvla_ros.standin_policy:make`: for latency and duty-cycle studies (bench/duty_cycle.py),
 where only the timing and the segment lengths matter, and for node tests that must not depend on a model.
-`WAYVLA_SCRIPTED_DURATION` sets the segment length d (default 8 ticks)."""
+`WAYVLA_SCRIPTED_DURATION` sets the segment length d (default 8 ticks).
+
+Fault injection (tests/bringup/test_faults.py): with `WAYVLA_STANDIN_FAULTS=DIR`, the expert's next call after a
+file `DIR/nan` appears returns non-finite actions, after `DIR/error` raises; each file is removed when used
+(one fault per file)."""
 
 from __future__ import annotations
 
 import os
 import time
 import zlib
+from pathlib import Path
 
 import numpy as np
 
@@ -54,7 +59,27 @@ class ScriptedExecutor:
                 noise: np.ndarray | None = None) -> np.ndarray:
         goal = np.concatenate([waypoint.q, self.profile.gripper_widths(waypoint.gripper_closed)])
         frac = np.minimum(np.arange(1, self.profile.max_duration + 1) / waypoint.duration, 1.0)[:, None]
-        return state + (goal - state) * frac
+        actions = state + (goal - state) * frac
+        fault = injected_fault()
+        if fault == "error":
+            raise RuntimeError("injected expert error (WAYVLA_STANDIN_FAULTS)")
+        if fault == "nan":
+            actions[0, 0] = np.nan
+        return actions
+
+
+def injected_fault() -> str:
+    """'nan' or 'error' if that fault file is in $WAYVLA_STANDIN_FAULTS (it is consumed), else ''."""
+    folder = os.environ.get("WAYVLA_STANDIN_FAULTS")
+    if not folder:
+        return ""
+    for fault in ("nan", "error"):
+        try:
+            (Path(folder) / fault).unlink()
+        except FileNotFoundError:
+            continue
+        return fault
+    return ""
 
 
 def make(roles: tuple[str, ...], profile: str, seed: int) -> dict[str, object]:
