@@ -73,10 +73,13 @@ class Stack:
     def first(self, since: float, pred) -> tuple[float, ExecutorState] | None:
         return next(((t, m) for t, m in self.rec.states if t >= since and pred(m)), None)
 
-    def wait_first(self, since: float, pred, timeout: float) -> tuple[float, ExecutorState]:
+    def wait_first(self, since: float, pred, timeout: float, then_s: float = 0.3) -> tuple[float, ExecutorState]:
+        """The first state since `since` that `pred` holds for; then `then_s` more of spinning, so that the messages
+        of the other topics sent before it have arrived too (on a loaded machine they come in any order)."""
         self.rec.wait_for(lambda: self.first(since, pred) is not None, timeout=timeout)
         found = self.first(since, pred)
         assert found is not None, self.logs()
+        self.rec.spin(then_s)
         return found
 
     def settle(self, timeout: float = 30.0) -> None:
@@ -90,7 +93,8 @@ class Stack:
 
     def moving_mid_segment(self, timeout: float = 10.0) -> tuple[float, ExecutorState]:
         """Wait for a tick early in a segment (the request for the next plan is not out yet)."""
-        return self.wait_first(self.now(), lambda m: m.phase == "moving" and 1 <= m.segment_tick <= 3, timeout)
+        return self.wait_first(self.now(), lambda m: m.phase == "moving" and 1 <= m.segment_tick <= 3, timeout,
+                               then_s=0.0)
 
 
 @pytest.fixture(scope="module")
