@@ -11,7 +11,7 @@
   asked for after the reset;
 - a checkpoint truncated, or of another model: the node exits 2 with one line naming the file and the mismatch.
 
-The stack is started once for the module (~15 s on 2 cores) and every test leaves it moving.
+The stack is started once for the module (15-30 s on 2 shared cores) and every test leaves it moving.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import numpy as np
 import pytest
 
 from tests.support.fakes import LIMITS
-from tests.support.ros_helpers import ros_test_node
+from tests.support.ros_helpers import NodeProcess, ros_test_node
 from tests.support.stack import DT, STANDIN, Recorder, node, stop_all
 from wayvla_core.policy_spec import default_checkpoint
 from wayvla_msgs.msg import ExecutorState
@@ -43,12 +43,12 @@ EXECUTOR = [STANDIN, "replan_mode:=wait", f"planner_timeout_s:={TIMEOUT_S}", "st
 
 class Stack:
     def __init__(self, n, env: dict[str, str], tmp: Path) -> None:
-        self.node, self.env, self.tmp = n, env, tmp
+        self.node, self.tmp = n, tmp
         self.rec = Recorder(n)
-        self.faults = tmp / "faults"
+        self.faults = tmp / "faults"  # the stand-in expert's fault files
         self.faults.mkdir()
         self.env = dict(env, WAYVLA_STANDIN_FAULTS=str(self.faults))
-        self.procs = {}
+        self.procs: dict[str, NodeProcess] = {}
         self.starts = 0
 
     def start(self, name: str) -> None:
