@@ -95,8 +95,10 @@ def test_plan_message_round_trip() -> None:
 
 
 def test_policy_factory_names_what_is_wrong_with_a_checkpoint(tmp_path: Path) -> None:
-    with pytest.raises(PolicyLoadError, match="not a directory"):
+    with pytest.raises(PolicyLoadError, match="is not a checkpoint directory"):
         make_policies(str(tmp_path / "missing"), ("planner",))
+    with pytest.raises(PolicyLoadError, match="write 'random:tiny'"):
+        make_policies("tiny", ("planner",))  # the old spelling names the new one
     with pytest.raises(PolicyLoadError, match="python:MODULE:FUNCTION"):
         make_policies("python:no_such_module:make", ("executor",))
     with pytest.raises(PolicyLoadError, match="subset"):
