@@ -106,7 +106,7 @@ class _PolicyBase:
         """One prefill over images + instruction + state: the K/V every denoising step (and decoding) reads."""
         obs = self._observation(observation, instruction, state)
         with self.lock, torch.inference_mode():
-            cache = self.model.planner.prefill(_to(self.model.planner.prepare([obs]), self.device))
+            cache = self.model.planner.prefill_fast(_to(self.model.planner.prepare([obs]), self.device))
         return CachedPrefix(cache, obs.stamp_s, obs.state.copy(), obs.instruction)
 
 
@@ -145,17 +145,11 @@ class Planner(_PolicyBase):
         decoder = self._check(decoder or self.decoder)
         obs = self._observation(observation, instruction)
         pm = self.model.planner
-        captured: list[PrefixCache] = []
         with self.lock, torch.inference_mode():
             x = _to(pm.prepare([obs]), self.device)
-            orig = pm.prefill
-            pm.prefill = lambda inp: captured.append(orig(inp)) or captured[-1]  # keep the prefix for the executor
-            try:
-                res = pm.decode(x, decoder, temperature=self.temperature, generator=self.generator)
-            finally:
-                del pm.prefill
-        if captured:
-            self.last_prefix = CachedPrefix(captured[0], obs.stamp_s, obs.state.copy(), obs.instruction)
+            res = pm.decode(x, decoder, temperature=self.temperature, generator=self.generator)
+        if res.prefix is not None:  # the plan's own prefill, kept for the executor's first segment
+            self.last_prefix = CachedPrefix(res.prefix, obs.stamp_s, obs.state.copy(), obs.instruction)
         return res.plans[0]
 
 

@@ -20,7 +20,17 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from wayvla_core.models import masks
-from wayvla_core.models.gemma import AdaRMSNorm, Block, GemmaConfig, init_weights
+from wayvla_core.models.gemma import (
+    AdaRMSNorm,
+    Block,
+    FastStack,
+    GemmaConfig,
+    KVCache,
+    attention_bias,
+    init_weights,
+    rms,
+    rope_tables_full,
+)
 from wayvla_core.models.ngm import Goal, GoalModulation, check_mode, modulated_condition, perturb_goal
 
 KV = list[tuple[torch.Tensor, torch.Tensor]]  # per layer (k, v): [B, num_kv_heads, T_prefix, head_dim]
@@ -228,8 +238,10 @@ class ActionExpert(nn.Module):
     ) -> torch.Tensor:
         """``steps`` Euler steps of exactly ``velocity``'s network, for inference. The time schedule is known in
         advance, so φ(t) (+ g(t)·r) and every layer's AdaRMS (scale, shift, gate) for all steps come from two MLP
-        calls and one matmul, and the RoPE tables are built once: per step only attention and MLP remain. On a
-        CPU this halves the per-segment cost, which is mostly per-call overhead at the small config's size."""
+        calls and one matmul; the RoPE tables and the attention bias are built once; the prefix K/V is copied once
+        into a cache with room for the suffix, whose K/V every step writes in place; q|k|v and gate|up run as one
+        matmul each (``FastStack``, derived weights). Per step only the blocks' matrix products, attention and a few
+        elementwise ops remain."""
         c, (mask, positions) = self.cfg, layout
         B, dev, dt = x.shape[0], x.device, 1.0 / steps
         ts = torch.tensor([1.0 - k * dt for k in range(steps)], device=dev, dtype=x.dtype).repeat_interleave(B)
@@ -237,41 +249,27 @@ class ActionExpert(nn.Module):
         norms = [n for b in self.blocks for n in (b.input_layernorm, b.post_attention_layernorm)] + [self.final_norm]
         w_all = torch.cat([n.dense.weight for n in norms])
         b_all = torch.cat([n.dense.bias for n in norms])
-        mods = F.linear(cond, w_all, b_all).view(steps, B, len(norms), 3, c.width)  # (scale, shift, gate) chunks
+        mods = F.linear(cond, w_all, b_all).view(steps, B, len(norms), 3, 1, c.width)  # (scale, shift, gate)
         off = float(self.gate_offset)
-        half = c.head_dim // 2
-        inv = c.rope_base ** (-torch.arange(half, device=dev, dtype=torch.float32) / half)
-        ang = positions.float()[:, None, :, None] * inv  # [B, 1, S, hd/2]
-        cos, sin = ang.cos(), ang.sin()
-
-        def rope(t: torch.Tensor) -> torch.Tensor:
-            t1, t2 = t.float()[..., :half], t.float()[..., half:]
-            return torch.cat([t1 * cos - t2 * sin, t2 * cos + t1 * sin], dim=-1).to(t.dtype)
-
-        scale1 = 1.0 + mods[:, :, :, 0].float()  # [steps, B, n_norms, w]
-        shift = mods[:, :, :, 1].float()
-
-        def norm(h: torch.Tensor, k: int, j: int, eps: float) -> torch.Tensor:
-            y = F.rms_norm(h.float(), (c.width,), eps=eps)
-            return torch.addcmul(shift[k, :, None, j], y, scale1[k, :, None, j]).to(h.dtype)
-
-        H, KVH, hd = c.num_heads, c.num_kv_heads, c.head_dim
-        amask = mask[:, None]
+        scale1 = (1.0 + mods[:, :, :, 0]).unbind(0)  # per step [B, n_norms, 1, w]
+        shift = mods[:, :, :, 1].unbind(0)
+        gate = (mods[:, :, :, 2] + off).unbind(0)
+        per_step = [[(scale1[k][:, j], shift[k][:, j], gate[k][:, j]) for j in range(len(norms))]
+                    for k in range(steps)]
+        stack = FastStack.of(self, self.blocks)
+        P, S = prefix_kv[0][0].shape[2], mask.shape[1]
+        kv0 = prefix_kv[0][0]
+        cache = KVCache(c.depth, B, c.num_kv_heads, P + S, c.head_dim, kv0.dtype, kv0.device)
+        cache.put([(k.expand(B, -1, -1, -1), v.expand(B, -1, -1, -1)) for k, v in prefix_kv])
+        cs = rope_tables_full(positions, c.head_dim, c.rope_base)
+        bias = attention_bias(mask, x.dtype)
+        act_bias = self.action_in.bias + self.type_embed[N_COND_TOKENS]  # the action tokens' input bias, once
+        fin = len(norms) - 1
         for k in range(steps):
-            h = torch.cat([ctok, self.action_in(x) + self.type_embed[N_COND_TOKENS]], dim=1)
-            S = h.shape[1]
-            for i, (blk, (pk, pv)) in enumerate(zip(self.blocks, prefix_kv, strict=True)):
-                m1, m2 = mods[k, :, 2 * i], mods[k, :, 2 * i + 1]
-                att = blk.self_attn
-                a = norm(h, k, 2 * i, blk.input_layernorm.eps)
-                q = rope(att.q_proj(a).view(B, S, H, hd).transpose(1, 2))
-                kk = rope(att.k_proj(a).view(B, S, KVH, hd).transpose(1, 2))
-                vv = att.v_proj(a).view(B, S, KVH, hd).transpose(1, 2)
-                o = F.scaled_dot_product_attention(q, torch.cat([pk, kk], 2), torch.cat([pv, vv], 2), attn_mask=amask,
-                                                   scale=hd**-0.5, enable_gqa=H != KVH)
-                h = h + att.o_proj(o.transpose(1, 2).reshape(B, S, H * hd)) * (m1[:, None, 2] + off)
-                h = h + blk.mlp(norm(h, k, 2 * i + 1, blk.post_attention_layernorm.eps)) * (m2[:, None, 2] + off)
-            y = norm(h[:, N_COND_TOKENS:], k, len(norms) - 1, self.final_norm.eps)
+            h = torch.cat([ctok, F.linear(x, self.action_in.weight, act_bias)], dim=1)
+            h = stack.run_modulated(h, cs, bias, cache, P, per_step[k])
+            s1, t1, _ = per_step[k][fin]
+            y = torch.addcmul(t1, rms(h[:, N_COND_TOKENS:], None, self.final_norm.eps), s1)
             x = x - dt * self.action_out(y)
         return x
 
@@ -282,22 +280,9 @@ OPENPI_NAMES = {"action_in_proj": "action_in", "action_out_proj": "action_out", 
 
 def load_openpi_expert(expert: ActionExpert, tensors: dict[str, torch.Tensor]) -> list[str]:
     """Copy pi0.5's expert (``weights.expert_tensors``: ``layers.*``, ``norm.*``, ``action_in_proj``, ``time_mlp_*``)
-    into ``expert``; switch its AdaRMS gates to openpi's ``x + y·gate`` (offset 0). Returns the keys of ours that
-    the checkpoint has no counterpart for (the suffix conditioning tokens and NGM route, which keep their init)."""
-    own = expert.state_dict()
-    mapped = {}
-    for k, v in tensors.items():
-        head, _, rest = k.partition(".")
-        ours = f"{OPENPI_NAMES.get(head, head)}.{rest}"
-        if ours not in own:
-            raise ValueError(f"openpi expert tensor {k!r} has no counterpart ({ours!r}) in this expert")
-        if tuple(v.shape) != tuple(own[ours].shape):
-            raise ValueError(f"openpi expert tensor {k!r} has shape {tuple(v.shape)}, ours {ours!r} "
-                             f"{tuple(own[ours].shape)}: load it into the pi05 config")
-        mapped[ours] = v.to(own[ours].dtype)
-    with torch.no_grad():
-        for k, v in mapped.items():
-            own[k].copy_(v)
-        expert.gate_offset.fill_(0.0)
-    expert._apply_gate_offset()
-    return sorted(k for k in own if k not in mapped and k != "gate_offset")
+    into ``expert``, the 32-dim padded action projections sliced to the robot's dims, and switch its AdaRMS gates to
+    openpi's ``x + y·gate`` (offset 0); the loading logic is ``weights.copy_expert_tensors``. Returns the keys of
+    ours that the checkpoint has no counterpart for (the suffix conditioning tokens and NGM route keep their init)."""
+    from wayvla_core.models.weights import copy_expert_tensors
+
+    return [k for k in copy_expert_tensors(expert, tensors).kept_init if k != "gate_offset"]

@@ -9,11 +9,22 @@ Embedding scale convention: ``Gemma.embed(ids)`` returns ``table[ids] * sqrt(wid
 ``Gemma.forward`` takes embeddings and does *not* scale them, so image tokens from the vision projector enter
 unscaled (the PaliGemma convention: HF divides image features by sqrt(width) before its model multiplies every
 input by it; openpi scales only the language embeddings).
+
+Two ways through the same weights:
+- ``Gemma.forward`` / ``Block.forward``: the training and reference path (autograd, any mask, a KV cache passed
+  as a list and returned grown by one ``torch.cat`` per layer). RoPE tables are computed once per pass and shared
+  by every layer and by q and k.
+- The inference path (``FastStack``, ``KVCache``, ``rope_tables``): no autograd, a preallocated KV cache written
+  in place, RoPE tables and the additive attention bias built once per pass by the caller, q|k|v and gate|up
+  projections fused into pre-transposed *derived* matrices (built from the stored parameters, which keep their
+  HF / openpi / LeRobot names and shapes; rebuilt when a parameter changes), the (1 + w) norm scales folded in
+  once. ``tests/core/planner/test_fast_paths.py`` checks it against the reference.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -51,11 +62,13 @@ class RMSNorm(nn.Module):
         self.weight = nn.Parameter(torch.zeros(width))
 
     def _normalize(self, x: torch.Tensor) -> torch.Tensor:
-        xf = x.float()
+        xf = x if x.dtype == torch.float32 else x.float()
         return xf * torch.rsqrt(xf.pow(2).mean(-1, keepdim=True) + self.eps)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return (self._normalize(x) * (1.0 + self.weight.float())).to(x.dtype)
+        w = self.weight if self.weight.dtype == torch.float32 else self.weight.float()
+        y = self._normalize(x) * (1.0 + w)
+        return y if y.dtype == x.dtype else y.to(x.dtype)
 
 
 class AdaRMSNorm(nn.Module):
@@ -80,20 +93,39 @@ class AdaRMSNorm(nn.Module):
         if cond.dim() == 2:
             cond = cond[:, None, :]
         scale, shift, gate = self.dense(cond).chunk(3, dim=-1)
-        xf = x.float()
+        f32 = x.dtype == torch.float32 and scale.dtype == torch.float32
+        xf = x if f32 else x.float()
         y = xf * torch.rsqrt(xf.pow(2).mean(-1, keepdim=True) + self.eps)
-        y = y * (1.0 + scale.float()) + shift.float()
-        return y.to(x.dtype), (gate + self.gate_offset).to(x.dtype)
+        y = y * (1.0 + scale) + shift if f32 else y * (1.0 + scale.float()) + shift.float()
+        gate = gate + self.gate_offset
+        return (y, gate) if f32 else (y.to(x.dtype), gate.to(x.dtype))
+
+
+Rope = tuple[torch.Tensor, torch.Tensor]  # (cos, sin), each [B, 1, T, head_dim / 2] float32
+
+
+def rope_tables(positions: torch.Tensor, head_dim: int, base: float) -> Rope:
+    """cos/sin of the rotary angles of ``positions`` [B, T] (int): computed once per pass, shared by every layer
+    and by q and k. -> (cos, sin), each [B, 1, T, head_dim / 2] float32."""
+    d = head_dim // 2
+    inv = base ** (-torch.arange(d, device=positions.device, dtype=torch.float32) / d)  # [D/2]
+    ang = positions.float()[:, None, :, None] * inv  # [B, 1, T, D/2]
+    return ang.cos(), ang.sin()
+
+
+def apply_rope(x: torch.Tensor, cs: Rope) -> torch.Tensor:
+    """Rotary embedding, half-split layout (big_vision / HF Gemma). x [B, H, T, D] with tables of ``rope_tables``."""
+    cos, sin = cs
+    d = x.shape[-1] // 2
+    xf = x if x.dtype == torch.float32 else x.float()
+    x1, x2 = xf[..., :d], xf[..., d:]
+    out = torch.cat([x1 * cos - x2 * sin, x2 * cos + x1 * sin], dim=-1)
+    return out if out.dtype == x.dtype else out.to(x.dtype)
 
 
 def rope(x: torch.Tensor, positions: torch.Tensor, base: float) -> torch.Tensor:
     """Rotary embedding, half-split layout. x [B, H, T, D], positions [B, T] (int) -> same shape as x."""
-    d = x.shape[-1] // 2
-    inv = base ** (-torch.arange(d, device=x.device, dtype=torch.float32) / d)  # [D/2]
-    ang = positions.float()[:, None, :, None] * inv  # [B, 1, T, D/2]
-    cos, sin = ang.cos(), ang.sin()
-    x1, x2 = x.float()[..., :d], x.float()[..., d:]
-    return torch.cat([x1 * cos - x2 * sin, x2 * cos + x1 * sin], dim=-1).to(x.dtype)
+    return apply_rope(x, rope_tables(positions, x.shape[-1], base))
 
 
 class Attention(nn.Module):
@@ -107,18 +139,20 @@ class Attention(nn.Module):
         self.o_proj = nn.Linear(h * hd, w, bias=False)
 
     def forward(
-        self, x: torch.Tensor, positions: torch.Tensor, mask: torch.Tensor, past_kv: KV | None = None
+        self, x: torch.Tensor, positions: torch.Tensor | Rope, mask: torch.Tensor, past_kv: KV | None = None
     ) -> tuple[torch.Tensor, KV]:
-        """x [B, T, W], positions [B, T], mask [B, T, T_past + T] bool -> (out [B, T, W], (k, v) of the T new tokens).
+        """x [B, T, W], positions [B, T] (or their ``rope_tables``), mask [B, T, T_past + T] bool
+        -> (out [B, T, W], (k, v) of the past and the T new tokens: the grown cache).
 
         ``past_kv`` (k, v) are concatenated *before* the new keys, so mask columns are [past..., new...].
         """
         c = self.cfg
         B, T, _ = x.shape
+        cs = positions if isinstance(positions, tuple) else rope_tables(positions, c.head_dim, c.rope_base)
         q = self.q_proj(x).view(B, T, c.num_heads, c.head_dim).transpose(1, 2)
         k = self.k_proj(x).view(B, T, c.num_kv_heads, c.head_dim).transpose(1, 2)
         v = self.v_proj(x).view(B, T, c.num_kv_heads, c.head_dim).transpose(1, 2)
-        q, k = rope(q, positions, c.rope_base), rope(k, positions, c.rope_base)
+        q, k = apply_rope(q, cs), apply_rope(k, cs)
         if past_kv is not None:
             k_all, v_all = torch.cat([past_kv[0], k], dim=2), torch.cat([past_kv[1], v], dim=2)
         else:
@@ -129,7 +163,7 @@ class Attention(nn.Module):
         out = F.scaled_dot_product_attention(
             q, k_all, v_all, attn_mask=mask[:, None], scale=c.head_dim**-0.5, enable_gqa=c.num_heads != c.num_kv_heads
         )
-        return self.o_proj(out.transpose(1, 2).reshape(B, T, c.num_heads * c.head_dim)), (k, v)
+        return self.o_proj(out.transpose(1, 2).reshape(B, T, c.num_heads * c.head_dim)), (k_all, v_all)
 
 
 class MLP(nn.Module):
@@ -172,11 +206,12 @@ class Block(nn.Module):
     def forward(
         self,
         x: torch.Tensor,
-        positions: torch.Tensor,
+        positions: torch.Tensor | Rope,
         mask: torch.Tensor,
         past_kv: KV | None = None,
         cond: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, KV]:
+        """-> (x, (k, v) of the past and the new tokens). ``positions`` [B, T] or their ``rope_tables``."""
         h, gate = self._norm(self.input_layernorm, x, cond)
         a, kv = self.self_attn(h, positions, mask, past_kv)
         x = x + (a if gate is None else a * gate)
@@ -204,30 +239,54 @@ class Gemma(nn.Module):
     def forward(
         self,
         embeds: torch.Tensor,
-        positions: torch.Tensor,
-        mask: torch.Tensor,
+        positions: torch.Tensor | Rope,
+        mask: torch.Tensor | None,
         kv_cache: list[KV] | None = None,
-    ) -> tuple[torch.Tensor, list[KV]]:
+        *,
+        cache: KVCache | None = None,
+        start: int = 0,
+        stack: FastStack | None = None,
+    ) -> tuple[torch.Tensor, list[KV] | KVCache]:
         """embeds [B, T, W] (already scaled), positions [B, T], mask [B, T, T_cache + T].
 
         Returns (hidden [B, T, W] after the final norm, new cache): per layer (k, v) covering the cached tokens
         followed by the T new ones, ready to pass back as ``kv_cache`` for the next pass.
+
+        With ``cache`` (a ``KVCache``; inference only) the pass runs the inference path over cache positions
+        [start, start + T), writing their K/V in place: then ``positions`` is ``rope_tables_full`` of the T
+        positions, ``mask`` the additive bias [B, 1, T, start + T] (None = attend to all) and ``stack`` the
+        ``fast()`` weights if the caller holds them; it returns (hidden after the final norm, ``cache``).
         """
+        if cache is not None:
+            x = (stack or self.fast()).run(embeds, positions, mask, cache, start)
+            return self.final_norm(x), cache
         if kv_cache is not None and len(kv_cache) != len(self.layers):
             raise ValueError(f"kv_cache has {len(kv_cache)} layers, the model has {len(self.layers)}")
         x = embeds
+        cs = rope_tables(positions, self.cfg.head_dim, self.cfg.rope_base)  # once per pass, for every layer
         new_cache: list[KV] = []
         for i, layer in enumerate(self.layers):
-            past = kv_cache[i] if kv_cache is not None else None
-            x, (k, v) = layer(x, positions, mask, past)
-            if past is not None:
-                k, v = torch.cat([past[0], k], dim=2), torch.cat([past[1], v], dim=2)
-            new_cache.append((k, v))
+            x, kv = layer(x, cs, mask, kv_cache[i] if kv_cache is not None else None)
+            new_cache.append(kv)
         return self.norm(x), new_cache
 
     def logits(self, hidden: torch.Tensor) -> torch.Tensor:
         """Tied LM head: hidden [..., W] -> [..., vocab]."""
         return hidden @ self.embed_tokens.weight.T
+
+    # --- inference path (no autograd; see FastStack) -------------------------------------------------------------
+    def fast(self) -> FastStack:
+        """The derived inference weights of the layers (cached; rebuilt when a parameter changes)."""
+        return FastStack.of(self, self.layers)
+
+    def new_cache(self, batch: int, capacity: int, zero: bool = False) -> KVCache:
+        c, w = self.cfg, self.embed_tokens.weight
+        return KVCache(c.depth, batch, c.num_kv_heads, capacity, c.head_dim, w.dtype, w.device, zero)
+
+    def final_norm(self, x: torch.Tensor) -> torch.Tensor:
+        """The final RMSNorm of ``forward`` (on any subset of rows, e.g. only the last token's)."""
+        return rms(x, 1.0 + self.norm.weight, self.norm.eps)
+
 
 
 def init_weights(root: nn.Module) -> None:
@@ -244,3 +303,208 @@ def init_weights(root: nn.Module) -> None:
         if isinstance(m, AdaRMSNorm):
             nn.init.zeros_(m.dense.weight)
             nn.init.zeros_(m.dense.bias)
+
+
+# --- inference path ----------------------------------------------------------------------------------------------
+# Everything below runs under no_grad / inference_mode only. It computes the same network as ``Block.forward`` from
+# derived copies of the weights (``FastStack``); the stored parameters are only read.
+
+NEG_INF = float("-inf")
+
+
+def attention_bias(mask: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """Boolean mask [B, Tq, Tk] (True = may attend) -> additive bias [B, 1, Tq, Tk] (0 / -inf), built once per pass."""
+    return torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill_(~mask, NEG_INF)[:, None]
+
+
+def rope_tables_full(positions: torch.Tensor, head_dim: int, base: float) -> Rope:
+    """The tables of ``rope_tables`` in the layout of the inference path: (cos|cos, -sin|sin), each
+    [B, T, 1, head_dim] float32, so that rope(x) = x * c + swap_halves(x) * s for x [B, T, heads, head_dim]."""
+    cos, sin = rope_tables(positions, head_dim, base)  # [B, 1, T, D/2]
+    cos, sin = cos[:, 0, :, None], sin[:, 0, :, None]  # [B, T, 1, D/2]
+    return torch.cat([cos, cos], -1), torch.cat([-sin, sin], -1)
+
+
+def rms(x: torch.Tensor, weight: torch.Tensor | None, eps: float) -> torch.Tensor:
+    """x / rms(x) (* weight): ``RMSNorm._normalize``'s formula, op for op (``F.rms_norm`` on a CPU decomposes into
+    more ops, with float32 copies)."""
+    y = x * torch.rsqrt(torch.mean(x * x, -1, keepdim=True) + eps)
+    return y if weight is None else y * weight
+
+
+def _rope_full(x: torch.Tensor, cs: Rope) -> torch.Tensor:
+    """x [B, T, heads, D] -> roped (the half-split rotation of ``apply_rope``) with ``rope_tables_full`` tables."""
+    d = x.shape[-1] // 2
+    xf = x if x.dtype == torch.float32 else x.float()
+    out = torch.addcmul(xf * cs[0], torch.cat([xf[..., d:], xf[..., :d]], -1), cs[1])
+    return out if out.dtype == x.dtype else out.to(x.dtype)
+
+
+class KVCache:
+    """Preallocated K/V of every layer, each [B, num_kv_heads, capacity, head_dim], written in place.
+
+    ``layer(i, end)`` is layer i's (k, v) view of positions [0, end): the ``KV`` the reference path and the expert
+    read. One allocation per decode or segment (a plan's prefix views stay valid for the expert afterwards)."""
+
+    def __init__(self, depth: int, batch: int, kv_heads: int, capacity: int, head_dim: int,
+                 dtype: torch.dtype, device: torch.device | str, zero: bool = False):
+        alloc = torch.zeros if zero else torch.empty
+        self.k = alloc(depth, batch, kv_heads, capacity, head_dim, dtype=dtype, device=device)
+        self.v = alloc(depth, batch, kv_heads, capacity, head_dim, dtype=dtype, device=device)
+        self.ks, self.vs = list(self.k.unbind(0)), list(self.v.unbind(0))
+        self.capacity = capacity
+
+    def layer(self, i: int, end: int) -> KV:
+        return self.ks[i][:, :, :end], self.vs[i][:, :, :end]
+
+    def layers(self, end: int) -> list[KV]:
+        return [self.layer(i, end) for i in range(len(self.ks))]
+
+    def put(self, kv: Sequence[KV], start: int = 0) -> int:
+        """Copy per-layer (k, v) [B, KVH, T, hd] in at [start, start + T); -> start + T."""
+        n = kv[0][0].shape[2]
+        for i, (k, v) in enumerate(kv):
+            self.ks[i].narrow(2, start, n).copy_(k)
+            self.vs[i].narrow(2, start, n).copy_(v)
+        return start + n
+
+
+@dataclass
+class FastBlock:
+    """Derived inference weights of one ``Block``: fused and pre-transposed ([in, out]) where ``fused``, else views of
+    the stored matrices (large models: no second copy of the weights)."""
+
+    q: torch.Tensor | None  # [W, H hd]            (unfused)
+    k: torch.Tensor | None  # [W, KVH hd]
+    v: torch.Tensor | None  # [W, KVH hd]
+    qkv: torch.Tensor | None  # [W, (H + 2 KVH) hd] (fused)
+    o: torch.Tensor  # [H hd, W]
+    gate: torch.Tensor | None  # [W, mlp]
+    up: torch.Tensor | None
+    gu: torch.Tensor | None  # [W, 2 mlp]          (fused)
+    down: torch.Tensor  # [mlp, W]
+    norm1: torch.Tensor | None  # 1 + w of the input RMSNorm (None: AdaRMS, modulated per call)
+    norm2: torch.Tensor | None
+    eps1: float
+    eps2: float
+
+
+FUSE_MAX_PARAMS = 200_000_000  # above this a stack keeps using its stored matrices (no derived copy in memory)
+
+
+def _t(w: torch.Tensor, copy: bool) -> torch.Tensor:
+    """[out, in] -> [in, out]: a contiguous copy, or a view of the stored matrix."""
+    w = w.detach().t()
+    return w.contiguous() if copy else w
+
+
+def _one_plus(norm: nn.Module) -> torch.Tensor:
+    """RMSNorm's (1 + w) scale, computed once (in float32, like ``RMSNorm.forward``)."""
+    return (1.0 + norm.weight.float()).to(norm.weight.dtype).detach().clone()
+
+
+def _signature(params: Sequence[torch.Tensor]) -> tuple:
+    # inference tensors (a model built under inference_mode) have no version counter: their storage decides
+    return tuple((p.data_ptr(), -1 if p.is_inference() else p._version, p.dtype, p.device) for p in params)
+
+
+class FastStack:
+    """Derived inference weights of a stack of ``Block``s (the backbone's layers, or the expert's blocks).
+
+    ``FastStack.of(module, blocks)`` returns the one cached on ``module``, rebuilt when any parameter of the blocks
+    changed since (its storage, version counter, dtype or device: an optimizer step, ``load_state_dict``, ``.to``).
+    The stored parameters keep their names and shapes, so every checkpoint layout loads as before."""
+
+    def __init__(self, blocks: Sequence[Block], fuse: bool | None = None):
+        params = [p for b in blocks for p in b.parameters()]
+        self.signature = _signature(params)
+        if fuse is None:
+            fuse = sum(p.numel() for p in params) <= FUSE_MAX_PARAMS
+        self.fused = fuse
+        cfg = blocks[0].self_attn.cfg
+        self.cfg = cfg
+        self.blocks: list[FastBlock] = []
+        # plain tensors (not inference tensors, no autograd), whatever mode the caller is in
+        with torch.inference_mode(False), torch.no_grad():
+            for b in blocks:
+                a, m = b.self_attn, b.mlp
+                wq, wk, wv = a.q_proj.weight.detach(), a.k_proj.weight.detach(), a.v_proj.weight.detach()
+                plain = b.cond_dim is None
+                self.blocks.append(FastBlock(
+                    q=None if fuse else wq.t(), k=None if fuse else wk.t(), v=None if fuse else wv.t(),
+                    qkv=torch.cat([wq, wk, wv]).t().contiguous() if fuse else None,
+                    o=_t(a.o_proj.weight, fuse),
+                    gate=None if fuse else _t(m.gate_proj.weight, False),
+                    up=None if fuse else _t(m.up_proj.weight, False),
+                    gu=torch.cat([m.gate_proj.weight, m.up_proj.weight]).detach().t().contiguous() if fuse else None,
+                    down=_t(m.down_proj.weight, fuse),
+                    norm1=_one_plus(b.input_layernorm) if plain else None,
+                    norm2=_one_plus(b.post_attention_layernorm) if plain else None,
+                    eps1=b.input_layernorm.eps, eps2=b.post_attention_layernorm.eps,
+                ))
+
+    @classmethod
+    def of(cls, owner: nn.Module, blocks: Sequence[Block], attr: str = "_fast_stack") -> FastStack:
+        cached = owner.__dict__.get(attr)
+        if cached is None or cached.signature != _signature([p for b in blocks for p in b.parameters()]):
+            cached = cls(blocks)
+            owner.__dict__[attr] = cached  # a plain attribute: never in the state dict, never moved by .to()
+        return cached
+
+    # --- one block -------------------------------------------------------------------------------------------
+    def _qkv(self, b: FastBlock, a: torch.Tensor, cs: Rope) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> roped q [B, H, T, hd], roped k and v [B, KVH, T, hd] (views)."""
+        c = self.cfg
+        B, T, _ = a.shape
+        H, KVH, hd = c.num_heads, c.num_kv_heads, c.head_dim
+        if b.qkv is not None:
+            y = torch.matmul(a, b.qkv).view(B, T, H + 2 * KVH, hd)
+            qk = _rope_full(y[:, :, : H + KVH], cs)  # q and k roped together, one table
+            return qk[:, :, :H].transpose(1, 2), qk[:, :, H:].transpose(1, 2), y[:, :, H + KVH:].transpose(1, 2)
+        q = _rope_full(torch.matmul(a, b.q).view(B, T, H, hd), cs)
+        k = _rope_full(torch.matmul(a, b.k).view(B, T, KVH, hd), cs)
+        return q.transpose(1, 2), k.transpose(1, 2), torch.matmul(a, b.v).view(B, T, KVH, hd).transpose(1, 2)
+
+    def _attend(self, b: FastBlock, i: int, a: torch.Tensor, cs: Rope, bias: torch.Tensor | None,
+                cache: KVCache, start: int) -> torch.Tensor:
+        """Attention of the T new tokens over cache positions [0, start + T) (their K/V written at start)."""
+        c = self.cfg
+        B, T, _ = a.shape
+        q, k, v = self._qkv(b, a, cs)
+        end = start + T
+        cache.ks[i].narrow(2, start, T).copy_(k)
+        cache.vs[i].narrow(2, start, T).copy_(v)
+        kk, vv = cache.ks[i].narrow(2, 0, end), cache.vs[i].narrow(2, 0, end)
+        out = F.scaled_dot_product_attention(q, kk, vv, attn_mask=bias, scale=c.head_dim**-0.5,
+                                             enable_gqa=c.num_heads != c.num_kv_heads)
+        return torch.matmul(out.transpose(1, 2).reshape(B, T, c.num_heads * c.head_dim), b.o)
+
+    @staticmethod
+    def _mlp(b: FastBlock, a: torch.Tensor) -> torch.Tensor:
+        if b.gu is not None:
+            g, u = torch.matmul(a, b.gu).chunk(2, -1)
+        else:
+            g, u = torch.matmul(a, b.gate), torch.matmul(a, b.up)
+        return torch.matmul(F.gelu(g, approximate="tanh") * u, b.down)
+
+    # --- whole passes ------------------------------------------------------------------------------------------
+    def run(self, x: torch.Tensor, cs: Rope, bias: torch.Tensor | None, cache: KVCache, start: int) -> torch.Tensor:
+        """Plain (RMSNorm) blocks: x [B, T, W] at cache positions [start, start + T) -> x after the last block
+        (no final norm). ``cs``: ``rope_tables_full`` of the T positions; ``bias``: [B, 1, T, start + T]."""
+        for i, b in enumerate(self.blocks):
+            x = x + self._attend(b, i, rms(x, b.norm1, b.eps1), cs, bias, cache, start)
+            x = x + self._mlp(b, rms(x, b.norm2, b.eps2))
+        return x
+
+    def run_modulated(self, x: torch.Tensor, cs: Rope, bias: torch.Tensor | None, cache: KVCache, start: int,
+                      mods: Sequence[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+        """AdaRMS blocks (the expert): ``mods`` holds (1 + scale, shift, gate) [B, 1, W] of both norms of every
+        block, in order (2 per block), precomputed for this call."""
+        for i, b in enumerate(self.blocks):
+            s1, t1, g1 = mods[2 * i]
+            s2, t2, g2 = mods[2 * i + 1]
+            a = torch.addcmul(t1, rms(x, None, b.eps1), s1)
+            x = torch.addcmul(x, self._attend(b, i, a, cs, bias, cache, start), g1)
+            a = torch.addcmul(t2, rms(x, None, b.eps2), s2)
+            x = torch.addcmul(x, self._mlp(b, a), g2)
+        return x

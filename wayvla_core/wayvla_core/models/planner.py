@@ -32,7 +32,7 @@ from torch import nn
 
 from wayvla_core.models import masks
 from wayvla_core.models.configs import OWN_VOCAB, WayvlaConfig
-from wayvla_core.models.gemma import KV, Gemma
+from wayvla_core.models.gemma import KV, FastStack, Gemma, KVCache, attention_bias, rope_tables_full
 from wayvla_core.models.text import ByteTokenizer, TextTokenizer
 from wayvla_core.models.vision import VisionEncoder, preprocess_image
 from wayvla_core.profiles import get_profile
@@ -81,14 +81,31 @@ class DecodeResult:
 
 @dataclass
 class _Cursor:
-    """Cached decoding state after the prefill: K/V, the flags of every cached position, next RoPE positions and
-    the wall time of every pass so far (prefill first)."""
+    """Cached decoding state after the prefill (the reference path): K/V, the flags of every cached position, next
+    RoPE positions and the wall time of every pass so far (prefill first)."""
 
     cache: PrefixCache
     kv: list[KV]
     ar: torch.Tensor  # [B, P + decoded] bool
     pad: torch.Tensor  # [B, P + decoded] bool
     pos: torch.Tensor  # [B] int64
+    times: list[float]
+
+
+@dataclass
+class _FastCursor:
+    """Decoding state of the inference path: a KV cache preallocated for the prefix and the whole plan, written in
+    place; the attention bias and the RoPE tables of every plan position, built once per decode (a pass slices
+    them); the tied head's rows of each slot family, gathered once."""
+
+    cache: PrefixCache
+    kv: KVCache
+    stack: FastStack
+    P: int  # prefix length (cache positions)
+    done: int  # plan positions fed so far
+    bias: torch.Tensor  # [B, 1, T_plan, P + T_plan] additive, the plan positions' rows
+    cs: tuple[torch.Tensor, torch.Tensor]  # rope_tables_full of the plan positions, [B, T_plan, 1, hd]
+    heads: dict[str, torch.Tensor]  # family -> [W, n_family] (the tied head's rows, transposed)
     times: list[float]
 
 
@@ -204,13 +221,15 @@ class PlannerModel(nn.Module):
         return max_blocks
 
     def _pick(
-        self, h: torch.Tensor, family: str, allow_end: bool, temperature: float, generator: torch.Generator | None
+        self, h: torch.Tensor, family: str, allow_end: bool, temperature: float, generator: torch.Generator | None,
+        head: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Slot-constrained LM-head call: logits over ``family``'s ids only (the tied head's rows of that family,
         the same choice as masking the full-vocabulary logits to the slot mask, without computing the rest).
-        h [..., W] -> chosen vocabulary ids [...]."""
+        h [..., W] -> chosen vocabulary ids [...]. ``head``: those rows, transposed, gathered once per decode."""
         ids = getattr(self, f"head_{family}")
-        logits = (h @ self.backbone.embed_tokens.weight[ids].T).float()
+        logits = h @ (self.backbone.embed_tokens.weight[ids].T if head is None else head)
+        logits = logits if logits.dtype == torch.float32 else logits.float()
         if family == "duration" and not allow_end:
             logits[..., END_CODE] = float("-inf")  # duration family ids are codes 0..33 in order
         return ids[self._select(logits, temperature, generator)]
@@ -244,6 +263,52 @@ class PlannerModel(nn.Module):
         dt = time.perf_counter() - t0
         return _Cursor(cache=cache, kv=cache.kv, ar=cache.ar, pad=cache.pad, pos=cache.next_pos.clone(), times=[dt])
 
+    def _prefill_into(self, x: PrefixInputs, extra: int) -> tuple[PrefixCache, KVCache, FastStack]:
+        """The inference path's prefill: the prefix's K/V written into a cache with room for ``extra`` more positions.
+        The PrefixCache holds views of the prefix part (decoding writes after it, never into it)."""
+        emb, pad = self.embed_prefix(x)
+        B, P, _ = emb.shape
+        bb = self.backbone
+        stack = bb.fast()
+        kv = bb.new_cache(B, P + extra)
+        pos = torch.cumsum(~pad, dim=1) - 1
+        ar = torch.zeros_like(pad)
+        c = bb.cfg
+        bias = attention_bias(masks.make_attn_mask(ar, pad), emb.dtype)
+        bb(emb, rope_tables_full(pos, c.head_dim, c.rope_base), bias, cache=kv, stack=stack)
+        cache = PrefixCache(kv=kv.layers(P), pad=pad, ar=ar, next_pos=(~pad).sum(1), state_ids=x.state_ids)
+        return cache, kv, stack
+
+    def prefill_fast(self, x: PrefixInputs) -> PrefixCache:
+        """``prefill`` through the inference path (no autograd): the same K/V within float rounding."""
+        return self._prefill_into(x, 0)[0]
+
+    def _start_fast(self, x: PrefixInputs, plan_ar: torch.Tensor) -> _FastCursor:
+        """Prefill (timed as the first pass) into a cache with room for the plan positions whose causal flags are
+        ``plan_ar`` [B, T_plan]; the attention bias and RoPE tables of those positions are built here, once."""
+        t0 = time.perf_counter()
+        B, T = plan_ar.shape
+        cache, kv, stack = self._prefill_into(x, T)
+        P, dev = cache.pad.shape[1], plan_ar.device
+        ar_all = torch.cat([cache.ar, plan_ar], 1)
+        pad_all = torch.cat([cache.pad, torch.zeros_like(plan_ar)], 1)
+        c, w = self.backbone.cfg, self.backbone.embed_tokens.weight
+        bias = attention_bias(masks.cached_mask(ar_all, pad_all, T), w.dtype)
+        cs = rope_tables_full(cache.next_pos[:, None] + torch.arange(T, device=dev), c.head_dim, c.rope_base)
+        heads = {f: w[getattr(self, f"head_{f}")].t().contiguous() for f in self.readout}
+        dt = time.perf_counter() - t0
+        return _FastCursor(cache=cache, kv=kv, stack=stack, P=P, done=0, bias=bias, cs=cs, heads=heads, times=[dt])
+
+    def _fast_pass(self, cur: _FastCursor, emb: torch.Tensor) -> torch.Tensor:
+        """One inference pass over the next n plan positions emb [B, n, W]; -> hidden [B, n, W] (final norm)."""
+        n, t0 = emb.shape[1], cur.done
+        start = cur.P + t0
+        bias = cur.bias[:, :, t0 : t0 + n, : start + n]
+        cs = (cur.cs[0][:, t0 : t0 + n], cur.cs[1][:, t0 : t0 + n])
+        h, _ = self.backbone(emb, cs, bias, cache=cur.kv, start=start, stack=cur.stack)
+        cur.done = t0 + n
+        return h
+
     def _cached_pass(self, cur: _Cursor, emb: torch.Tensor, ar: torch.Tensor) -> torch.Tensor:
         """One backbone pass over n new inputs emb [B, n, W] (causal flags ar [B, n], no padding) attending to
         everything cached so far; advances the cursor. -> hidden [B, n, W]."""
@@ -256,7 +321,8 @@ class PlannerModel(nn.Module):
         cur.pos = cur.pos + n
         return h
 
-    def _finish(self, ids: torch.Tensor, decoder: str, cur: _Cursor, logits: list[torch.Tensor]) -> DecodeResult:
+    def _finish(self, ids: torch.Tensor, decoder: str, cur: _Cursor | _FastCursor,
+                logits: list[torch.Tensor]) -> DecodeResult:
         res = self._to_plans(ids, decoder, len(cur.times), cur.times)
         res.logits, res.raw_ids, res.prefix = logits, ids, cur.cache
         return res
@@ -275,40 +341,49 @@ class PlannerModel(nn.Module):
         max_blocks: int | None = None,
         keep_logits: bool = False,
         allow_end: bool = True,
+        fast: bool | None = None,
     ) -> DecodeResult:
         """One prefill, then one pass per value token. ``allow_end=False`` masks the d = 0 code (fixed-horizon
-        plans of ``max_blocks`` blocks, e.g. for cost measurements)."""
-        M = self._max_blocks(max_blocks)
-        cur = self._start(x)
-        B, dev = x.batch, cur.pos.device
-        # seq: every plan token so far (decoded and structural); seq[:, fed:] is the next pass's input
-        seq = torch.full((B, 1), self.tok.WP_ID, dtype=torch.long, device=dev)
-        fed = 0
+        plans of ``max_blocks`` blocks, e.g. for cost measurements). ``fast`` (default: in eval mode) runs the
+        inference path (preallocated cache, tables built once); ``fast=False`` the reference path."""
+        M, L = self._max_blocks(max_blocks), self.L
+        fast = (not self.training) if fast is None else fast
+        B, dev = x.batch, x.text_ids.device
+        T = M * L
+        cur = self._start_fast(x, masks.token_ar(B, T, dev)) if fast else self._start(x)
+        heads = cur.heads if fast else {}
+        # seq[:, :n]: every plan token so far (decoded and structural); seq[:, fed:n] is the next pass's input
+        seq = torch.empty((B, T), dtype=torch.long, device=dev)
+        seq[:, 0] = self.tok.WP_ID
+        n, fed = 1, 0
         done = torch.zeros(B, dtype=torch.bool, device=dev)
         logits_kept: list[torch.Tensor] = []
         end_id = int(self.tok.duration_ids[END_CODE])
-        dur = torch.full((B, 1), self.tok.DUR_ID, dtype=torch.long, device=dev)
-        wp = torch.full((B, 1), self.tok.WP_ID, dtype=torch.long, device=dev)
-        for _ in range(M):
-            for j in range(1, self.L):
-                if self.families[j] == "dur":  # structural: joins the next pass's input, no pass of its own
-                    seq = torch.cat([seq, dur], 1)
+        for k in range(M):
+            for j in range(1, L):
+                fam = self.families[j]
+                if fam == "dur":  # structural: joins the next pass's input, no pass of its own
+                    seq[:, n] = self.tok.DUR_ID
+                    n += 1
                     continue
                 t0 = time.perf_counter()
-                pending = seq[:, fed:]
-                h = self._cached_pass(cur, self.backbone.embed(pending), torch.ones_like(pending, dtype=torch.bool))
-                fed = seq.shape[1]
-                tok = self._pick(h[:, -1], self.families[j], allow_end, temperature, generator)
-                seq = torch.cat([seq, tok[:, None]], 1)
+                emb = self.backbone.embed(seq[:, fed:n])
+                if fast:
+                    h = self._fast_pass(cur, emb)[:, -1]
+                else:
+                    h = self._cached_pass(cur, emb, torch.ones(emb.shape[:2], dtype=torch.bool, device=dev))[:, -1]
+                fed = n
+                seq[:, n] = self._pick(h, fam, allow_end, temperature, generator, heads.get(fam))
+                n += 1
                 cur.times.append(time.perf_counter() - t0)
                 if keep_logits:  # full-vocabulary logits, for checks
-                    logits_kept.append(self.backbone.logits(h[:, -1]))
-            done |= seq[:, -1] == end_id
-            if bool(done.all()):
+                    logits_kept.append(self.backbone.logits(h))
+            done |= seq[:, n - 1] == end_id
+            if bool(done.all()) or k == M - 1:
                 break
-            seq = torch.cat([seq, wp], 1)
-        K = seq.shape[1] // self.L
-        return self._finish(seq[:, : K * self.L], "token_ar", cur, logits_kept)
+            seq[:, n] = self.tok.WP_ID
+            n += 1
+        return self._finish(seq[:, :n], "token_ar", cur, logits_kept)
 
     # --- Block-AR -----------------------------------------------------------------------------------------
     @torch.no_grad()
@@ -320,12 +395,14 @@ class PlannerModel(nn.Module):
         max_blocks: int | None = None,
         keep_logits: bool = False,
         allow_end: bool = True,
+        fast: bool | None = None,
     ) -> DecodeResult:
         """One prefill, then one pass per block (see ``decode_token_ar`` for the options)."""
-        M = self._max_blocks(max_blocks)
-        L = self.L
-        cur = self._start(x)
-        B, dev = x.batch, cur.pos.device
+        M, L = self._max_blocks(max_blocks), self.L
+        fast = (not self.training) if fast is None else fast
+        B, dev = x.batch, x.text_ids.device
+        cur = self._start_fast(x, masks.block_ar(B, M, L, dev)) if fast else self._start(x)
+        heads = cur.heads if fast else {}
         block_flags = masks.block_ar(B, 1, L, dev)
         blocks: list[torch.Tensor] = []
         done = torch.zeros(B, dtype=torch.bool, device=dev)
@@ -337,10 +414,13 @@ class PlannerModel(nn.Module):
             t0 = time.perf_counter()
             # input block k: the first-block query, then the previous block (inputs shifted by one block)
             inp = self.first_block_input(cur.cache.state_ids) if k == 0 else self.backbone.embed(blocks[-1])
-            h = self._cached_pass(cur, inp, block_flags)
+            if fast:
+                h = self._fast_pass(cur, inp)
+            else:
+                h = self._cached_pass(cur, inp, block_flags)
             ids = skeleton.clone()
             for f, idx in self.readout.items():  # three LM-head calls: configuration, gripper, duration slots
-                ids[:, idx] = self._pick(h[:, idx], f, allow_end, temperature, generator)
+                ids[:, idx] = self._pick(h[:, idx], f, allow_end, temperature, generator, heads.get(f))
             cur.times.append(time.perf_counter() - t0)
             if keep_logits:  # full-vocabulary logits of the value slots, for checks
                 logits_kept.append(self.backbone.logits(h[:, self.value_pos]))

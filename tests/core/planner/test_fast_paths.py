@@ -1,0 +1,199 @@
+"""The inference paths against the eager reference.
+
+- Planner: the inference path (``decode(..., fast=True)``, the default in eval mode: preallocated KV cache, tables
+  built once per decode, fused derived weights) decodes the *same* greedy plans (token ids) as the reference path
+  (``fast=False``: the training network's ``Gemma.forward`` over a growing cache), for Block-AR and Token-AR, on the
+  tiny and small configs' random weights; its logits agree within 1e-4.
+- Expert: ``sample(fast=True)`` agrees with the training network (``fast=False``: ``velocity`` at every step) within
+  1e-4 (normalized action units) after 10 Euler steps.
+- The bundled checkpoint gives the plans it gave before these paths existed (token ids pinned from the code of
+  410a61c on four sim scenes) and the same expert actions within 1e-4 (rad / m).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from wayvla_core.models.configs import get_config
+from wayvla_core.models.planner import PlannerModel
+from wayvla_core.policy import Executor, Planner, random_init
+from wayvla_core.profiles import get_profile
+from wayvla_core.tokenizer import NormStats, WaypointTokenizer
+from wayvla_core.types import Observation, Waypoint
+
+LOGIT_ATOL = 1e-4
+ACTION_ATOL = 1e-4
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def planner(config: str, profile: str, seed: int = 0) -> PlannerModel:
+    cfg = get_config(config, profile)
+    p = get_profile(profile)
+    tok = WaypointTokenizer(p, NormStats(-np.ones(p.n_config), np.ones(p.n_config)), cfg.backbone.vocab_size)
+    torch.manual_seed(seed)
+    return PlannerModel(cfg, tok).eval()
+
+
+def observation(model, seed: int, text: str) -> Observation:
+    rng = np.random.default_rng(seed)
+    p = model.profile
+    imgs = {c: rng.integers(0, 256, (40, 48, 3), dtype=np.uint8) for c in model.cfg.cameras}
+    state = np.concatenate([rng.uniform(-0.8, 0.8, p.n_config), np.full(p.n_gripper, 0.085)])
+    return Observation(images=imgs, state=state, instruction=text)
+
+
+@pytest.mark.parametrize("config,profile", [("tiny", "dual_arm"), ("tiny", "libero"), ("small", "dual_arm"),
+                                            ("small", "libero")])
+def test_fast_plans_equal_the_reference(config, profile):
+    m = planner(config, profile)
+    texts = ["put the banana on the shelf", "go"]  # different padding inside the batch
+    x = m.prepare([observation(m, 0, texts[0]), observation(m, 1, texts[1])])
+    with torch.inference_mode():
+        for decoder, blocks in (("block_ar", 7), ("token_ar", 3 if config == "small" else 7)):
+            for allow_end in (True, False):
+                kw = dict(max_blocks=blocks, keep_logits=True, allow_end=allow_end)
+                fast, ref = m.decode(x, decoder, fast=True, **kw), m.decode(x, decoder, fast=False, **kw)
+                assert torch.equal(fast.raw_ids, ref.raw_ids), (decoder, allow_end)
+                assert fast.ids == ref.ids and fast.passes == ref.passes
+                for a, b in zip(fast.logits, ref.logits, strict=True):
+                    assert torch.allclose(a, b, atol=LOGIT_ATOL), (a - b).abs().max()
+                for pa, pb in zip(fast.prefix.kv, ref.prefix.kv, strict=True):  # the prefix the expert reads
+                    assert torch.allclose(pa[0], pb[0], atol=1e-5) and torch.allclose(pa[1], pb[1], atol=1e-5)
+    # the exact pass counts of fixed-horizon plans: 1 + 7 x value slots for Token-AR, 1 + 7 for Block-AR
+    with torch.inference_mode():
+        x1 = m.prepare([observation(m, 2, "open the drawer")])
+        assert m.decode(x1, "block_ar", allow_end=False).passes == 8
+        if config == "tiny":
+            want = {"libero": 57, "dual_arm": 120}[profile]
+            assert m.decode(x1, "token_ar", allow_end=False).passes == want
+
+
+def test_sampled_plans_equal_the_reference_with_the_same_generator():
+    m = planner("tiny", "dual_arm")
+    x = m.prepare([observation(m, 3, "stack the red block on the blue one")])
+    for decoder in ("block_ar", "token_ar"):
+        a = m.decode(x, decoder, temperature=1.0, generator=torch.Generator().manual_seed(5), fast=True)
+        b = m.decode(x, decoder, temperature=1.0, generator=torch.Generator().manual_seed(5), fast=False)
+        assert torch.equal(a.raw_ids, b.raw_ids)
+
+
+def test_derived_weights_follow_the_parameters():
+    """The fused inference copies are rebuilt when a parameter changes in place or is loaded."""
+    m = planner("tiny", "dual_arm")
+    x = m.prepare([observation(m, 4, "go")])
+    before = m.decode(x, "block_ar", keep_logits=True).logits[0]
+    other = planner("tiny", "dual_arm", seed=1)
+    m.load_state_dict(other.state_dict())
+    after = m.decode(x, "block_ar", keep_logits=True).logits[0]
+    ref = m.decode(x, "block_ar", keep_logits=True, fast=False).logits[0]
+    assert not torch.allclose(before, after) and torch.allclose(after, ref, atol=LOGIT_ATOL)
+    with torch.no_grad():
+        m.backbone.layers[0].mlp.up_proj.weight.mul_(3.0)  # an optimizer step is an in-place update too
+    fast = m.decode(x, "block_ar", keep_logits=True).logits[0]
+    assert torch.allclose(fast, m.decode(x, "block_ar", keep_logits=True, fast=False).logits[0], atol=LOGIT_ATOL)
+
+
+@pytest.mark.parametrize("config,mode", [("tiny", "ngm"), ("tiny", "suffix"), ("small", "ngm"), ("small", "naive")])
+def test_fast_expert_equals_the_training_network(config, mode):
+    model = random_init(config, conditioning=mode)
+    with torch.no_grad():  # modulation and goal route away from their zero init, so every term counts
+        for n, p in model.expert.named_parameters():
+            if ".dense." in n or n.startswith(("ngm.out", "final_norm")):
+                p.normal_(std=0.1)
+    pm, ex, p = model.planner, model.expert, model.profile
+    x = pm.prepare([observation(model, 5, "put the pepper in the left box"), observation(model, 6, "go")])
+    with torch.inference_mode():
+        cache = pm.prefill_fast(x)
+        g = torch.Generator().manual_seed(0)
+        state = torch.rand(2, p.action_dim, generator=g) * 2 - 1
+        q = torch.rand(2, p.n_config, generator=g) * 2 - 1
+        closed = torch.randint(0, 2, (2, p.n_gripper), generator=g)
+        dur = torch.tensor([7, 30])
+        noise = torch.randn(2, ex.horizon, ex.action_dim, generator=g)
+        fast = ex.sample(cache.kv, cache.pad, state, q, closed, dur, noise=noise, steps=10, fast=True)
+        ref = ex.sample(cache.kv, cache.pad, state, q, closed, dur, noise=noise, steps=10, fast=False)
+    assert torch.allclose(fast, ref, atol=ACTION_ATOL), (fast - ref).abs().max()
+    assert not torch.allclose(fast, noise, atol=1e-2)
+
+
+def test_batched_flow_samples_run_on_the_fast_path():
+    model = random_init("tiny")
+    planner_ = Planner(model)
+    one, three = Executor.sharing(planner_, seed=0), Executor.sharing(planner_, seed=0, samples=3)
+    o = observation(model, 7, "go")
+    wp = Waypoint(o.state[: model.profile.n_config] + 0.05, np.array([False, True]), 9)
+    a1, a3 = one.actions(o, None, o.state, wp), three.actions(o, None, o.state, wp)
+    assert a1.shape == a3.shape == (model.cfg.action_horizon, model.profile.action_dim)
+    assert np.all(np.isfinite(a3))
+
+
+# --- the bundled checkpoint: the same plans as before ---------------------------------------------------------
+# sha256 of the bundled model.safetensors these were pinned on; another bundle only gets the fast == reference check
+BUNDLE_SHA256 = "29762e6d925779ea24331dc44057a7c14510d5cefe308e681b9d61de6bad10e6"
+SCENES = [("pepper_banana", 9000), ("pepper_banana", 9001), ("pepper_swap", 9000), ("shelf_placement", 9000)]
+# sha1 of json.dumps(greedy plan token ids), from the eager code of 410a61c (before the inference paths)
+PINNED_PLANS = {
+    "pepper_banana_9000_block_ar": "745451c35efc1256", "pepper_banana_9000_token_ar": "7aa9eba3dea26277",
+    "pepper_banana_9001_block_ar": "1b47ccb6adc14448", "pepper_banana_9001_token_ar": "ad593f52324615ca",
+    "pepper_swap_9000_block_ar": "402fae409d345481", "pepper_swap_9000_token_ar": "290b96f2d5e4899b",
+    "shelf_placement_9000_block_ar": "b48acdf9847766e7", "shelf_placement_9000_token_ar": "f19e707db0206056",
+}
+# pepper_banana 9000: the expert's actions (steps 0, 7, 15) toward the first Block-AR waypoint, noise seed 9000
+PINNED_ACTIONS = [
+    [0.00756, 0.34351, 0.00121, 1.74317, 0.00012, 1.00929, 0.00103, 0.00362, 0.34189, -0.00044, 1.7484, 0.01454,
+     0.99712, 0.00126, 0.08498, 0.08498],
+    [-0.00412, 0.38157, -0.00345, 1.75962, 0.00079, 0.95388, -0.00198, 0.01293, 0.38673, 0.01565, 1.78461, 0.0093,
+     0.94559, 0.01391, 0.08462, 0.08479],
+    [-0.0224, 0.51493, -0.01114, 1.78593, 0.00484, 0.81275, -0.00725, 0.03755, 0.51129, 0.0562, 1.86567, -0.06044,
+     0.75378, 0.02653, 0.0848, 0.08512],
+]
+
+
+def test_bundled_checkpoint_plans_are_unchanged():
+    from wayvla_core.policy_spec import default_checkpoint, load_model
+    from wayvla_sim.sim import DualArmSim
+
+    path = default_checkpoint()
+    if path is None:
+        pytest.skip("no bundled checkpoint installed")
+    pinned = hashlib.sha256(Path(path, "model.safetensors").read_bytes()).hexdigest() == BUNDLE_SHA256
+    model, _ = load_model("")
+    pl = Planner(model)
+    ex = Executor.sharing(pl, seed=0)
+    pm = model.planner
+    sim = DualArmSim(image_size=model.cfg.image_size, cameras=model.cfg.cameras)
+    try:
+        for task, seed in SCENES:
+            text = sim.reset(task, seed)
+            o = Observation({c: sim.render(c) for c in model.cfg.cameras}, sim.joint_positions(), text)
+            for decoder in ("block_ar", "token_ar"):
+                with torch.inference_mode():
+                    x = pm.prepare([pl._observation(o, None)])
+                    fast, ref = pm.decode(x, decoder, fast=True), pm.decode(x, decoder, fast=False)
+                assert fast.ids == ref.ids, (task, seed, decoder)
+                if pinned:
+                    digest = hashlib.sha1(json.dumps(fast.ids[0]).encode()).hexdigest()[:16]
+                    assert digest == PINNED_PLANS[f"{task}_{seed}_{decoder}"], (task, seed, decoder)
+            if (task, seed) == SCENES[0]:
+                wp = pl.plan(o, decoder="block_ar").waypoints[0]  # through the policy object a node calls
+                noise = np.random.default_rng(seed).standard_normal((model.cfg.action_horizon,
+                                                                     model.profile.action_dim))
+                a = ex.actions(o, None, o.state, wp, noise=noise)
+                if pinned:
+                    assert np.allclose(a[[0, 7, 15]], PINNED_ACTIONS, atol=ACTION_ATOL), \
+                        np.abs(a[[0, 7, 15]] - PINNED_ACTIONS).max()
+    finally:
+        sim.close()
