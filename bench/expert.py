@@ -7,7 +7,9 @@ Measures through the policy object a node calls (Executor.actions: image resize/
 prefill, denoising, unnormalization) for each conditioning mode side by side, and the planner-prefix reuse of a
 plan's first segment. `*_cpu_time` is the process's CPU time per segment (with --threads 1 it is what the wall
 time would be on an otherwise idle core; wall times on a shared machine include waiting for the CPU; the load
-average is printed). Prints `name: value unit` lines, the headline (small, ngm, wall-clock median) last.
+average is printed). Beside the latencies their floors (``bench/_floor.py``: the segment's matrix products alone, run
+in the same rounds): ``*_floor`` and ``*_over_floor`` (median / median; wall and CPU time). Prints `name: value unit`
+lines, the headline (small, ngm, wall-clock median) last.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import os
 import statistics
 import time
 
+import _floor
 import numpy as np
 import torch
 
@@ -39,6 +42,7 @@ def main() -> None:
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
     rng = np.random.default_rng(0)
     results: dict[str, list[float]] = {}
+    floors: dict[str, tuple] = {}
     for mode in ("suffix", "naive", "ngm"):
         model = random_init(a.config, a.profile, conditioning=mode)
         planner = Planner(model, device=dev)
@@ -49,7 +53,13 @@ def main() -> None:
         obs = Observation({c: rng.integers(0, 255, (480, 640, 3), dtype=np.uint8) for c in model.cfg.cameras},
                           state, "put the pepper on the shelf")
         wp = Waypoint(state[: p.n_config] + 0.05, np.array([False] * p.n_gripper), 12)
+        P = ex.prefix(obs).cache.pad.shape[1]
+        pre_g, den_g = _floor.prefill(model.cfg, P), _floor.expert_denoise(model.cfg, P, a.steps)
+        fl = {"total": _floor.Floor(pre_g + den_g, device=dev), "prefix": _floor.Floor(pre_g, device=dev),
+              "denoise": _floor.Floor(den_g, device=dev)}
         tot, pre, den, cpu = [], [], [], []
+        fl_t: dict[str, list[float]] = {k: [] for k in fl}
+        fl_c: dict[str, list[float]] = {k: [] for k in fl}
         for i in range(a.warmup + a.repeats):
             sync()
             t0, c0 = time.perf_counter(), time.process_time()
@@ -60,8 +70,15 @@ def main() -> None:
                 cpu.append(time.process_time() - c0)
                 pre.append(ex.last_timing["prefix_s"])
                 den.append(ex.last_timing["denoise_s"])
+            for k, f in fl.items():  # the floors in the same round (same load)
+                t0, c0 = time.perf_counter(), time.process_time()
+                f.run()
+                if i >= a.warmup:
+                    fl_t[k].append(time.perf_counter() - t0)
+                    fl_c[k].append(time.process_time() - c0)
         results[f"{mode}_total"], results[f"{mode}_prefix"], results[f"{mode}_denoise"] = tot, pre, den
         results[f"{mode}_total_cpu_time"] = cpu  # CPU seconds of this process: the wall time on an idle core
+        floors[mode] = (fl, fl_t, fl_c)
         if mode == "ngm":
             planner.plan(obs)
             reuse = []
@@ -82,6 +99,12 @@ def main() -> None:
         med = statistics.median(v)
         print(f"expert_{a.config}_{k}_p10_p90: {np.percentile(v, 10):.2f}..{np.percentile(v, 90):.2f} ms")
         print(f"expert_{a.config}_{k}_median: {med:.2f} ms")
+        mode, _, part = k.partition("_")
+        fl, fl_t, fl_c = floors.get(mode, (None, None, None))
+        if fl is not None and part in fl:
+            _floor.report(f"expert_{a.config}_{k}", results[k], fl_t[part], fl[part].flops)
+        if fl is not None and part == "total_cpu_time" and a.threads == 1:
+            _floor.report(f"expert_{a.config}_{k}", results[k], fl_c["total"], fl["total"].flops)
 
 
 if __name__ == "__main__":

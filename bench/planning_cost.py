@@ -6,14 +6,19 @@ Token-AR and Block-AR interleaved in alternating order. Prints passes, plan late
 prefill and per-pass times, where Block-AR's time goes, with ``--threads 1`` also the plans' thread CPU time
 (less sensitive to other jobs on a shared machine), and the Token-AR / Block-AR latency ratio, dual_arm last.
 
+Beside each latency its floor (``bench/_floor.py``): the call's matrix products alone, run back to back in the
+same rounds (interleaved with the plans, so under the same load); ``*_over_floor`` = median latency / median floor.
+
     python bench/planning_cost.py [--config small] [--repeats 15] [--threads 1]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
+import _floor
 import numpy as np
 import torch
 
@@ -44,6 +49,40 @@ def iqr(x: list[float]) -> float:
     return float(q3 - q1)
 
 
+def token_ar_passes(model: PlannerModel, blocks: int) -> tuple[list[int], list[str]]:
+    """The tokens fed to each Token-AR pass (a structural token joins the next pass) and the family it reads."""
+    fed, fams, pending = [], [], 1
+    for _ in range(blocks):
+        for j in range(1, model.L):
+            if model.families[j] == "dur":
+                pending += 1
+                continue
+            fed.append(pending)
+            fams.append(model.families[j])
+            pending = 1
+        pending += 1  # the next block's <wp>
+    return fed, fams
+
+
+def floors(model: PlannerModel, prefix_len: int) -> dict[str, tuple[_floor.Floor, int]]:
+    """Floors of the prefill, a whole plan of each decoder, one Token-AR pass (one token, mid-plan) and one
+    Block-AR pass (mid-plan)."""
+    cfg, L, M = model.cfg, model.L, model.M
+    size = {f: len(getattr(model, f"head_{f}")) for f in model.readout}
+    fed, fams = token_ar_passes(model, M)
+    readout = [(len(idx), size[f]) for f, idx in model.readout.items()]
+    mid = prefix_len + (M // 2) * L
+    calls = {
+        "prefill": _floor.prefill(cfg, prefix_len),
+        "plan_token_ar": _floor.token_ar_plan(cfg, prefix_len, fed, [size[f] for f in fams]),
+        "plan_block_ar": _floor.block_ar_plan(cfg, prefix_len, L, M, readout),
+        "pass_token_ar": _floor.gemma_pass(cfg.backbone, 1, mid) + _floor.head(cfg, 1, [size["value"]]),
+        "pass_block_ar": _floor.gemma_pass(cfg.backbone, L, mid + L) + [_floor.Gemm(r, cfg.backbone.width, f)
+                                                                        for r, f in readout],
+    }
+    return {k: (_floor.Floor(g), _floor.flops(g)) for k, g in calls.items()}
+
+
 def run(config: str, profile: str, repeats: int, warmup: int) -> float:
     model, obs = build(config, profile)
     x = model.prepare([obs])
@@ -54,6 +93,11 @@ def run(config: str, profile: str, repeats: int, warmup: int) -> float:
     per_pass: dict[str, list[float]] = {d: [] for d in decoders}
     shares: list[tuple[float, float]] = []  # Block-AR: (prefill, block passes) / plan latency, per plan
     passes: dict[str, int] = {}
+    P = model.prefill(x).pad.shape[1]
+    fl = floors(model, P)
+    fl_t: dict[str, list[float]] = {k: [] for k in fl}
+    fl_c: dict[str, list[float]] = {k: [] for k in fl}  # the floors' thread CPU time
+    pre_cpu: list[float] = []  # the prefill's thread CPU time (alone)
     for r in range(warmup + repeats):
         for d in decoders if r % 2 == 0 else decoders[::-1]:  # interleaved, alternating order
             t0, c0 = time.perf_counter(), time.thread_time()
@@ -67,9 +111,19 @@ def run(config: str, profile: str, repeats: int, warmup: int) -> float:
                 passes[d] = res.passes
                 if d == "block_ar":
                     shares.append((res.pass_times_s[0] / dt, sum(res.pass_times_s[1:]) / dt))
+        for k, (f, _) in fl.items():  # the floors in the same round, under the same load
+            t0, c0 = time.perf_counter(), time.thread_time()
+            f.run()
+            if r >= warmup:
+                fl_t[k].append(time.perf_counter() - t0)
+                fl_c[k].append(time.thread_time() - c0)
+        c0 = time.thread_time()
+        model.prefill_fast(x)
+        if r >= warmup:
+            pre_cpu.append(time.thread_time() - c0)
     tag = f"{profile}_{config}"
     print(f"params_{tag}: {num_params(model) / 1e6:.2f} M")
-    print(f"prefix_tokens_{tag}: {model.prefill(x).pad.shape[1]} tokens")
+    print(f"prefix_tokens_{tag}: {P} tokens")
     for d in decoders:
         m = float(np.median(lat[d])) * 1e3
         print(f"passes_{d}_{tag}: {passes[d]} passes")
@@ -77,6 +131,17 @@ def run(config: str, profile: str, repeats: int, warmup: int) -> float:
         print(f"pass_{d}_{tag}: {np.median(per_pass[d]) * 1e3:.2f} ms")
         print(f"plan_latency_{d}_{tag}: {m:.1f} ms (IQR {iqr(lat[d]) * 1e3:.1f} ms, "
               f"min {min(lat[d]) * 1e3:.1f}, max {max(lat[d]) * 1e3:.1f}, n={len(lat[d])})")
+    both = prefill["token_ar"] + prefill["block_ar"]
+    _floor.report(f"prefill_{tag}", both, fl_t["prefill"], fl["prefill"][1])
+    for d in decoders:
+        _floor.report(f"pass_{d}_{tag}", per_pass[d], fl_t[f"pass_{d}"], fl[f"pass_{d}"][1])
+        _floor.report(f"plan_latency_{d}_{tag}", lat[d], fl_t[f"plan_{d}"], fl[f"plan_{d}"][1])
+    if torch.get_num_threads() == 1:  # CPU time: what the call costs on a core of its own (a shared machine)
+        _floor.report(f"prefill_cpu_time_{tag}", pre_cpu, fl_c["prefill"], fl["prefill"][1])
+        for d in decoders:
+            pass_cpu = (np.array(cpu[d]) - np.median(pre_cpu)) / (passes[d] - 1)
+            _floor.report(f"pass_cpu_time_{d}_{tag}", pass_cpu, fl_c[f"pass_{d}"], fl[f"pass_{d}"][1])
+            _floor.report(f"plan_cpu_time_{d}_{tag}", cpu[d], fl_c[f"plan_{d}"], fl[f"plan_{d}"][1])
     b = float(np.median(lat["block_ar"]))
     sh = np.median(np.array(shares), axis=0)
     print(f"block_ar_share_prefill_{tag}: {100 * sh[0]:.0f} %")
@@ -102,6 +167,8 @@ def main() -> None:
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     print(f"threads: {a.threads}")
+    print(f"load_average: {' '.join(f'{v:.1f}' for v in os.getloadavg())} on {os.cpu_count()} CPUs "
+          "(a shared machine: wall times include waiting for a core)")
     ratios = {}
     with torch.inference_mode():
         for profile in ("libero", "dual_arm"):
