@@ -1,7 +1,12 @@
 """The one grammar naming a policy, for every CLI (``--checkpoint``) and node (``checkpoint:=``).
 
 - ``""``                         the bundled default checkpoint (``wayvla_core/checkpoints/default``)
-- a directory path               a checkpoint written by wayvla_core (``wayvla-train``, ``wayvla-average``)
+- a directory path               a checkpoint written by wayvla_core (``wayvla-train``, ``wayvla-average``), or a
+                                 pi0.5 checkpoint: openpi's PyTorch export or a LeRobot ``pi05`` policy directory,
+                                 loaded for the robot profile the caller names (``checkpoint.load_pi05_checkpoint``:
+                                 its norm stats, PaliGemma's tokenizer, the action dims sliced from 32)
+- ``DIR#ASSET_ID``               an openpi directory holding statistics of several robots
+                                 (``assets/<ASSET_ID>/norm_stats.json``): the one to use
 - ``random:<config>[:<mode>]``   a randomly initialized model of a config (``tiny``, ``small``, ...), conditioning
                                  ``ngm`` (default), ``suffix`` or ``naive``: plumbing tests and smoke runs
 - ``python:MODULE:FUNCTION``     ``FUNCTION(roles, profile, seed) -> {role: policy}``, a policy plugged in from
@@ -19,8 +24,8 @@ from typing import Any
 
 ROLES = ("planner", "executor")
 MODES = ("ngm", "suffix", "naive")
-GRAMMAR = ("'' (the bundled default), a checkpoint directory, random:<config>[:ngm|suffix|naive] or "
-           "python:MODULE:FUNCTION")
+GRAMMAR = ("'' (the bundled default), a checkpoint directory (wayvla, or an openpi / LeRobot pi0.5 one, "
+           "DIR[#ASSET_ID]), random:<config>[:ngm|suffix|naive] or python:MODULE:FUNCTION")
 
 
 class PolicySpecError(ValueError):
@@ -29,8 +34,10 @@ class PolicySpecError(ValueError):
 
 @dataclass(frozen=True)
 class PolicySpec:
-    kind: str  # "path" | "random" | "python"
+    kind: str  # "path" | "pi05" | "random" | "python"
     path: Path | None = None
+    layout: str = ""  # pi05: "openpi" | "lerobot" (checkpoint.checkpoint_kind)
+    asset: str | None = None  # pi05 (openpi): the asset id of the statistics
     config: str = ""
     mode: str | None = None
     module: str = ""
@@ -73,9 +80,25 @@ def parse(spec: str) -> PolicySpec:
             raise PolicySpecError("no bundled default checkpoint is installed (wayvla_core/checkpoints/default); "
                                   "run `make policy`, or give a checkpoint directory or random:tiny")
         return PolicySpec("path", path=path)
-    if not Path(s).is_dir():
+    path, asset = s, None
+    if "#" in s and not Path(s).is_dir():
+        path, _, asset = s.rpartition("#")
+        if not asset:
+            raise PolicySpecError(f"policy {spec!r}: '#' must be followed by an asset id (DIR#ASSET_ID)")
+    if not Path(path).is_dir():
         raise PolicySpecError(f"policy {spec!r} is not a checkpoint directory; expected {GRAMMAR}")
-    return PolicySpec("path", path=Path(s))
+    from wayvla_core.checkpoint import WAYVLA, CheckpointError, checkpoint_kind
+
+    try:
+        kind = checkpoint_kind(path)
+    except (CheckpointError, OSError) as e:
+        raise PolicySpecError(f"policy {spec!r}: {e}") from None
+    if kind == WAYVLA:
+        if asset is not None:
+            raise PolicySpecError(f"policy {spec!r}: '#{asset}' names an openpi asset id; {path} is a wayvla "
+                                  "checkpoint")
+        return PolicySpec("path", path=Path(path))
+    return PolicySpec("pi05", path=Path(path), layout=kind, asset=asset)
 
 
 def load_model(spec: str, profile: str = "dual_arm", seed: int = 0):
@@ -91,15 +114,27 @@ def load_model(spec: str, profile: str = "dual_arm", seed: int = 0):
             return random_init(p.config, profile, conditioning=p.mode, seed=seed), {"random_init": True}
         except (KeyError, ValueError) as e:
             raise PolicySpecError(f"policy {spec!r}: {e}") from None
+    if p.kind == "pi05":
+        import sys
+
+        from wayvla_core.checkpoint import CheckpointError, load_pi05_checkpoint
+
+        try:
+            model = load_pi05_checkpoint(p.path, profile, asset_id=p.asset)
+        except (CheckpointError, OSError, RuntimeError, ValueError) as e:
+            raise PolicySpecError(f"policy {spec!r}: {e}") from None
+        for line in model.load_report:  # what was loaded, dropped and kept at init: the node's log shows it
+            print(f"wayvla: {line}", file=sys.stderr, flush=True)
+        return model, dict(model.checkpoint_metadata)
     model = load_checkpoint(p.path)
     return model, dict(getattr(model, "checkpoint_metadata", {}) or {})
 
 
-def load_policy(spec: str, decoder: str | None = None, seed: int = 0):
+def load_policy(spec: str, decoder: str | None = None, seed: int = 0, profile: str = "dual_arm"):
     """(Planner, Executor sharing its model, PolicyInfo): what evaluation and takeover demos run."""
     from wayvla_core.policy import Executor, Planner
 
-    model, meta = load_model(spec, seed=seed)
+    model, meta = load_model(spec, profile=profile, seed=seed)
     dec = decoder or meta.get("decoder") or "block_ar"
     planner = Planner(model, decoder=dec)
     executor = Executor.sharing(planner, seed=seed)

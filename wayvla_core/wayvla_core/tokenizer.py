@@ -8,6 +8,15 @@ Layout, with ``base = vocab_size - 338``:
     base + 336               <wp>
     base + 337               <dur>
 
+In PaliGemma's 257,152-id vocabulary (the ``pi05`` layout; 256,000 SentencePiece text pieces, then ``<loc0000>`` ..
+``<loc1023>`` at 256,000 .. 257,023 and ``<seg000>`` .. ``<seg127>`` at 257,024 .. 257,151) ``base`` is 256,814: the
+338 waypoint ids take over ``<loc0814>`` .. ``<loc1023>`` (value bins 0..209 = loc0814..loc1023) and ``<seg000>`` ..
+``<seg127>`` (value bins 210..299, gripper, duration codes, ``<wp>`` = 257,150 = ``<seg126>``, ``<dur>`` = 257,151 =
+``<seg127>``): detection / segmentation tokens that instruction text never produces (the instruction tokenizer
+refuses one spelled out literally), so instructions and plans never share an id, and the planner's tied LM head
+reuses those pretrained embedding rows. Our own configs (byte-level text, ``models/text.py``) have
+``vocab_size = 260 + 338``, the same tail.
+
 A block is ``<wp> q_1..q_n g_1..g_k <dur> d`` (``profile.block_len`` ids). Slot families per block position
 are ``'wp' | 'value' | 'gripper' | 'dur' | 'duration'``; ``slot_mask(position)`` gives the boolean vocabulary
 mask the planner applies to logits so that every decoded plan is syntactically valid.
@@ -28,6 +37,13 @@ N_DURATION_CODES = 34
 END_CODE = 0
 STATE_CODE = 33
 FAMILIES = ("wp", "value", "gripper", "dur", "duration")
+
+
+def reserved_ids(vocab_size: int) -> range:
+    """The 338 waypoint ids of a ``vocab_size``-id backbone: the tail, ``vocab_size - 338`` .. ``vocab_size - 1``."""
+    if vocab_size <= N_RESERVED:
+        raise ValueError(f"vocab_size must exceed the {N_RESERVED} reserved ids, got {vocab_size}")
+    return range(vocab_size - N_RESERVED, vocab_size)
 
 
 @dataclass
@@ -87,6 +103,27 @@ class NormStats:
 
     def to_dict(self) -> dict[str, list[float]]:
         return {"q01": self.q01.tolist(), "q99": self.q99.tolist()}
+
+    @classmethod
+    def for_profile(cls, q01, q99, profile: RobotProfile, source: str) -> NormStats:
+        """Quantile statistics read from a checkpoint (openpi's ``norm_stats.json``, LeRobot's normalizer state) for
+        a robot: one value per joint of the action vector, else a ValueError naming ``source``, both sizes and the
+        joints. The formula is openpi's quantile normalization, (x - q01) / (q99 - q01 + 1e-6) * 2 - 1."""
+        q01 = np.asarray(q01, dtype=np.float64).reshape(-1)
+        q99 = np.asarray(q99, dtype=np.float64).reshape(-1)
+        if q01.shape != q99.shape:
+            raise ValueError(f"{source}: q01 has {q01.shape[0]} values, q99 {q99.shape[0]}")
+        if q01.shape[0] != profile.action_dim:
+            raise ValueError(
+                f"{source}: the statistics have {q01.shape[0]} dims, robot profile {profile.name!r} has "
+                f"{profile.action_dim} joints ({profile.n_config} + {profile.n_gripper} grippers: "
+                f"{', '.join(profile.joint_names)}); these statistics are of another robot. Use the checkpoint's "
+                "statistics of this robot, or fine-tune on this robot's demonstrations (wayvla-train computes "
+                "them from the bags)")
+        try:
+            return cls(q01, q99)
+        except ValueError as e:
+            raise ValueError(f"{source}: {e}") from None
 
     @classmethod
     def from_dict(cls, d: dict) -> NormStats:

@@ -125,6 +125,23 @@ def get_config(name: str, profile: str = "dual_arm") -> WayvlaConfig:
     )
 
 
+def pi05_like(profile: str, vision: VisionConfig, backbone: GemmaConfig, expert: GemmaConfig,
+              cameras: tuple[str, ...] | None = None, conditioning: str = "ngm", max_text_len: int = 200
+              ) -> WayvlaConfig:
+    """The config of a pi0.5 checkpoint's own architecture (``weights.pi05_config`` reads it from the shapes).
+
+    Named ``pi05`` when the architecture is pi0.5's (PaliGemma 3B + Gemma-300M, the ``pi05`` config), else
+    ``pi05-reduced`` (e.g. the test fixtures: every non-width dimension of pi0.5 at a reduced width and depth).
+    Cameras: pi0.5 reads a base camera and two wrist cameras; the default is the robot profile's cameras, up to
+    three (``dual_arm``: external, left_wrist, right_wrist)."""
+    prof = get_profile(profile)
+    exact = (vision, backbone, expert) == (_VISION["pi05"], _BACKBONE["pi05"], _EXPERT["pi05"])
+    cams = tuple(cameras) if cameras else tuple(prof.camera_names[:3])
+    return WayvlaConfig(name="pi05" if exact else "pi05-reduced", profile=profile, vision=vision, backbone=backbone,
+                        expert=expert, image_size=vision.image_size, cameras=cams, max_text_len=max_text_len,
+                        conditioning=conditioning)
+
+
 def with_cameras(cfg: WayvlaConfig, cameras: tuple[str, ...]) -> WayvlaConfig:
     """The same config fed by other cameras (which cameras feed the model is configuration)."""
     return replace(cfg, cameras=tuple(cameras))
