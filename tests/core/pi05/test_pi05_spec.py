@@ -85,19 +85,21 @@ def test_a_loaded_pi05_model_saves_as_a_wayvla_checkpoint_and_reloads(openpi_dir
         parse(f"{out}#droid")
 
 
-def test_python_m_checkpoint_checks_a_directory_for_a_robot(openpi_dir: Path, lerobot_dir: Path):
+def test_python_m_checkpoint_checks_a_directory_for_a_robot(openpi_dir: Path, lerobot_dir: Path,
+                                                            capsys: pytest.CaptureFixture):
     """The first command of docs/real_robot.md: point at a checkpoint, see what would load (shapes only)."""
     import os
     import subprocess
     import sys
 
-    run = lambda *a: subprocess.run([sys.executable, "-m", "wayvla_core.checkpoint", *map(str, a)],  # noqa: E731
-                                    capture_output=True, text=True, env=dict(os.environ), timeout=240)
-    ok = run(openpi_dir, "--profile", "dual_arm")
+    from wayvla_core.checkpoint import main
+
+    ok = subprocess.run([sys.executable, "-m", "wayvla_core.checkpoint", str(openpi_dir), "--profile", "dual_arm"],
+                        capture_output=True, text=True, env=dict(os.environ), timeout=240)
     assert ok.returncode == 0, ok.stderr[-2000:]
     assert "planner: would copy 43 tensors" in ok.stdout and "exactly that padding" in ok.stdout
     assert f"ok: {openpi_dir} fits robot profile 'dual_arm'" in ok.stdout
-    bad = run(lerobot_dir, "--profile", "libero")
-    assert bad.returncode == 2 and "robot profile 'libero' has 7 joints" in bad.stderr
-    loaded = run(lerobot_dir, "--profile", "dual_arm", "--load")
-    assert loaded.returncode == 0 and "planner: copied 43 tensors" in loaded.stdout, loaded.stderr[-2000:]
+    assert main([str(lerobot_dir), "--profile", "libero"]) == 2
+    assert "robot profile 'libero' has 7 joints" in capsys.readouterr().err
+    assert main([str(lerobot_dir), "--profile", "dual_arm", "--load"]) == 0
+    assert "planner: copied 43 tensors" in capsys.readouterr().out

@@ -216,21 +216,23 @@ def test_load_openpi_expert_takes_tensors_of_the_padded_export(openpi_dir: Path)
 def test_full_pi05_shapes_map_onto_the_pi05_config_on_the_meta_device():
     """The real sizes, without allocating a weight: the shapes spell exactly the pi05 config, and every planner and
     expert parameter of a meta-device model finds its key (the action projections sliced 32 -> 16)."""
+    ref = get_config("pi05", "dual_arm")
+    model = None
     for layout in ("openpi", "lerobot"):
         idx = W.CheckpointIndex.from_shapes(fx.key_shapes(layout, fx.FULL))
         arch = W.pi05_arch(idx)
-        ref = get_config("pi05", "dual_arm")
         assert (arch.layout, arch.vision, arch.backbone, arch.expert) == (layout, ref.vision, ref.backbone, ref.expert)
         assert arch.action_dim == 32 and not arch.state_proj
         cfg = W.pi05_config(idx, "dual_arm")
         assert cfg.name == "pi05" and cfg.num_image_tokens == 3 * 256
-        with torch.device("meta"):
-            m = WayvlaModel(cfg, text_tokenizer=object())
-        assert m.planner.backbone.embed_tokens.weight.is_meta
-        pplan, prep = W.plan_planner_load(m.planner, idx)
-        eplan, erep = W.plan_expert_load(m.expert, idx, trained_action_dim=16)
-        assert {o for o, _, _ in pplan} == {n for n, _ in m.planner.named_parameters()} - {"first_query",
-                                                                                          "first_query_gate"}
+        if model is None:
+            with torch.device("meta"):
+                model = WayvlaModel(cfg, text_tokenizer=object())
+        assert model.planner.backbone.embed_tokens.weight.is_meta
+        pplan, prep = W.plan_planner_load(model.planner, idx)
+        eplan, erep = W.plan_expert_load(model.expert, idx, trained_action_dim=16)
+        assert {o for o, _, _ in pplan} == {n for n, _ in model.planner.named_parameters()} - {"first_query",
+                                                                                              "first_query_gate"}
         sliced = {o: sl for o, _, sl in eplan if sl is not None}
         assert set(sliced) == {"action_in.weight", "action_out.weight", "action_out.bias"}
         used = {t for _, t, _ in pplan} | {t for _, t, _ in eplan}
