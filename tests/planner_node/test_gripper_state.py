@@ -108,7 +108,7 @@ def test_while_the_arm_carries_the_pepper_the_policy_is_told_the_gripper_is_clos
     """In wayvla-eval the planner and the expert get the command in force: the oracle plan, executed, closes the
     left gripper on the pepper; it then measures open by the width threshold, and the policy is told closed."""
     from wayvla_core.policy import Planner, random_init
-    from wayvla_eval.evaluate import EpisodeRunner, RolloutConfig, interpolate_actions
+    from wayvla_sim.rollout import EpisodeRunner, RolloutConfig, interpolate_actions
 
     class RecordingExecutor(ScriptedExecutor):
         horizon = PROFILE.max_duration

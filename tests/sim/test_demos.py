@@ -155,7 +155,8 @@ def test_takeover_demo_records_the_expert_from_where_the_policy_left_the_arms(tm
     on: the bag starts there, not at the reset pose, the expert finishes the task from it, and episode.json says
     which policy ran and for how long."""
     from wayvla_core.data.episode import load_episode
-    from wayvla_eval.evaluate import EpisodeRunner, RolloutConfig, load_policy
+    from wayvla_core.policy_spec import load_policy
+    from wayvla_sim.rollout import EpisodeRunner, RolloutConfig
     from wayvla_sim.sim import DualArmSim
 
     planner, executor, _ = load_policy("random:tiny")
