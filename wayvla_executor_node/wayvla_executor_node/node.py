@@ -1,8 +1,13 @@
 """Executor node: the 30 Hz control loop that turns waypoint plans into joint commands.
 
 A thin ROS wrapper around `controller.Controller` (segment state machine, replanning, holds) and the
-policy's expert, which runs on a worker thread so the control timer never blocks. The timer has its
-own callback group under the multi-threaded executor; inputs arrive on another.
+policy's expert. The expert runs in a worker process (`wayvla_core.control.expert_worker`: its own interpreter,
+fed through pipes, loaded from the same `checkpoint` spec), so inference never holds the GIL this loop needs; a
+worker that stalls or dies is a hold with the reason in the log, then a restart. The control process asks for a
+higher priority than the worker where the OS allows it (`control_nice`, `control_rt_priority`; the worker
+lowers its own, `expert_nice`). With a policy object handed in (the co-located mode shares the planner's model
+and its prefix) or `expert_process:=false`, the expert runs on a worker thread of this process instead. The timer
+has its own callback group under the multi-threaded executor; inputs arrive on another.
 
 Outputs: `/wayvla/joint_command` (sensor_msgs/JointState, all 16 names, one per tick), optionally the
 same stream as trajectory_msgs/JointTrajectory (one point per tick) for a ros2_control joint trajectory
@@ -16,6 +21,7 @@ import sys
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -29,6 +35,7 @@ from std_srvs.srv import SetBool
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from wayvla_core.control.controller import REPLAN_MODES, Controller, ControllerConfig, ExpertJob, ExpertResult
+from wayvla_core.control.expert_worker import ExpertWorker, WorkerJob, WorkerSpec, raise_priority
 from wayvla_core.control.validation import PlanLimits
 from wayvla_core.profiles import get_profile
 from wayvla_core.types import Observation
@@ -69,6 +76,16 @@ PARAMS = policy_params("expert") + [
     Param("trajectory_include_grippers", False, "include the gripper joints in the JointTrajectory"),
     Param("denoise_steps", 0, "Euler steps of the expert's flow (latency against accuracy); 0 = the checkpoint's "
           "num_denoise_steps", min=0, max=1000),
+    Param("expert_process", True, "run the expert in a worker process (its own interpreter, so inference never "
+          "holds this loop's GIL); false = a thread of this process"),
+    Param("expert_timeout_s", 2.0, "an expert answer later than this is a stalled worker process: hold, kill and "
+          "restart it", min=0.05, max=600.0),
+    Param("expert_nice", 10, "niceness increment of the expert worker process (below the control loop)",
+          min=0, max=19),
+    Param("control_nice", -5, "niceness of the control loop where the OS allows it (< 0 needs CAP_SYS_NICE); "
+          "0 = leave it", min=-20, max=19),
+    Param("control_rt_priority", 0, "SCHED_FIFO priority of the control loop where the OS allows it; 0 = off",
+          min=0, max=99),
 ]
 
 
@@ -78,17 +95,29 @@ class ExecutorNode(Node):
         self.params = p = declare_params(self, PARAMS)
         self.profile = get_profile(p["profile"])
         limits = self.profile.limits()
-        self.expert = policy if policy is not None else load_interruptibly(lambda: make_policies(
-            p["checkpoint"], ("executor",), p["profile"], p["seed"], p["torch_threads"])["executor"], self.context)
-        p["cameras"] = resolve_cameras(self.expert, p["cameras"])
-        if p["denoise_steps"]:
-            if hasattr(self.expert, "steps"):
-                self.expert.steps = p["denoise_steps"]
-            else:
-                self.get_logger().warning(f"denoise_steps {p['denoise_steps']} ignored: the policy "
-                                          f"{type(self.expert).__name__} has no Euler steps to set")
         self.delay = LatencyInjection(p["expert_delay_ms"], p["expert_delay_jitter_ms"], p["expert_delay_mode"],
                                       p["seed"] + 1)
+        self.worker: ExpertWorker | None = None
+        if policy is None and p["expert_process"]:
+            # the expert in its own process; this one never imports torch
+            self.worker = ExpertWorker(
+                WorkerSpec(p["checkpoint"], p["profile"], p["seed"], p["torch_threads"], p["denoise_steps"],
+                           p["expert_nice"], self.delay if self.delay.active else None),
+                timeout_s=p["expert_timeout_s"], log=lambda line: self.get_logger().info(line))
+            info = load_interruptibly(lambda: self.worker.start(should_stop=lambda: not self.context.ok()),
+                                      self.context)
+            self.expert = SimpleNamespace(cameras=info["cameras"], steps=info.get("steps") or "n/a")
+        else:
+            self.expert = policy if policy is not None else load_interruptibly(lambda: make_policies(
+                p["checkpoint"], ("executor",), p["profile"], p["seed"], p["torch_threads"])["executor"],
+                self.context)
+            if p["denoise_steps"]:
+                if hasattr(self.expert, "steps"):
+                    self.expert.steps = p["denoise_steps"]
+                else:
+                    self.get_logger().warning(f"denoise_steps {p['denoise_steps']} ignored: the policy "
+                                              f"{type(self.expert).__name__} has no Euler steps to set")
+        p["cameras"] = resolve_cameras(self.expert, p["cameras"])
         self.dt = 1.0 / p["control_rate_hz"]
         cfg = ControllerConfig(dt=self.dt, replan_mode=p["replan_mode"], lookahead_ticks=p["lookahead_ticks"],
                                smoother_lead_ticks=p["smoother_lead_ticks"],
@@ -100,11 +129,16 @@ class ExecutorNode(Node):
         self.ctl = Controller(cfg, limits, plan_limits, self._submit_expert)
         self.prefix_for = None  # co-located mode: (request_id, state) -> the planner's prefix of that plan
         self._lock = threading.Lock()
-        # GIL hand-off: with the expert computing on its worker, the control thread gets the GIL within
-        # 1 ms instead of CPython's default 5 ms switch interval. (SCHED_FIFO for the control threads was
-        # tried and made jitter far worse: an RT thread waiting for the GIL held by the normal-priority worker.)
-        sys.setswitchinterval(0.001)
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="expert")
+        self._pool: ThreadPoolExecutor | None = None
+        if self.worker is None:
+            # GIL hand-off: with the expert computing on its worker thread, the control thread gets the GIL within
+            # 1 ms instead of CPython's default 5 ms switch interval. (SCHED_FIFO for the control threads was
+            # tried and made jitter far worse: an RT thread waiting for the GIL held by the normal-priority worker.)
+            sys.setswitchinterval(0.001)
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="expert")
+            self.priority = "unchanged (the expert shares this process)"
+        else:  # before the executor's threads exist: they inherit it
+            self.priority = raise_priority(p["control_nice"], p["control_rt_priority"])
         self._images: dict[str, Image] = {}
         self.instruction = ""
         self._last_reject_log = 0.0
@@ -130,7 +164,9 @@ class ExecutorNode(Node):
         self.get_logger().info(
             f"executor serving /wayvla/plan -> {p['command_topic']} at {p['control_rate_hz']:.0f} Hz "
             f"(replan_mode={p['replan_mode']}, lookahead_ticks={p['lookahead_ticks']}, "
-            f"denoise_steps={getattr(self.expert, 'steps', 'n/a')}"
+            f"denoise_steps={getattr(self.expert, 'steps', 'n/a')}, expert "
+            + (f"in worker process {self.worker.pid}, control priority {self.priority}" if self.worker else
+               "in this process")
             + (f", trajectory on {', '.join(t for t, _, _ in self.trajectory_pubs)}" if self.trajectory_pubs else "")
             + (f", expert delay {p['expert_delay_ms']:.0f} ms ({p['expert_delay_mode']})" if self.delay.active else "")
             + ")")
@@ -172,8 +208,21 @@ class ExecutorNode(Node):
 
     # ------------------------------------------------------------------ expert (worker thread)
     def _submit_expert(self, job: ExpertJob) -> Future:
-        images = dict(self._images)  # messages captured now; converted on the worker
-        return self._pool.submit(self._run_expert, job, images, self.instruction)
+        images = dict(self._images)  # messages captured now
+        if self.worker is None:  # converted on the worker thread
+            return self._pool.submit(self._run_expert, job, images, self.instruction)
+        try:  # the worker process gets plain arrays (a copy of each image, ~0.1 ms)
+            missing = [c for c in self.params["cameras"] if c not in images]
+            if missing:
+                raise RuntimeError(f"no image yet from cameras {missing}")
+            closed = None if job.command is None else \
+                self.profile.gripper_closed(job.command[self.profile.n_config:])
+            return self.worker.submit(WorkerJob({c: image_to_rgb(images[c]) for c in self.params["cameras"]},
+                                                self.instruction, job.state, job.waypoint, closed, time.time()))
+        except Exception as e:  # noqa: BLE001 - a bad image is an expert failure: the controller holds
+            fut: Future = Future()
+            fut.set_exception(e)
+            return fut
 
     def _run_expert(self, job: ExpertJob, images: dict[str, Image], instruction: str) -> ExpertResult:
         t0 = time.perf_counter()
@@ -257,7 +306,10 @@ class ExecutorNode(Node):
         return JointTrajectory(joint_names=[self.profile.joint_names[i] for i in idx], points=[point])
 
     def close(self) -> None:
-        self._pool.shutdown(wait=False, cancel_futures=True)
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+        if self.worker is not None:
+            self.worker.close()
 
 
 def main() -> None:
