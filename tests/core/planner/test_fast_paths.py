@@ -197,3 +197,50 @@ def test_bundled_checkpoint_plans_are_unchanged():
                         np.abs(a[[0, 7, 15]] - PINNED_ACTIONS).max()
     finally:
         sim.close()
+
+
+# --- bench/gpu.py: its logic on a CPU -------------------------------------------------------------------------
+def _gpu_bench():
+    import sys
+
+    bench = str(Path(__file__).resolve().parents[3] / "bench")
+    if bench not in sys.path:
+        sys.path.insert(0, bench)
+    import gpu
+
+    return gpu
+
+
+def test_gpu_bench_runs_its_calls_and_floors_on_a_cpu(capsys):
+    gpu = _gpu_bench()
+    out = gpu.main(["--device", "cpu", "--config", "tiny", "--dtype", "float32", "--profile", "libero",
+                    "--repeats", "1", "--warmup", "0", "--steps", "2"])
+    text = capsys.readouterr().out
+    assert "passes_block_ar: 8 passes" in text and "passes_token_ar: 57 passes" in text
+    for k in ("plan_block_ar", "plan_token_ar", "expert_segment", "expert_denoise"):
+        assert f"{k}_tiny_floor:" in text and f"{k}_tiny_over_floor:" in text
+        assert 0 < out[f"{k}_floor"] < out[k]
+    with pytest.raises(SystemExit, match="no CUDA device") if not torch.cuda.is_available() else _nothing():
+        gpu.main(["--config", "tiny", "--repeats", "1"])
+
+
+class _nothing:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+
+def test_gpu_bench_charges_each_pass_its_weights_pi05_on_the_meta_device():
+    gpu = _gpu_bench()
+    model = gpu.build("pi05", "libero", torch.device("meta"), torch.bfloat16)
+    b = gpu.pass_bytes(model)
+    layers = 1_981_884_416  # Gemma-2B without its embedding table (the final norm included)
+    heads = sum(len(getattr(model.planner, f"head_{f}")) for f in model.planner.readout) * 2048
+    assert b["pass_block_ar"] == 2 * (layers + heads)  # bf16: 2 bytes a weight
+    assert 2 * (layers + 0.40e9) < b["prefill"] < 2 * (layers + 0.43e9)  # + SigLIP So400m and the projector
+    assert 2 * 0.30e9 < b["expert_step"] < 2 * 0.45e9  # the Gemma-300M expert's layers
+    # the H100 figure of the issue: a Block-AR plan's floor is ~10-20 ms at 2-3.35 TB/s
+    plan = b["prefill"] + 7 * b["pass_block_ar"]
+    assert 9e-3 < plan / 3.35e12 < plan / 2.0e12 < 20e-3

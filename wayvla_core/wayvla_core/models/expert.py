@@ -217,20 +217,22 @@ class ActionExpert(nn.Module):
             raise ValueError(f"the number of denoising steps must be >= 1, got {steps}")
         if len(prefix_kv) != len(self.blocks):
             raise ValueError(f"prefix K/V has {len(prefix_kv)} layers; the expert has {len(self.blocks)}")
-        B = state.shape[0]
+        B, out_dtype = state.shape[0], state.dtype
         shape = (B, self.horizon, self.action_dim)
         x = torch.randn(shape, device=state.device, dtype=state.dtype) if noise is None else noise.to(state)
         if tuple(x.shape) != shape:
             raise ValueError(f"noise must have shape {shape}, got {tuple(x.shape)}")
+        wd = self.action_in.weight.dtype  # a bf16 / fp16 expert computes in its own dtype, answers in the inputs'
+        state, q, x = state.to(wd), q.to(wd), x.to(wd)
         ctok, r = self._routes(state, q, closed, duration)  # the goal routes do not depend on t
         layout = self.layout(prefix_pad, self.horizon)
         if fast:
-            return self._denoise_fast(prefix_kv, x, ctok, r, layout, steps)
+            return self._denoise_fast(prefix_kv, x, ctok, r, layout, steps).to(out_dtype)
         dt = 1.0 / steps
         for k in range(steps):
             t = torch.full((B,), 1.0 - k * dt, device=x.device, dtype=x.dtype)
             x = x - dt * self.velocity(prefix_kv, prefix_pad, x, t, ctok, r, layout)
-        return x
+        return x.to(out_dtype)
 
     def _denoise_fast(
         self, prefix_kv: KV, x: torch.Tensor, ctok: torch.Tensor, r: torch.Tensor | None,

@@ -191,7 +191,8 @@ class PlannerModel(nn.Module):
         B, n_cam = x.images.shape[:2]
         used = ~x.text_pad.all(0)
         text_ids, text_pad = x.text_ids[:, used], x.text_pad[:, used]
-        img = self.vision(x.images.flatten(0, 1)).reshape(B, -1, self.cfg.backbone.width)  # [B, n_cam*N, W]
+        images = x.images.flatten(0, 1).to(self.first_query.dtype)  # a bf16 / fp16 model's own dtype
+        img = self.vision(images).reshape(B, -1, self.cfg.backbone.width)  # [B, n_cam*N, W]
         img_pad = x.image_pad[:, :, None].expand(B, n_cam, self.cfg.vision.num_tokens).reshape(B, -1)
         emb = torch.cat([img, self.backbone.embed(text_ids), self.backbone.embed(x.state_ids)], dim=1)
         pad = torch.cat([img_pad, text_pad, torch.zeros_like(x.state_ids, dtype=torch.bool)], dim=1)
