@@ -51,21 +51,23 @@ def run(node, env, logs: Path, decoder: str, mode: str, latency: str, a: argpars
     plan_ms = [1000 * (seconds_from_stamp(p.decode_end) - seconds_from_stamp(p.decode_start)) + p.injected_delay_ms
                for p in lis.plans.values()]
     expert_ms = [m.expert_latency_ms for _, m in states if m.phase == "moving" and m.segment_tick == 1]
-    seg = []
-    for i in range(1, len(states)):  # commanded motion per segment, ticks
-        if states[i][1].phase == "moving" and states[i][1].segment_tick == 1 and i > 1:
-            seg.append(states[i - 1][1].segment_tick)
     holds = states[-1][1].holds - states[0][1].holds if states else 0
-    waits = sum(1 for i in range(1, len(states)) if states[i][1].phase == "waiting_expert"
-                and states[i - 1][1].phase == "moving")  # segment boundaries where the arms waited for the expert
+    seg_len: dict[tuple[int, int], int] = {}  # (plan, waypoint) -> ticks commanded
+    for _, m in states:
+        if m.phase == "moving":
+            key = (m.request_id, m.waypoint_index)
+            seg_len[key] = max(seg_len.get(key, 0), m.segment_tick)
+    seg = list(seg_len.values())
+    starts = [i for i in range(1, len(states)) if states[i][1].phase == "moving" and states[i][1].segment_tick == 1]
+    waits = sum(1 for i in starts if states[i - 1][1].phase != "moving")  # the arms stood before this segment
     out = {"duty": 100 * duty, "round_trip_ms": 1000 * float(np.median(trips)) if trips else float("nan"),
            "plan_ms": float(np.median(plan_ms)) if plan_ms else float("nan"),
            "expert_ms": float(np.median(expert_ms)) if expert_ms else float("nan"),
            "segment_ms": 1000 / 30 * float(np.median(seg)) if seg else float("nan"),
-           "expert_waits": waits, "segments": len(seg), "requests": len(lis.requests), "holds": holds}
+           "expert_waits": waits, "segments": len(starts), "requests": len(lis.requests), "holds": holds}
     print(f"{tag}: duty {out['duty']:.1f} %, round trip {out['round_trip_ms']:.0f} ms, plan {out['plan_ms']:.0f} ms, "
           f"expert {out['expert_ms']:.0f} ms against {out['segment_ms']:.0f} ms segments (the arms waited for it "
-          f"at {waits} of {len(seg)} boundaries), {out['requests']} requests, {holds} holds", flush=True)
+          f"before {waits} of {len(starts)} segments), {out['requests']} requests, {holds} holds", flush=True)
     return out
 
 
@@ -99,7 +101,7 @@ def main() -> None:
         print(f"round_trip_{tag}: {r['round_trip_ms']:.0f} ms "
               f"(plan {r['plan_ms']:.0f} ms, expert {r['expert_ms']:.0f} ms)")
     for tag, r in results.items():
-        print(f"expert_waits_{tag}: {r['expert_waits']} of {r['segments']} segment boundaries "
+        print(f"expert_waits_{tag}: {r['expert_waits']} of {r['segments']} segments started after the arms stood "
               f"(expert {r['expert_ms']:.0f} ms, segments {r['segment_ms']:.0f} ms)")
     for tag, r in results.items():
         print(f"duty_{tag}: {r['duty']:.1f} %")

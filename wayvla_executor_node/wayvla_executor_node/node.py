@@ -80,8 +80,8 @@ PARAMS = policy_params("expert") + [
           "holds this loop's GIL); false = a thread of this process"),
     Param("expert_timeout_s", 2.0, "an expert answer later than this is a stalled worker process: hold, kill and "
           "restart it", min=0.05, max=600.0),
-    Param("expert_nice", 10, "niceness increment of the expert worker process (below the control loop)",
-          min=0, max=19),
+    Param("expert_nice", -1, "niceness of the expert worker process; -1 = auto: 0 when the control loop got a "
+          "higher priority (control_nice / control_rt_priority), else 5 (below it either way)", min=-1, max=19),
     Param("control_nice", -5, "niceness of the control loop where the OS allows it (< 0 needs CAP_SYS_NICE); "
           "0 = leave it", min=-20, max=19),
     Param("control_rt_priority", 0, "SCHED_FIFO priority of the control loop where the OS allows it; 0 = off",
@@ -98,11 +98,17 @@ class ExecutorNode(Node):
         self.delay = LatencyInjection(p["expert_delay_ms"], p["expert_delay_jitter_ms"], p["expert_delay_mode"],
                                       p["seed"] + 1)
         self.worker: ExpertWorker | None = None
+        self.priority = "unchanged (the expert shares this process)"
         if policy is None and p["expert_process"]:
-            # the expert in its own process; this one never imports torch
+            # the expert in its own process; this one never imports torch. The priority first (this thread's, so
+            # the executor's threads started later inherit it), then the worker a step below: a worker far below
+            # every other job would starve on a loaded machine
+            self.priority = raise_priority(p["control_nice"], p["control_rt_priority"])
+            raised = "refused" not in self.priority and "unchanged" not in self.priority
+            nice = p["expert_nice"] if p["expert_nice"] >= 0 else (0 if raised else 5)
             self.worker = ExpertWorker(
                 WorkerSpec(p["checkpoint"], p["profile"], p["seed"], p["torch_threads"], p["denoise_steps"],
-                           p["expert_nice"], self.delay if self.delay.active else None),
+                           nice, self.delay if self.delay.active else None),
                 timeout_s=p["expert_timeout_s"], log=lambda line: self.get_logger().info(line))
             info = load_interruptibly(lambda: self.worker.start(should_stop=lambda: not self.context.ok()),
                                       self.context)
@@ -136,9 +142,6 @@ class ExecutorNode(Node):
             # tried and made jitter far worse: an RT thread waiting for the GIL held by the normal-priority worker.)
             sys.setswitchinterval(0.001)
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="expert")
-            self.priority = "unchanged (the expert shares this process)"
-        else:  # before the executor's threads exist: they inherit it
-            self.priority = raise_priority(p["control_nice"], p["control_rt_priority"])
         self._images: dict[str, Image] = {}
         self.instruction = ""
         self._last_reject_log = 0.0

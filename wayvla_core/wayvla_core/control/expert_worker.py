@@ -9,15 +9,18 @@ control process's threads or DDS state) that loads the policy from the same spec
 
 Faults are the monitor's, and each ends the waiting future with an ``ExpertWorkerError`` naming it, so the
 controller holds (``expert_error``, the message in its log) and asks for a new plan while the worker restarts:
-- stalled: no answer ``timeout_s`` after a job reached the worker (SIGSTOP, a starved or hung process): killed;
+- stalled: no answer ``timeout_s`` after a job reached the worker while it made no progress (stopped by SIGSTOP,
+  or blocked: no CPU time in the last ``timeout_s``, read from /proc), or no answer after ``hung_s`` at all (a
+  busy loop): killed. A worker that is only slow (a loaded machine: it computes, but gets little CPU) is waited
+  for until ``hung_s``: killing it would cost a model load on the same starved cores;
 - died: the process is gone (SIGKILL, a crash, an out-of-memory kill), its exit code in the message;
 - failed: the policy raised; the worker goes on (no restart).
 NaN actions come back as they are: the controller refuses them (``nan_action``). Restarts back off (1 s doubling to
 10 s) while a worker keeps dying before it is ready; jobs submitted meanwhile wait for the new one.
 
-Scheduling: the worker lowers its own priority (``os.nice(spec.nice)``, allowed to anyone) before it starts any
-thread; ``raise_priority`` gives the control process a higher one where the OS allows it (a negative nice, or
-SCHED_FIFO, needs CAP_SYS_NICE).
+Scheduling: the worker sets its niceness to ``spec.nice`` (lowering a priority is allowed to anyone; it never
+raises the one it inherits) before it starts any thread; ``raise_priority`` gives the control process a higher one
+where the OS allows it (a negative nice, or SCHED_FIFO, needs CAP_SYS_NICE).
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -55,7 +59,7 @@ class WorkerSpec:
     seed: int = 0
     torch_threads: int = 1
     steps: int = 0  # Euler steps; 0 = the checkpoint's
-    nice: int = 10  # the worker's niceness increment: below the control loop
+    nice: int = 10  # the worker's niceness (absolute; never above the priority it inherits): below the control loop
     delay: Any = None  # an object with sleep_after(work_s) -> ms (wayvla_ros.latency.LatencyInjection), or None
     warmup: bool = True  # one expert call on a blank observation before saying ready
 
@@ -113,8 +117,8 @@ def _blank(policy: Any, profile: Any) -> tuple[Observation, Waypoint] | None:
 
 def _worker_main(conn: Any, spec: WorkerSpec) -> None:
     _die_with_parent()
-    with contextlib.suppress(OSError):
-        os.nice(spec.nice)  # before any thread exists: torch's threads inherit it
+    with contextlib.suppress(OSError):  # before any thread exists: torch's threads inherit it
+        os.setpriority(os.PRIO_PROCESS, 0, max(spec.nice, os.getpriority(os.PRIO_PROCESS, 0)))
     try:
         from wayvla_core.policy_spec import load_policies
         from wayvla_core.profiles import get_profile
@@ -166,10 +170,12 @@ class ExpertWorker:
     stall, death, restart)."""
 
     def __init__(self, spec: WorkerSpec, timeout_s: float = 2.0, start_timeout_s: float = 180.0,
-                 log: Callable[[str], None] = print, poll_s: float = 0.01) -> None:
+                 log: Callable[[str], None] = print, poll_s: float = 0.01, hung_s: float | None = None) -> None:
         if timeout_s <= 0 or start_timeout_s <= 0:
             raise ValueError(f"timeout_s ({timeout_s}) and start_timeout_s ({start_timeout_s}) must be > 0")
         self.spec, self.timeout_s, self.start_timeout_s = spec, timeout_s, start_timeout_s
+        self.hung_s = max(10.0 * timeout_s, 10.0) if hung_s is None else hung_s
+        self._progress: tuple[float, int] | None = None  # (time, the worker's CPU ticks) of the last progress check
         self.log, self.poll_s = log, poll_s
         self.stats = WorkerStats()
         self.info: dict[str, Any] = {}
@@ -353,10 +359,12 @@ class ExpertWorker:
         else:
             with self._lock:
                 late = [p for p in self._pending.values() if p.gen == gen and now - p.sent_s > self.timeout_s]
-            if late:
+            wait = now - min(p.sent_s for p in late) if late else 0.0
+            stuck = self._stuck(proc.pid, now) if late else None
+            if late and (stuck is not None or wait > self.hung_s):
                 self.stats.stalls += 1
-                why = (f"the expert worker pid {proc.pid} stalled: no answer {now - late[0].sent_s:.1f} s after a "
-                       f"job (limit {self.timeout_s:.1f} s)")
+                why = (f"the expert worker pid {proc.pid} stalled: no answer {wait:.1f} s after a job "
+                       + (f"({stuck}; limit {self.timeout_s:.1f} s)" if stuck else f"(limit {self.hung_s:.0f} s)"))
         if why is None:
             return
         if proc.is_alive():
@@ -377,6 +385,22 @@ class ExpertWorker:
         for _, p in stale:  # the job it held is lost: the controller holds and replans
             if not p.future.done():
                 p.future.set_exception(ExpertWorkerError(f"{why}; it is being restarted"))
+
+    def _stuck(self, pid: int, now: float) -> str | None:
+        """Why the worker makes no progress (stopped, or no CPU time for ``timeout_s``), or None if it computes.
+        Without /proc (not Linux) a late answer is a stall."""
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            return "no /proc to tell slow from stuck"
+        state, cpu = fields[0], int(fields[11]) + int(fields[12])  # utime + stime, clock ticks
+        if state in ("T", "t"):
+            return "stopped"
+        mark = self._progress
+        if mark is None or mark[1] != cpu:
+            self._progress = (now, cpu)  # it used CPU since the last look: computing, if slowly
+            return None
+        return f"no CPU time for {now - mark[0]:.1f} s" if now - mark[0] > self.timeout_s else None
 
     def _fail_all(self, err: Exception) -> None:
         with self._lock:
