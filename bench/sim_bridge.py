@@ -74,7 +74,9 @@ def bench_node(seconds: float, image_size: int) -> None:
     from wayvla_ros.qos import SENSOR
 
     with domain_coordinator.domain_id() as domain:
-        env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+        env = dict(os.environ, ROS_DOMAIN_ID=str(domain),
+                   # env.sh's discovery range (the DDS profile decides it), localhost-only otherwise
+                   ROS_AUTOMATIC_DISCOVERY_RANGE=os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST"))
         (ROOT / "log").mkdir(exist_ok=True)
         log = open(ROOT / "log" / "bench_sim_bridge_node.log", "wb")
         proc = subprocess.Popen([str(ROOT / "bringup_scripts" / "ros2_run.sh"), "wayvla_sim_bridge", "sim_bridge",

@@ -34,11 +34,21 @@ echo "demo: task $task seed $seed, replan_mode $mode, policy $policy, run in ${r
 "$root/bringup_scripts/sim_stack.sh" --task "$task" --seed "$seed" --mode "$mode" --record "$run_dir/bag" --logs "$run_dir" \
   "${extra[@]}" > "$run_dir/sim_stack.log" 2>&1 &
 stack=$!
-stop_stack() { kill -TERM "$stack" 2>/dev/null || true; wait "$stack" 2>/dev/null || true; }
+# Stop the stack and wait until sim_stack.sh has returned (every process exited, the bag closed), whichever signal
+# came and however often: a signal while waiting only says so, and the wait goes on.
+stop_stack() {
+  set +e
+  trap 'echo "demo: still stopping the stack (waiting for the bag to close)" >&2' INT TERM
+  kill -TERM "$stack" 2>/dev/null
+  while kill -0 "$stack" 2>/dev/null; do wait "$stack"; done
+  set -e
+}
 trap stop_stack EXIT
+trap 'exit 130' INT TERM
 python "$root/bringup_scripts/run_episode.py" --timeout "$timeout" --result "$run_dir/episode.json"
-stop_stack
 trap - EXIT
+stop_stack
+trap - INT TERM
 
 bag=$(ls -d "$run_dir"/bag/*/ 2>/dev/null | head -1)
 [ -n "$bag" ] || { echo "demo: no bag was recorded; see $run_dir/record.log" >&2; exit 1; }

@@ -1,7 +1,7 @@
 # Source this file (bash or zsh): the wayvla workspace environment.
 #   . bringup_scripts/env.sh
-# Activates .venv (the ROS 2 Jazzy prefix), overlays install/, keeps DDS discovery
-# on this host and picks a ROS_DOMAIN_ID for this run unless one is set.
+# Activates .venv (the ROS 2 Jazzy prefix), overlays install/, loads the stack's DDS profile (UDP on
+# this host only) and picks a ROS_DOMAIN_ID for this run unless one is set.
 _wayvla_root="$(cd "$(dirname "${BASH_SOURCE[0]:-$0}")/.." && pwd)"
 if [ ! -x "$_wayvla_root/.venv/bin/python" ] || [ ! -f "$_wayvla_root/install/local_setup.sh" ]; then
   echo "wayvla env.sh: the workspace is not set up; run 'make setup' first" >&2
@@ -23,7 +23,15 @@ for _wayvla_pkg in wayvla_telemetry; do
 done
 unset _wayvla_pkg
 export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
-export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+# The DDS transport, chosen on purpose: bringup_scripts/fastdds_profile.xml (UDPv4 on the loopback interface only,
+# no shared memory, no data sharing, discovery on this host), so a stopped or stalled peer never blocks a
+# publisher (tests/bringup/test_peer_stall.py). rmw_fastrtps adds shared memory to every participant whatever the
+# profile says under ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST; SYSTEM_DEFAULT leaves the profile as it is, and the
+# profile keeps discovery on localhost itself.
+export FASTRTPS_DEFAULT_PROFILES_FILE="$_wayvla_root/bringup_scripts/fastdds_profile.xml"
+export FASTDDS_DEFAULT_PROFILES_FILE="$FASTRTPS_DEFAULT_PROFILES_FILE"
+export ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT
+unset FASTDDS_BUILTIN_TRANSPORTS
 # A per-run domain so concurrent runs on one machine do not see each other.
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( ( $$ % 90 ) + 10 ))}"
 export MUJOCO_GL="${MUJOCO_GL:-egl}"

@@ -8,7 +8,9 @@
 #
 # --duration stops the stack after that many seconds (default: run until Ctrl-C / SIGTERM).
 # --record DIR records every topic with bringup_scripts/record.sh (telemetry) into DIR.
-# Every process gets SIGINT on exit and is waited for; logs go to --logs (default runs/stack_<time>/).
+# On exit (Ctrl-C, SIGTERM, to the script or its process group, once or twice) every process gets SIGINT and
+# is waited for, the recorder last: the script returns once the bag is closed. Logs go to --logs (default
+# runs/stack_<time>/).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 . "$root/bringup_scripts/env.sh"
@@ -38,18 +40,62 @@ logs="${logs:-$root/runs/stack_$(date +%Y%m%d_%H%M%S)}"
 mkdir -p "$logs"
 echo "sim_stack: ROS_DOMAIN_ID=$ROS_DOMAIN_ID, task $task seed $seed, $([ $colocated = 1 ] && echo co-located || echo separate) planner/executor, logs in $logs"
 
-pids=()
+pids=() names=()
+recorder=""
 sleeper=""
 stopping=0
+# wait_for PID NAME SECONDS: wait for it to exit (SIGKILL after SECONDS, said aloud)
+wait_for() {
+  local waited=0
+  while kill -0 "$1" 2>/dev/null; do
+    if [ "$waited" -ge $(( $3 * 10 )) ]; then
+      echo "sim_stack: $2 (pid $1) did not stop within $3 s; killing it" >&2
+      kill -KILL "$1" 2>/dev/null
+      break
+    fi
+    sleep 0.1
+    waited=$(( waited + 1 ))
+  done
+  wait "$1" 2>/dev/null
+}
+# descendants PID...: every process below them (a node's helper processes, e.g. the executor's expert worker)
+descendants() {
+  local p kids
+  for p in "$@"; do
+    kids=$(ps -o pid= --ppid "$p" 2>/dev/null | tr -d ' ' | tr '\n' ' ')
+    [ -n "${kids// /}" ] && { echo "$kids"; descendants $kids; }
+  done
+}
+# Returns only once every process it started has exited and the bag is closed, whichever signal came (to this
+# script or to its whole process group, as Ctrl-C in a terminal or `timeout` sends) and however often: the nodes
+# are stopped first (the executor first: the sim holds its last command), then the recorder, so the bag holds
+# everything they said and is closed before the script exits. A signal during the stop only says so.
 cleanup() {
+  set +e
+  trap 'echo "sim_stack: still stopping (waiting for every process and the bag to close)" >&2' INT TERM
   [ $stopping = 1 ] && return
   stopping=1
-  [ -n "${sleeper:-}" ] && kill "$sleeper" 2>/dev/null
-  for ((i=${#pids[@]}-1; i>=0; i--)); do kill -INT "${pids[$i]}" 2>/dev/null || true; done
-  for pid in "${pids[@]}"; do
-    for _ in $(seq 50); do kill -0 "$pid" 2>/dev/null || break; sleep 0.1; done
-    kill -KILL "$pid" 2>/dev/null || true
-    wait "$pid" 2>/dev/null || true
+  [ -n "$sleeper" ] && kill "$sleeper" 2>/dev/null
+  local i p tree left waited=0
+  tree=$(descendants "${pids[@]}" $recorder)
+  for ((i=${#pids[@]}-1; i>=0; i--)); do kill -INT "${pids[$i]}" 2>/dev/null; done
+  for ((i=${#pids[@]}-1; i>=0; i--)); do wait_for "${pids[$i]}" "${names[$i]}" 10; done
+  # the recorder drains its queue and closes the bag: that can take a while for a long run on a loaded machine
+  if [ -n "$recorder" ]; then
+    kill -INT "$recorder" 2>/dev/null
+    wait_for "$recorder" recorder 120
+  fi
+  while :; do  # and the processes the nodes started (each node stops its own; this waits for them)
+    left=""
+    for p in $tree; do kill -0 "$p" 2>/dev/null && left="$left $p"; done
+    [ -z "$left" ] && break
+    if [ "$waited" -ge 100 ]; then
+      echo "sim_stack: processes of the nodes still running after 10 s:$left; killing them" >&2
+      kill -KILL $left 2>/dev/null
+      break
+    fi
+    sleep 0.1
+    waited=$(( waited + 1 ))
   done
   echo "sim_stack: stopped"
 }
@@ -58,13 +104,13 @@ trap 'exit 0' INT TERM
 start() {  # start NAME PACKAGE EXECUTABLE ARGS...
   local name="$1"; shift
   "$root/bringup_scripts/ros2_run.sh" "$@" > "$logs/$name.log" 2>&1 &
-  pids+=($!)
+  pids+=($!) names+=("$name")
 }
 start sim_bridge wayvla_sim_bridge sim_bridge --ros-args "${sim_args[@]}"
 if [ -n "$record" ]; then
   if [ -x "$root/bringup_scripts/record.sh" ]; then
     "$root/bringup_scripts/record.sh" "$record" > "$logs/record.log" 2>&1 &
-    pids+=($!)
+    recorder=$!
   else
     echo "sim_stack: --record needs bringup_scripts/record.sh (telemetry); not recording" >&2
   fi
@@ -81,7 +127,7 @@ if [ -n "$duration" ]; then
   sleep "$duration" & sleeper=$!; wait $sleeper || true
 else
   while :; do
-    for pid in "${pids[@]}"; do
+    for pid in "${pids[@]}" $recorder; do
       kill -0 "$pid" 2>/dev/null || { echo "sim_stack: a process exited (pid $pid); stopping; see $logs" >&2; exit 1; }
     done
     sleep 1 & sleeper=$!; wait $sleeper || true

@@ -1,7 +1,10 @@
 """Test process: a recorder whose executor never runs (as on a machine with no CPU to spare) is stopped
 while its subscription's queue holds every message; prints {"published": N, "received": M, "log": ...}.
 
-    python starved_recorder.py OUTPUT_BAG N
+    python starved_recorder.py OUTPUT_BAG N [signal|twice|none]
+
+signal (default): one stop signal, then close() once the drain has shut the context down; twice: a second
+signal at once (it cuts the drain short); none: close() with no signal at all (the executor ended otherwise).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from wayvla_telemetry.recorder import RecorderNode
 
 def main() -> None:
     out, n = sys.argv[1], int(sys.argv[2])
+    how = sys.argv[3] if len(sys.argv) > 3 else "signal"
     rclpy.init(args=["starved_recorder", "--ros-args", "-p", f"output:={out}", "-p", "topics:=['/starved']"])
     talker = rclpy.create_node("starved_talker")
     pub = talker.create_publisher(JointState, "/starved", RELIABLE)
@@ -37,11 +41,14 @@ def main() -> None:
     for i in range(n):
         pub.publish(JointState(name=["j"], position=[float(i)]))
     time.sleep(0.5)  # delivered into the subscription's queue; no executor takes them
-    recorder._on_signal(signal.SIGINT)
-    deadline = time.monotonic() + 10
-    while rclpy.ok() and time.monotonic() < deadline:
-        time.sleep(0.01)
-    stopped = not rclpy.ok()
+    if how != "none":
+        recorder._on_signal(signal.SIGINT)
+        if how == "twice":
+            recorder._on_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 10
+        while rclpy.ok() and time.monotonic() < deadline:
+            time.sleep(0.01)
+    stopped = not rclpy.ok() or how == "none"
     recorder.close()
     print(json.dumps({"published": n, "received": recorder.received.get("/starved", 0), "stopped": stopped}))
 

@@ -1,10 +1,11 @@
 """Test publisher process: joint states (30 Hz, sensor QoS), images (10 Hz, sensor QoS), plan requests,
 plans and executor states (reliable), each message carrying its sequence number.
 
-    python telemetry_publisher.py --seconds S --wait-subscribers N --count-file OUT.json
+    python telemetry_publisher.py --seconds S --wait-subscribers N --count-file OUT.json [--times-file T.json]
 
 It waits until every publisher has N matched subscriptions, publishes for S seconds on one timer
-per stream, then writes {topic: published count} to the count file.
+per stream, then writes {topic: published count} to the count file (and {topic: [wall-clock time of each
+publish, s]} to the times file).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ def main() -> None:
                     help="matched subscriptions to wait for on the two sensor topics (default: --wait-subscribers)")
     ap.add_argument("--count-file", required=True)
     ap.add_argument("--image-size", type=int, default=224)
+    ap.add_argument("--times-file", help="write each message's publish time (time.time(), s) per topic here")
     a = ap.parse_args()
     rclpy.init()
     signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
@@ -60,10 +62,12 @@ def main() -> None:
         ex.spin_once(timeout_sec=0.05)
     time.sleep(0.5)  # let the subscriptions finish matching on the subscriber side too
     counts = dict.fromkeys(streams, 0)
+    times: dict[str, list[float]] = {t: [] for t in streams}
 
     def tick(topic: str) -> None:
         pub, _, make = streams[topic]
         pub.publish(make(counts[topic]))
+        times[topic].append(time.time())
         counts[topic] += 1
 
     timers = [node.create_timer(period, lambda t=topic: tick(t)) for topic, (_, period, _) in streams.items()]
@@ -77,6 +81,9 @@ def main() -> None:
         t.cancel()
     with open(a.count_file, "w") as fh:
         json.dump(counts, fh)
+    if a.times_file:
+        with open(a.times_file, "w") as fh:
+            json.dump(times, fh)
     print("published", counts, flush=True)
     time.sleep(1.0)  # reliable messages still in flight are delivered before the writers go away
     node.destroy_node()

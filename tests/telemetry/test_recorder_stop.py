@@ -18,10 +18,13 @@ HERE = Path(__file__).resolve().parent
 
 
 @pytest.mark.integration
-def test_messages_still_queued_at_the_stop_signal_are_written(tmp_path: Path) -> None:
+# signal: the drain takes them; twice: a second signal cuts the drain short, close() still takes them; none: a
+# close without any signal (the executor ended otherwise) takes them too
+@pytest.mark.parametrize("how", ["signal", "twice", "none"])
+def test_messages_still_queued_at_the_stop_signal_are_written(tmp_path: Path, how: str) -> None:
     bag = tmp_path / "bag"
     with ros_test_node() as (_, env):
-        run = subprocess.run([sys.executable, str(HERE / "starved_recorder.py"), str(bag), "40"], env=env,
+        run = subprocess.run([sys.executable, str(HERE / "starved_recorder.py"), str(bag), "40", how], env=env,
                              capture_output=True, text=True, timeout=90)
     assert run.returncode == 0, run.stdout + run.stderr
     result = json.loads(run.stdout.strip().splitlines()[-1])

@@ -34,7 +34,9 @@ def ros_test_node(name: str = "wayvla_test") -> Iterator[tuple[Node, dict[str, s
         context = Context()
         rclpy.init(context=context, domain_id=domain)
         node = rclpy.create_node(name, context=context)
-        env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+        env = dict(os.environ, ROS_DOMAIN_ID=str(domain),
+                   # env.sh's discovery range (the DDS profile decides it), localhost-only otherwise
+                   ROS_AUTOMATIC_DISCOVERY_RANGE=os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST"))
         try:
             yield node, env
         finally:

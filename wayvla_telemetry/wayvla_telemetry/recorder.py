@@ -10,6 +10,14 @@ reader decodes the bag; a topic whose definition cannot be found is still record
 in the log and in the bag's `custom_data`. Callbacks only enqueue; a writer thread owns the bag, so
 a slow disk delays writing, not receiving. On SIGINT/SIGTERM every message received before the
 signal is still written, including those waiting in the subscriptions' queues, and the bag is closed.
+
+What it can lose, and when (bench/recorder.py; docs/reliability.md): nothing that reached its DDS reader, since
+the writer thread's queue is unbounded (a disk slower than the stream costs memory, not messages). Before that, a
+message is lost only if the recorder's executor falls more than `queue_depth` messages behind on a topic (KEEP_LAST
+history: 2 s of 500 Hz joint states at the default 1,000), or if the process is kept off the CPU longer than its
+UDP socket buffers last (bringup_scripts/fastdds_profile.xml: ~0.5 s of 500 Hz joints + three 30 Hz 224x224
+streams); best-effort topics (sensors) are then gone, reliable ones are resent while the writer's history holds
+them.
 """
 
 from __future__ import annotations
@@ -113,6 +121,7 @@ class RecorderNode(Node):
         self._inflight = 0  # message callbacks running now (close() waits for them)
         self._inflight_lock = threading.Lock()
         self.swept = 0  # messages taken by the final sweep after the stop signal
+        self._sweep_lock = threading.Lock()  # the drain thread's sweep and close()'s keep each topic in order
         # A stop signal records what reached the subscriptions before it, then shuts down (see _on_signal).
         signal.signal(signal.SIGINT, self._on_signal)
         signal.signal(signal.SIGTERM, self._on_signal)
@@ -126,7 +135,8 @@ class RecorderNode(Node):
         """Keep taking messages received before the signal until every topic has delivered one received
         after it or been quiet for 0.3 s (at most 5 s); then take whatever the subscriptions' queues still
         hold (an executor starved of CPU may not have got to it) and shut down. A second signal shuts
-        down at once."""
+        down at once, without the quiet wait; close() still takes what the queues hold from before the first
+        signal and closes the bag."""
         if self._stop_ns is not None:
             rclpy.try_shutdown()
             return
@@ -169,11 +179,12 @@ class RecorderNode(Node):
     def _sweep(self) -> None:
         """Take every message still queued on the subscriptions up to the first one received after the
         stop signal: the quiet rule above only says the executor stopped delivering, not that it caught up."""
-        for topic in list(self.subs):
-            while (taken := self._take(topic)) is not None:
-                if not self._accept(topic, *taken):
-                    break
-                self.swept += 1
+        with self._sweep_lock:
+            for topic in list(self.subs):
+                while (taken := self._take(topic)) is not None:
+                    if not self._accept(topic, *taken):
+                        break
+                    self.swept += 1
 
     # discovery ----------------------------------------------------------------------------------------
     def _selected(self, topic: str) -> bool:
@@ -281,6 +292,11 @@ class RecorderNode(Node):
         deadline = time.monotonic() + 2.0  # a callback still running may hold a message it took
         while self._inflight and time.monotonic() < deadline:
             time.sleep(0.005)
+        # Whatever path led here (the drain after a signal, a second signal that cut the drain short, a stop
+        # without a signal): what the subscriptions still hold from before the stop goes into the bag too.
+        if self._stop_ns is None:
+            self._stop_ns = time.time_ns()
+        self._sweep()
         for sub in list(self.subs.values()):  # nothing new enters the queue from here on
             self.destroy_subscription(sub)
         self.queue.put(_STOP)
