@@ -204,13 +204,15 @@ def test_tuning_seeds_and_inference_settings_are_the_ones_asked_for(capsys):
         RolloutConfig(expert_samples=0)
 
 
-def test_bad_arguments_are_explained():
+def test_bad_arguments_are_explained(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit, match="unknown task"):
         main(["--checkpoint", "random:tiny", "--task", "nope", "--seeds", "1"])
     with pytest.raises(SystemExit, match="--seeds must be"):
         main(["--checkpoint", "random:tiny", "--task", TASK, "--seeds", "51"])
-    with pytest.raises(SystemExit, match="not a checkpoint directory"):
+    with pytest.raises(SystemExit) as e:
         main(["--checkpoint", "/nonexistent", "--task", TASK, "--seeds", "1"])
+    assert e.value.code == 2 and "--checkpoint: policy '/nonexistent' is not a checkpoint directory" in \
+        capsys.readouterr().err
 
 
 def test_sub_goals_that_differ_by_seed_are_counted_over_the_episodes_that_have_them(capsys):
