@@ -14,7 +14,7 @@ from wayvla_core.metrics import FrozenSegment
 from wayvla_eval.evaluate import load_policy
 from wayvla_eval.faithfulness import held_out_keys, main, make_act
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "core" / "plans"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "core" / "plans"))
 from plans_synthetic import write_episode_bag  # noqa: E402
 
 torch.set_num_threads(1)
