@@ -90,7 +90,7 @@ def check_command(line: str) -> list[str]:
         if not script.exists():
             errors.append(f"script {script.relative_to(ROOT)}")
         elif script.is_file():  # a bringup script passes flags on to the scripts it runs
-            src = script.read_text() if head == "python" else \
+            src = script.read_text() if script.parent.name == "bench" else \
                 "\n".join(f.read_text() for f in (ROOT / "bringup_scripts").iterdir() if f.is_file())
             errors += [f"{script.name} {f}" for f in flags if f not in src]
     elif head in executables() and (head.startswith("wayvla-") or head in ("player", "recorder")):
