@@ -17,9 +17,10 @@ test: setup
 demo: setup
 	@bash bringup_scripts/demo.sh
 
-# Demonstrations -> training of the three variants -> the bundled default checkpoint (hours on 2 cores).
+# The recipe registry (wayvla_core/wayvla_core/training/recipes.py): demonstrations -> every stage -> the bundled
+# default checkpoint (hours on 2 cores). ARGS: bringup_scripts/make_policy.py's flags, e.g. ARGS="--parallel 1".
 policy: setup
-	@bash bringup_scripts/make_policy.sh
+	@$(ENV) && python bringup_scripts/make_policy.py $(ARGS)
 
 # Every benchmark script, one after another (each prints `name: value unit` lines).
 bench: setup

@@ -1,10 +1,15 @@
 """The bundled default checkpoint loads, plans a valid plan on a simulated observation, and `make demo`'s
-pieces run end to end in a shortened form (one short recorded episode, no success required)."""
+pieces run end to end in a shortened form (one short recorded episode, no success required); the recipe
+registry reproduces the provenance the checkpoint (and the bundles before it in its chain) recorded."""
 
 from __future__ import annotations
 
+import hashlib
 import json
+import re
+import shlex
 import subprocess
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,10 +18,13 @@ import pytest
 from wayvla_core.checkpoint import read_config
 from wayvla_core.control.validation import PlanLimits, validate_plan
 from wayvla_core.policy import Executor, Planner
+from wayvla_core.policy_spec import default_checkpoint
 from wayvla_core.profiles import get_profile
+from wayvla_core.training import recipes
+from wayvla_core.training.config import DataSpec, Demos, TrainConfig, config_from_flags
+from wayvla_core.training.data import held_out
 from wayvla_core.types import Observation
 from wayvla_ros.plan_msgs import plan_to_msg
-from wayvla_core.policy_spec import default_checkpoint
 from wayvla_sim.sim import DualArmSim
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -36,6 +44,112 @@ def test_bundled_checkpoint_is_the_trained_block_ar_ngm_policy() -> None:
     assert cfg["dtype"] == "float16"
     assert "/work/" not in json.dumps(meta)  # committed: no paths of the machine it was trained on
     assert (ckpt / "model.safetensors").stat().st_size < 12 * 2**20
+
+
+# The runs of the bundle's chain whose commands a bundled checkpoint recorded: (the commit whose bundle it was,
+# its command, its episodes and held-out episodes (count, sha1 of the names joined by spaces, first 12 digits)).
+# The current bundle's own run is read from its config.json.
+RECORDED = {
+    "block_ar_ngm": ("fef712a", "wayvla-train --config small --data data/demos --out runs/policy/block_ar_ngm "
+                     "--decoder block_ar --conditioning ngm --steps 2200 --batch-planner 16 --batch-expert 16 "
+                     "--lr 1e-3 --seed 0 --save-every 25 --val-every 100 --val-batches 4 --threads 1",
+                     (384, "72699586df38"), (38, "b58c77712a4c")),
+    "block_ar_ngm_default": ("b9f6cde", "wayvla-train --config small --data data/demos256 --out "
+                             "runs/policy/block_ar_ngm_default --init runs/policy/block_ar_ngm --decoder block_ar "
+                             "--conditioning ngm --steps 3000 --batch-planner 16 --batch-expert 16 --lr 5e-4 --seed 0 "
+                             "--save-every 25 --val-every 100 --val-batches 4", (768, "6cbdd69164d5"),
+                             (77, "37eea4f5395d")),
+    **{name: (commit, "wayvla-train --config small --data " + data + " --out runs/policy/" + name + " --init "
+              "runs/policy/" + parent + " --init-stats --freeze-vision --decoder block_ar --conditioning ngm --steps "
+              + steps + " --batch-planner 16 --batch-expert 16 --seed " + seed + " --lr 3e-4 --warmup 20 "
+              "--state-noise-prob 0.5 --state-noise-bins 12 --first-window-frac 0.5 --self-feed-prob 1.0 "
+              "--object-first-block --object-weight 3 --object-yaw-weight 1 --object-yaw-names banana --threads 2",
+              eps, val)
+       for name, commit, data, parent, steps, seed, eps, val in (
+           ("visfz_sf1", "35b688f", "data/demos512", "visfz", "1500", "0", (1536, "f5e21cc8af44"),
+            (154, "95b6883ddff6")),
+           ("visfz_pb", "609f9c1", "data/demos_pb512_ps256", "visfz_sf2", "2000", "0", (768, "d416727c7f59"),
+            (77, "0ef4a9ec5728")),
+           ("visfz_pb2", "609f9c1", "data/demos_pb512_ps256", "visfz_pb", "1500", "1", (768, "d416727c7f59"),
+            (77, "997b08666d7a")))},
+}
+
+
+def digest(names: list[str]) -> tuple[int, str]:
+    return len(names), hashlib.sha1(" ".join(names).encode()).hexdigest()[:12]
+
+
+def same_training(recorded: TrainConfig, ours: TrainConfig) -> None:
+    """Every field equal but where the data, the output and the init checkpoint are (paths of the run)."""
+    def strip(c: TrainConfig) -> TrainConfig:
+        init = replace(c.init, checkpoint=Path("INIT") if c.init.given else None, parent=None, from_export=False)
+        return replace(c, data=DataSpec(), out=None, init=init)
+
+    assert strip(recorded) == strip(ours)
+
+
+def test_the_registry_reproduces_the_recorded_runs_of_the_bundles_chain() -> None:
+    """Each recorded command, read back as a config, is the registry stage's (flags, steps, seed, init); the
+    stage's data rules name exactly the recorded episodes, and its seed draws exactly the recorded held-out ones."""
+    meta = read_config(default_checkpoint())["metadata"]
+    runs = {name: (cmd, digest_eps, digest_val) for name, (_, cmd, digest_eps, digest_val) in RECORDED.items()}
+    runs[recipes.BUNDLE] = (meta["command"], digest(meta["episodes"]), digest(meta["val_episodes"]))
+    for name, (command, eps, val) in runs.items():
+        stage = recipes.get_stage(name)
+        words = shlex.split(command)
+        recorded = config_from_flags(words[1:])
+        same_training(recorded, stage.segment_config(stage.segments[-1]))
+        assert len(stage.segments) == 1 and stage.end == recorded.schedule.steps
+        init = words[words.index("--init") + 1] if "--init" in words else None
+        if name == recipes.BUNDLE:  # trained from the previous bundle, the fp16 mean that stage re-creates
+            assert init == "wayvla_core/wayvla_core/checkpoints/default" and "visfz_pb_avg fp16" in meta["init"]
+            assert stage.parent == "visfz_pb_avg" and stage.config.init.from_export
+        else:
+            assert (Path(init).name if init else None) == stage.parent, name
+        names = stage.config.data.episode_names()
+        assert digest(names) == eps, name
+        assert digest([names[k] for k in held_out(len(names), stage.config.seed)]) == val, name
+    assert meta["data_seed"] == 2 and meta["step"] == recipes.get_stage(recipes.BUNDLE).end == 1500
+    assert meta["demo_seeds"].endswith("this run: pepper_banana 100..611")
+
+
+def test_the_registry_reproduces_the_bundles_recorded_chain() -> None:
+    """metadata.trained_from (written by the shell recipe the registry replaced) names the chain's stages, their
+    schedules and their data: the registry's chain to the bundle is that one."""
+    text = read_config(default_checkpoint())["metadata"]["trained_from"]
+    m = re.fullmatch(r"block_ar_ngm after (\d+) steps on (\d+) demos per task, then (\d+) steps on (\d+), then "
+                     r"the fine-tuning stages \(schedules\) (.*)", text)
+    assert m, text
+    per_task = lambda n: DataSpec(demos=recipes.per_task(int(n)))  # noqa: E731
+    expected = [("block_ar_ngm", m[1], per_task(m[2]), False), ("block_ar_ngm_default", m[3], per_task(m[4]), False)]
+    data, export = per_task(m[4]), False
+    for item in m[5].split("; "):
+        head = re.fullmatch(r"then (its fp16 export )?on (.*): (.*)", item)
+        if head:
+            export, words, item = bool(head[1]), head[2], head[3]
+            if g := re.fullmatch(r"(\d+) demos per task and (\d+) layouts per task", words):
+                data, layouts = per_task(g[1]), int(g[2])
+            elif g := re.fullmatch(r"(\d+) pepper_banana and (\d+) pepper_swap demos", words):
+                data = DataSpec(demos=(Demos("pepper_banana", int(g[1])), Demos("pepper_swap", int(g[2]))))
+            elif g := re.fullmatch(r"the (\d+) pepper_banana demos alone", words):
+                data = DataSpec(demos=(Demos("pepper_banana", int(g[1])),))
+            else:
+                raise AssertionError(f"unknown data in {item!r}")
+        if mean := re.fullmatch(r"the mean of (\w+)'s and (\w+)'s weights", item):
+            expected.append(("mean", f"{mean[1]} {mean[2]}", None, False))
+            continue
+        name, schedule = item.split(" ", 1)
+        expected.append((name, schedule, data, export))
+        export = False
+    chain = recipes.chain(recipes.BUNDLE)
+    ours = [("mean", " ".join(s.average), None, False) if s.average else
+            (s.name, s.schedule, replace(s.config.data, layouts=None), s.config.init.from_export
+             and s.name != "visobj") for s in chain]  # visobj's start from the default's export goes unsaid there
+    assert ours == expected
+    vision = recipes.get_stage("vision").config.data.layouts
+    assert vision.count == layouts and vision.tasks == recipes.TASKS
+    assert [s.name for s in chain if s.config is not None and s.config.data.layouts] == ["vision"]
+    assert recipes.get_stage("visobj").config.init.from_export  # as the shell recipe before the registry started it
 
 
 def test_bundled_policy_plans_a_valid_plan_and_actions_within_limits() -> None:

@@ -44,7 +44,8 @@ def average_state_dicts(sds: list[dict[str, torch.Tensor]], names: list[str]) ->
     return out
 
 
-def average_checkpoints(sources: list[Path], out: Path, fp16: bool = False) -> Path:
+def average_checkpoints(sources: list[Path], out: Path, fp16: bool = False, metadata: dict | None = None) -> Path:
+    """The mean of ``sources`` written to ``out``; ``metadata``: more to record (a recipe stage's provenance)."""
     if len(sources) < 2:
         raise ValueError(f"averaging needs at least two checkpoints, got {len(sources)}")
     if any(Path(s).resolve() == Path(out).resolve() for s in sources):
@@ -65,7 +66,7 @@ def average_checkpoints(sources: list[Path], out: Path, fp16: bool = False) -> P
     lists = ("episodes", "val_episodes")
     inputs = [{"checkpoint": n, **{k: v for k, v in m.checkpoint_metadata.items()
                                    if k not in lists or v != meta.get(k)}} for n, m in zip(names, models, strict=True)]
-    meta.update(default_metadata(averaged_from=inputs))
+    meta.update(default_metadata(averaged_from=inputs, **(metadata or {})))
     return save_checkpoint(out, models[0], fp16=fp16, metadata=meta, state_dict=weights)
 
 

@@ -1,4 +1,5 @@
-"""wayvla-train: a short run on synthetic demonstrations lowers its losses, resumes exactly, runs LoRA and DDP."""
+"""wayvla-train: a short run on synthetic demonstrations lowers its losses, resumes exactly, runs LoRA and DDP; the
+read-outs, the frame pool and the vision stages. (The config's checks and the recipe stages: test_train_recipes.)"""
 
 from __future__ import annotations
 
@@ -17,6 +18,9 @@ from wayvla_core import train as train_mod
 from wayvla_core.checkpoint import load_checkpoint
 from wayvla_core.models.vla import WayvlaModel
 from wayvla_core.policy import Executor, Planner, random_init
+from wayvla_core.training import data as data_mod
+from wayvla_core.training.data import Data, batch_indices, planner_batch
+from wayvla_core.training.model import apply_lora, init_from_pi05, merged_state_dict, model_config
 from wayvla_core.types import Observation
 
 FAST = ["--config", "tiny", "--batch-planner", "6", "--batch-expert", "6", "--threads", "1", "--val-every", "10"]
@@ -56,19 +60,17 @@ def test_short_run_lowers_losses_and_writes_a_usable_checkpoint(demo_root: Path,
 
 
 def test_first_window_share_of_the_planner_batch(demo_root: Path):
-    args = train_mod.parse_args([*FAST, "--data", str(demo_root), "--out", "unused", "--first-window-frac", "0.5"])
-    cfg = train_mod.get_config(args.config)
-    data = train_mod.Data(args, cfg, show=False)
+    cfg = train_mod.parse_args([*FAST, "--data", str(demo_root), "--out", "unused", "--first-window-frac", "0.5"])
+    data = Data(cfg, model_config(cfg), show=False)
     assert data.first_windows and all(data.planner.index[data.train["planner"].indices[j]][1] == 0
                                       for j in data.first_windows)
     firsts = set(data.first_windows)
     for step in range(5):
-        idx = train_mod.planner_batch(data, args, step, 0, 1)
+        idx = planner_batch(data, cfg, step, 0, 1)
         assert len(idx) == 6 and sum(i in firsts for i in idx[:3]) == 3
-        assert idx == train_mod.planner_batch(data, args, step, 0, 1)  # the same batch on a resumed run
-    args.first_window_frac = 0.0
-    assert train_mod.planner_batch(data, args, 0, 0, 1) == train_mod.batch_indices(
-        len(data.train["planner"]), 6, 0, args.seed, 0, 1)
+        assert idx == planner_batch(data, cfg, step, 0, 1)  # the same batch on a resumed run
+    cfg = cfg.with_(**{"augment.first_window_frac": 0.0})
+    assert planner_batch(data, cfg, 0, 0, 1) == batch_indices(len(data.train["planner"]), 6, 0, cfg.seed, 0, 1)
 
 
 def test_object_loss_needs_labels_trains_and_is_not_saved(demo_root: Path, tmp_path: Path, capsys, monkeypatch):
@@ -129,13 +131,12 @@ def test_object_loss_counts_the_yaw_only_where_it_decides_the_grasp() -> None:
                             [0.01, 0.0, -1.0, 0.0],  # on the spot, the yaw a half symmetry turn away: (2, 0) -> 4
                             [5.0, 5.0, 0.0, 1.0]]])  # not valid at all: ignored
     valid = torch.tensor([[[True, False], [True, True], [False, False]]])
-    log: dict = {}
-    loss = model.object_loss(h, None, {"objects": labels, "objects_valid": valid}, head, log=log, name="obj_vision")
+    loss, metrics = model.object_loss(h, None, {"objects": labels, "objects_valid": valid}, head, name="obj_vision")
     assert float(loss) == pytest.approx((0.04 + 0.0) / 2 + 0.5 * 4.0, rel=1e-5)
-    assert float(log["obj_vision_yaw"]) == pytest.approx(4.0, rel=1e-5)  # logged unweighted, under its read-out
+    assert float(metrics["obj_vision_yaw"]) == pytest.approx(4.0, rel=1e-5)  # unweighted, under its read-out's name
     model.object_yaw_weight = 0.0  # positions only: the yaw outputs do not count
-    loss = model.object_loss(h, None, {"objects": labels, "objects_valid": valid}, head)
-    assert float(loss) == pytest.approx(0.02, rel=1e-5)
+    loss, metrics = model.object_loss(h, None, {"objects": labels, "objects_valid": valid}, head)
+    assert float(loss) == pytest.approx(0.02, rel=1e-5) and metrics == {}
 
 
 def test_object_yaw_loss_needs_yaw_labels_and_trains(demo_root: Path, tmp_path: Path, capsys) -> None:
@@ -166,7 +167,7 @@ def test_object_yaw_loss_needs_yaw_labels_and_trains(demo_root: Path, tmp_path: 
 def test_interrupted_run_resumes_to_the_same_weights(demo_root: Path, tmp_path: Path, monkeypatch):
     args = ["--steps", "12", "--save-every", "6", "--conditioning", "ngm", "--lr", "1e-3"]
     assert run(demo_root, tmp_path / "straight", *args) == 0
-    real, calls = train_mod.collate_subset, {"n": 0}
+    real, calls = data_mod.collate_subset, {"n": 0}
 
     def interrupt(ds, idx):  # Ctrl-C during step 9 (two batches per step)
         calls["n"] += 1
@@ -174,10 +175,10 @@ def test_interrupted_run_resumes_to_the_same_weights(demo_root: Path, tmp_path: 
             raise KeyboardInterrupt
         return real(ds, idx)
 
-    monkeypatch.setattr(train_mod, "collate_subset", interrupt)
+    monkeypatch.setattr(data_mod, "collate_subset", interrupt)
     assert run(demo_root, tmp_path / "resumed", *args) == 130
     assert json.loads((tmp_path / "resumed" / "config.json").read_text())["metadata"]["step"] == 6
-    monkeypatch.setattr(train_mod, "collate_subset", real)
+    monkeypatch.setattr(data_mod, "collate_subset", real)
     assert run(demo_root, tmp_path / "resumed", *args, "--resume") == 0
     a = load_checkpoint(tmp_path / "straight").state_dict()
     b = load_checkpoint(tmp_path / "resumed").state_dict()
@@ -213,7 +214,7 @@ def test_cameras_choose_what_feeds_the_model_and_init_weights_load_into_another_
 
 def test_lora_trains_a_small_share_and_saves_merged_weights(demo_root: Path, tmp_path: Path, capsys):
     m = random_init("tiny", "dual_arm", conditioning="ngm")
-    train_mod.apply_lora(m, 4)
+    apply_lora(m, 4)
     n_train = sum(p.numel() for p in m.parameters() if p.requires_grad)
     assert 0 < n_train < 0.5 * sum(p.numel() for p in m.parameters())
     assert all(p.requires_grad for p in m.expert.ngm.parameters())  # the new route trains in full
@@ -222,7 +223,7 @@ def test_lora_trains_a_small_share_and_saves_merged_weights(demo_root: Path, tmp
             if "lora_B" in n:
                 p.normal_(std=0.05)
     plain = random_init("tiny", "dual_arm", conditioning="ngm", seed=5)
-    plain.load_state_dict(train_mod.merged_state_dict(m))
+    plain.load_state_dict(merged_state_dict(m))
     x = m.planner.prepare([Observation({c: np.full((28, 28, 3), 90, np.uint8) for c in ("external", "left_wrist")},
                                        np.zeros(16), "open the drawer")])
     with torch.no_grad():
@@ -280,7 +281,7 @@ def test_init_from_an_openpi_layout_checkpoint(tmp_path: Path):
             tensors[prefix + name] = v
     save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp_path / "model.safetensors"))
     dst = random_init("tiny", "dual_arm", conditioning="ngm", seed=4)
-    msg = train_mod.init_from_pi05(dst, tmp_path)
+    msg = init_from_pi05(dst, tmp_path)
     assert "openpi layout" in msg and "ngm" in msg
     a, b = src.state_dict(), dst.state_dict()
     for k in ("planner.backbone.layers.1.mlp.up_proj.weight", "planner.vision.projector.weight",
@@ -417,12 +418,12 @@ def test_object_frames_pool_feeds_half_the_frames_and_logs_the_held_out_read_out
     with pytest.raises(SystemExit):
         train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--object-vision-weight", "1",
                               "--object-frames", "8", "--object-frames-pool", str(tmp_path / "missing.npz")])
-    args = train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--object-vision-weight", "1",
-                                 "--object-frames", "8", "--object-frames-pool", str(wrong)])
+    cfg = train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--object-vision-weight", "1",
+                                "--object-frames", "8", "--object-frames-pool", str(wrong)])
     with pytest.raises(ValueError, match="--size 28"):
-        train_mod.Data(args, train_mod.get_config("tiny"), show=False)
-    args.object_frames_pool = [pool]
-    d = train_mod.Data(args, train_mod.get_config("tiny"), show=False)
+        Data(cfg, model_config(cfg), show=False)
+    cfg = cfg.with_(**{"data.pool": (pool,)})
+    d = Data(cfg, model_config(cfg), show=False)
     assert len(d.pool["images"]) == 196 and len(d.pool_val["images"]) == 4  # layouts 0, 50, 100, 150 held out
     frames = d.object_frames(8, 0, 3, 0)
     from_pool = frames["images"].reshape(8, -1).max(1).values == 255

@@ -192,7 +192,9 @@ class DemoDataset(Dataset):
         eta: float | None = None,
         progress: bool = True,
         object_yaw_names: tuple[str, ...] | None = None,
+        episodes: list[Path] | None = None,
     ):
+        """``episodes``: the episode bags to read (default: every one directly under ``root``)."""
         if kind not in KINDS:
             raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
         if not 0.0 <= shift_prob <= 1.0:
@@ -211,7 +213,7 @@ class DemoDataset(Dataset):
         self.shift_prob, self.seed, self.epoch = shift_prob, seed, 0
         self.state_noise_prob, self.state_noise_bins = float(state_noise_prob), int(state_noise_bins)
         self.plan_noise_prob, self.plan_noise_bins = float(plan_noise_prob), int(plan_noise_bins)
-        bags = find_episodes(self.root)
+        bags = find_episodes(self.root) if episodes is None else [Path(b) for b in episodes]
         if not bags:
             raise FileNotFoundError(f"no episode bags (directories with metadata.yaml) under {self.root}")
         it = tqdm(bags, desc="episodes", disable=not progress or len(bags) < 2)

@@ -91,8 +91,7 @@ class WayvlaModel(nn.Module):
         self.object_head: ObjectHeads | None = None  # training only (add_object_head); never saved
         self.object_weight = self.object_vision_weight = 0.0
         self.object_first_block = False
-        self.object_log: dict[str, torch.Tensor] = {}  # the last forward's unweighted yaw errors (training log)
-        self.self_feed_prob = 0.0  # training only: share of windows fed the planner's own blocks (self_fed_inputs)
+        self.object_yaw_weight = 0.0
         if sigma_delta is not None:
             self.set_sigma_delta(sigma_delta)
 
@@ -141,10 +140,11 @@ class WayvlaModel(nn.Module):
     def planner_loss(self, batch: dict, decoder: str = "block_ar") -> torch.Tensor:
         return self.planner_terms(batch, decoder)[0]
 
-    def planner_terms(self, batch: dict, decoder: str = "block_ar"
-                      ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+    def planner_terms(self, batch: dict, decoder: str = "block_ar", self_feed_prob: float = 0.0
+                      ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None, dict[str, torch.Tensor]]:
         """(plan cross-entropy, the two auxiliary object losses (plan positions, image tokens) or None when there
-        is no object head)."""
+        is no object head, their unweighted yaw errors). ``self_feed_prob`` (training only): share of windows fed
+        the planner's own blocks (``self_fed_inputs``)."""
         L = self.profile.block_len
         ids, mask = batch["target_ids"].to(self.device), batch["target_mask"].to(self.device)
         n_max = int(mask.sum(1).max())
@@ -154,26 +154,28 @@ class WayvlaModel(nn.Module):
         if inp is not None:
             inp = inp.to(self.device)[:, :n_max].reshape(ids.shape[0], -1)
         x = self.prefix_inputs(batch)
-        if self.self_feed_prob and self.training:
-            inp = self.self_fed_inputs(x, ids if inp is None else inp, n_max, decoder)
+        if self_feed_prob and self.training:
+            inp = self.self_fed_inputs(x, ids if inp is None else inp, n_max, decoder, self_feed_prob)
         if self.object_head is None or "objects" not in batch:
-            return self.planner.loss(x, ids, pad, decoder, input_ids=inp), None, None
+            return self.planner.loss(x, ids, pad, decoder, input_ids=inp), None, None, {}
         ce, h, hpad = self.planner.loss(x, ids, pad, decoder, input_ids=inp, return_hidden=True)
         if self.object_first_block:  # positions that see the prefix only: no teacher-forced waypoint to copy
             h, hpad = h[:, :L], hpad[:, :L]
-        log = self.object_log
+        obj, metrics = self.object_loss(h, hpad, batch)
         if not self.object_vision_weight:  # no second ViT pass for a read-out that does not count
-            return ce, self.object_loss(h, hpad, batch, log=log), None
+            return ce, obj, None, metrics
         tokens = self.planner.vision(x.images[:, 0])  # [B, N, W]: the first camera's (the external one)
-        return ce, self.object_loss(h, hpad, batch, log=log), self.object_loss(
-            tokens.flatten(1)[:, None], None, batch, self.object_head.vision, log=log, name="obj_vision")
+        obj_vision, m = self.object_loss(tokens.flatten(1)[:, None], None, batch, self.object_head.vision,
+                                         name="obj_vision")
+        return ce, obj, obj_vision, metrics | m
 
-    def self_fed_inputs(self, x: PrefixInputs, inp: torch.Tensor, n_blocks: int, decoder: str) -> torch.Tensor:
-        """Scheduled sampling (training only): with probability ``self_feed_prob`` a window's teacher-forced
-        blocks become the planner's own greedy decoding (with ``decoder``) of the same prefix, the targets staying the
+    def self_fed_inputs(self, x: PrefixInputs, inp: torch.Tensor, n_blocks: int, decoder: str,
+                        prob: float) -> torch.Tensor:
+        """Scheduled sampling (training only): with probability ``prob`` a window's teacher-forced blocks become
+        the planner's own greedy decoding (with ``decoder``) of the same prefix, the targets staying the
         demonstration's. At run time block k follows the planner's block k - 1; teacher-forced, block k could read
         where the motion goes off the demonstration's block k - 1 instead of off the images. inp [B, K*L]."""
-        rows = (torch.rand(inp.shape[0]) < self.self_feed_prob).to(inp.device)
+        rows = (torch.rand(inp.shape[0]) < prob).to(inp.device)
         if not bool(rows.any()):
             return inp
         chosen = PrefixInputs(**{f.name: getattr(x, f.name)[rows] for f in fields(x)})  # decode only those
@@ -198,17 +200,17 @@ class WayvlaModel(nn.Module):
         self.object_yaw_weight = float(yaw_weight)
         self.object_first_block = bool(first_block)
 
-    def object_loss(self, h: torch.Tensor, hpad: torch.Tensor | None, batch: dict,
-                    head: nn.Linear | None = None, log: dict | None = None, name: str = "obj") -> torch.Tensor:
-        """MSE of the positions in decimetres over the valid objects of the windows that have them, at every
-        unpadded position of h [B, T, D] (read out by ``head``, default the plan positions' one), plus
-        ``object_yaw_weight`` x the squared error of (cos n*yaw, sin n*yaw) over the objects whose yaw counts
-        (unweighted, into ``log[name + "_yaw"]``: 0 = exact, ~1 = a read-out blind to the yaw)."""
+    def object_loss(self, h: torch.Tensor, hpad: torch.Tensor | None, batch: dict, head: nn.Linear | None = None,
+                    name: str = "obj") -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """(loss, metrics): the MSE of the positions in decimetres over the valid objects of the windows that have
+        them, at every unpadded position of h [B, T, D] (read out by ``head``, default the plan positions' one),
+        plus ``object_yaw_weight`` x the squared error of (cos n*yaw, sin n*yaw) over the objects whose yaw counts
+        (unweighted in the metrics, ``name + "_yaw"``: 0 = exact, ~1 = a read-out blind to the yaw)."""
         labels = batch["objects"].to(self.device).float()  # [B, K, 4]: x, y (m), cos, sin
         valid = batch["objects_valid"].to(self.device)  # [B, K, 2]: position, yaw
         pred = (head if head is not None else self.object_head.plan)(h).view(*h.shape[:2], -1, 4)  # [B, T, K, 4]
         keep = torch.ones(h.shape[:2], dtype=torch.bool, device=h.device) if hpad is None else ~hpad
-        loss = h.sum() * 0.0
+        loss, metrics = h.sum() * 0.0, {}
         w = keep[:, :, None] & valid[:, None, :, 0]  # [B, T, K]
         if bool(w.any()):
             loss = loss + ((pred[..., :2] - 10.0 * labels[:, None, :, :2]) ** 2).sum(-1)[w].mean()
@@ -216,17 +218,15 @@ class WayvlaModel(nn.Module):
         if self.object_yaw_weight and bool(w.any()):
             yaw = ((pred[..., 2:] - labels[:, None, :, 2:]) ** 2).sum(-1)[w].mean()
             loss = loss + self.object_yaw_weight * yaw
-            if log is not None:
-                log[f"{name}_yaw"] = yaw.detach()
-        return loss
+            metrics[f"{name}_yaw"] = yaw.detach()
+        return loss, metrics
 
-    def object_frames_loss(self, frames: dict) -> torch.Tensor:
+    def object_frames_loss(self, frames: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The image-token read-out on extra labelled frames ({"images": uint8 [B, H, W, 3] of the first camera,
         "objects", "objects_valid"}): a yaw is a few pixels, and the few pre-grasp windows of a planner batch
-        leave it unlearned; these frames cost one small ViT pass each (training only)."""
+        leave it unlearned; these frames cost one small ViT pass each (training only). -> (loss, metrics)."""
         tokens = self.planner.vision(self.image_tensor(frames["images"]))  # [B, N, W]
-        return self.object_loss(tokens.flatten(1)[:, None], None, frames, self.object_head.vision,
-                                log=self.object_log, name="obj_frames")
+        return self.object_loss(tokens.flatten(1)[:, None], None, frames, self.object_head.vision, name="obj_frames")
 
     def expert_inputs(self, batch: dict) -> dict[str, torch.Tensor]:
         """Robot units -> the expert's normalized state, goal, gripper command and duration."""
@@ -253,20 +253,23 @@ class WayvlaModel(nn.Module):
         return self.expert.fm_loss(cache.kv, cache.pad, actions, valid, e["state"], e["q"], e["closed"],
                                    e["duration"], generator)
 
-    def forward(self, planner_batch: dict | None, expert_batch: dict | None, decoder: str = "block_ar") -> dict:
-        """The joint loss: {'loss', 'ce', 'fm'} (a missing batch contributes 0)."""
+    def forward(self, planner_batch: dict | None, expert_batch: dict | None, decoder: str = "block_ar",
+                self_feed_prob: float = 0.0) -> dict[str, torch.Tensor]:
+        """{'loss': the joint loss, and its parts detached: 'ce', 'fm', with an object head 'obj', 'obj_vision',
+        'obj_frames' and their yaw errors}; a missing batch contributes 0. ``self_feed_prob``: see
+        ``self_fed_inputs``."""
         zero = torch.zeros((), device=self.device)
-        self.object_log = {}
-        ce, obj, obj_vision = (self.planner_terms(planner_batch, decoder) if planner_batch is not None
-                               else (zero, None, None))
+        ce, obj, obj_vision, metrics = (self.planner_terms(planner_batch, decoder, self_feed_prob)
+                                        if planner_batch is not None else (zero, None, None, {}))
         obj = zero if obj is None else obj
         obj_vision = zero if obj_vision is None else obj_vision
         fm = self.expert_loss(expert_batch) if expert_batch is not None else zero
         loss = ce + self.fm_weight * fm + self.object_weight * obj + self.object_vision_weight * obj_vision
         frames = planner_batch.get("object_frames") if planner_batch is not None else None
         if frames is not None and self.object_head is not None:
-            obj_frames = self.object_frames_loss(frames)
+            obj_frames, m = self.object_frames_loss(frames)
             loss = loss + self.object_vision_weight * obj_frames
+            metrics = metrics | m
         out = {"loss": loss, "ce": ce.detach(), "fm": fm.detach()}
         if self.object_head is not None:
             out["obj"] = obj.detach()
@@ -274,7 +277,7 @@ class WayvlaModel(nn.Module):
                 out["obj_vision"] = obj_vision.detach()
             if frames is not None:
                 out["obj_frames"] = obj_frames.detach()
-            out.update(self.object_log)  # the yaw errors, when there are yaws to read
+            out.update(metrics)  # the yaw errors, when there are yaws to read
         return out
 
     # --- inference -----------------------------------------------------------------------------------------

@@ -1,0 +1,229 @@
+#!/usr/bin/env python3
+"""`make policy`: the recipe registry (wayvla_core.training.recipes) run in order, then the bundled default.
+
+    python bringup_scripts/make_policy.py                       # every stage, then the export (hours on 2 cores)
+    python bringup_scripts/make_policy.py --until block_ar_ngm  # one stage and what it needs, exported
+    python bringup_scripts/make_policy.py --scale-steps 0.001 --scale-demos 0.005 --config tiny   # the tests' form
+
+Each stage's demos (and labelled layouts) are recorded by rule into one store (--data) where missing; stages whose
+parents are done run side by side (--parallel), each as `wayvla-train STAGE` with its log in RUNS/STAGE.log;
+finished stages are skipped, an interrupted one resumes. Flags this script does not know are wayvla-train
+overrides passed to every training stage. The last stage is exported as fp16 with repository-relative metadata.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from tqdm import tqdm
+
+from wayvla_core.training import recipes
+from wayvla_core.training.config import ConfigError, add_flags, given_fields
+from wayvla_core.training.model import model_config
+from wayvla_core.training.stages import export_fp16, is_done, progress, resolve, run_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def say(msg: str) -> None:
+    tqdm.write(f"make policy: {msg}")
+    sys.stdout.flush()
+
+
+def tail(path: Path, n: int = 20) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
+    except OSError:
+        return ""
+
+
+def run_side_by_side(jobs: list[tuple[str, list[str], Path]], parallel: int, on_poll=None) -> list[str]:
+    """Run (name, command, log) jobs, ``parallel`` at a time; the names of those that failed."""
+    failed, queue, running = [], list(jobs), []
+    while queue or running:
+        while queue and len(running) < max(1, parallel):
+            name, cmd, log = queue.pop(0)
+            log.parent.mkdir(parents=True, exist_ok=True)
+            f = open(log, "a")  # noqa: SIM115 (closed when the process ends)
+            f.write(f"\n== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(cmd)}\n")
+            f.flush()
+            running.append((name, subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL),
+                            f, log))
+        time.sleep(0.5)
+        if on_poll:
+            on_poll()
+        for job in list(running):
+            name, proc, f, log = job
+            if proc.poll() is None:
+                continue
+            f.close()
+            running.remove(job)
+            if proc.returncode != 0:
+                failed.append(name)
+                print(f"make policy: {name} failed (log {log}):\n{tail(log)}", file=sys.stderr, flush=True)
+    return failed
+
+
+def run_here(name: str, cmd: list[str], log: Path, on_poll) -> list[str]:
+    """One job in this process (``cmd`` is ``python -m wayvla_core.train ARGS``: its main), output to ``log``;
+    [name] if it failed. Saves the interpreter start and the imports of a process per stage."""
+    import contextlib
+    import threading
+    import traceback
+
+    import torch
+
+    from wayvla_core import train as train_cli
+
+    done, threads = threading.Event(), torch.get_num_threads()  # a stage's --threads holds for that stage only
+
+    def poll() -> None:
+        while not done.wait(2.0):
+            on_poll()
+
+    threading.Thread(target=poll, daemon=True).start()
+    with open(log, "a") as f:
+        f.write(f"\n== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(cmd)}\n")
+        f.flush()
+        with contextlib.redirect_stdout(f), contextlib.redirect_stderr(f):
+            try:
+                rc = train_cli.main(cmd[3:])
+            except Exception:  # noqa: BLE001 (reported with the log's tail, as a process's failure would be)
+                traceback.print_exc()
+                rc = 1
+    done.set()
+    torch.set_num_threads(threads)
+    if rc != 0:
+        print(f"make policy: {name} failed (log {log}):\n{tail(log)}", file=sys.stderr, flush=True)
+        return [name]
+    return []
+
+
+def ensure_data(stage: recipes.Stage, store: Path, runs: Path, parallel: int) -> None:
+    """Record the stage's missing demos (one process per rule), annotate them for the read-outs, write its
+    layouts file."""
+    cfg = stage.config
+    d = cfg.data
+    jobs = []
+    for rule in d.demos:
+        missing = [n for n in rule.names() if not (store / n / "metadata.yaml").is_file()]
+        if missing:
+            say(f"recording {len(missing)} of the {rule.describe()} for {stage.name}")
+            jobs.append((f"recording {rule.task}", rule.command(store, d.image_size), runs / f"record_{rule.task}.log"))
+    if run_side_by_side(jobs, parallel):
+        raise SystemExit(1)
+    if cfg.readouts.any and any(not (store / n / "objects.json").is_file() for n in d.episode_names()):
+        subprocess.run(["wayvla-sim-demos", "--annotate", "--out", str(store)], check=True)
+    if d.layouts is not None:
+        size = model_config(cfg).image_size
+        f = store / d.layouts.file_name(size)
+        if not f.is_file():
+            say(f"writing {d.layouts.describe()} at {size} px for {stage.name}")
+            subprocess.run(d.layouts.command(f, d.image_size, size), check=True, stdout=subprocess.DEVNULL)
+
+
+def parse(argv: list[str] | None):
+    ap = argparse.ArgumentParser(prog="make policy", description=__doc__.split("\n")[0], allow_abbrev=False,
+                                 epilog="Any other flag is a wayvla-train override for every training stage "
+                                        "(wayvla-train --help lists them and the stages).")
+    ap.add_argument("--data", type=Path, default=ROOT / "data" / "demos", help="the demos store the rules pick from")
+    ap.add_argument("--runs", type=Path, default=ROOT / "runs" / "policy", help="where the stages' runs go")
+    ap.add_argument("--export-to", type=Path, default=ROOT / "wayvla_core" / "wayvla_core" / "checkpoints" / "default",
+                    help="where the last stage is exported (fp16)")
+    ap.add_argument("--until", metavar="STAGE", default=None, help="run STAGE and what it needs, and export it")
+    ap.add_argument("--no-export", action="store_true", help="leave the bundled checkpoint as it is")
+    ap.add_argument("--parallel", type=int, default=3, help="stages and recordings side by side (1: in turn)")
+    ap.add_argument("--scale-steps", type=float, default=1.0, help="scale every stage's steps (a shortened run)")
+    ap.add_argument("--scale-demos", type=float, default=1.0, help="scale every demo and layout count")
+    a, rest = ap.parse_known_args(argv)
+    if any(w.split("=")[0] in ("--data", "--out", "--runs") for w in rest):
+        ap.error("the stages' --data / --out are this script's --data / --runs")
+    over = argparse.ArgumentParser(prog="make policy (wayvla-train overrides)")
+    add_flags(over)
+    return ap, a, rest, given_fields(over.parse_args(rest))
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        return make_policy(argv)
+    except KeyboardInterrupt:
+        print("make policy: interrupted; run it again to resume (finished stages are kept)", file=sys.stderr)
+        return 130
+
+
+def make_policy(argv: list[str] | None = None) -> int:
+    ap, a, rest, overrides = parse(argv)
+    target = a.until or recipes.BUNDLE
+    try:
+        names = [s.name for s in (recipes.needed(target) if a.until else recipes.STAGES.values())]
+        # every stage as its run sees it (scaled, overridden): their provenance and progress come from these
+        reg = {n: resolve(s, a.scale_steps, a.scale_demos, None if s.average else overrides)
+               for n, s in recipes.STAGES.items()}
+    except ConfigError as e:
+        ap.error(str(e))
+    todo = [reg[n] for n in names]
+    runs, store = a.runs.resolve(), a.data.resolve()
+    runs.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    train_stages = [s for s in todo if not s.average]
+    bar = tqdm(total=sum(s.end for s in train_stages), initial=sum(progress(s, runs) for s in train_stages),
+               unit="step", desc="make policy", dynamic_ncols=True)
+
+    def poll() -> None:
+        bar.n = sum(progress(s, runs) for s in train_stages)
+        bar.refresh()
+
+    while True:
+        for s in [s for s in todo if is_done(s, runs)]:
+            say(f"{s.name} is done ({'the mean' if s.average else f'step {s.end}'}; {run_dir(runs, s.name)})")
+            todo.remove(s)
+        if not todo:
+            break
+        ready = [s for s in todo if all(is_done(reg[p], runs) for p in s.parents)]
+        if not ready:
+            print(f"make policy: no stage can start ({', '.join(s.name for s in todo)} wait for stages that did not "
+                  "finish)", file=sys.stderr)
+            return 1
+        jobs = []
+        for s in ready[:max(1, a.parallel)]:
+            if not s.average:
+                ensure_data(s, store, runs, a.parallel)
+            cmd = [sys.executable, "-m", "wayvla_core.train", s.name, "--runs", str(runs), "--data", str(store)]
+            if not s.average:
+                cmd += ["--scale-steps", str(a.scale_steps), "--scale-demos", str(a.scale_demos), *rest]
+            what = f"averaging {', '.join(s.average)}" if s.average else f"training {s.name} ({s.schedule})"
+            say(f"{what}; log {run_dir(runs, s.name)}.log")
+            jobs.append((s.name, cmd, runs / f"{s.name}.log"))
+        failed = run_side_by_side(jobs, a.parallel, poll) if len(jobs) > 1 else run_here(*jobs[0], poll)
+        poll()
+        if failed:
+            print(f"make policy: {', '.join(failed)} failed (logs in {runs})", file=sys.stderr)
+            return 1
+    bar.close()
+    if not a.no_export:
+        export(reg[target], runs, a.export_to, reg)
+    say(f"done in {(time.time() - t0) / 60:.0f} min")
+    return 0
+
+
+def export(stage: recipes.Stage, runs: Path, dst: Path, registry: dict) -> None:
+    """The stage's run as the bundled default: fp16, its provenance from the stage objects, paths relative to the
+    repository."""
+    src = run_dir(runs, stage.name)
+    extra = {"exported_by": "make policy", **recipes.provenance(stage, registry)}
+    if stage.config is not None:
+        extra["demo_seeds"] = recipes.demo_seeds(stage)
+    for k in ("stage", "parent", "schedule"):  # the run's own, as its checkpoint recorded them
+        extra.pop(k, None)
+    export_fp16(src, dst, extra, root=ROOT)
+    meta = json.loads((dst / "config.json").read_text())["metadata"]
+    say(f"bundled default checkpoint written to {dst} (fp16, from {src}, step {meta.get('step')})")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

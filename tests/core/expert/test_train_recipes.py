@@ -1,0 +1,150 @@
+"""Training as config objects: the config refuses what contradicts itself, flags and configs translate both ways,
+the registry is a well-formed chain, and a stage runs its segments (resuming, skipping what is done) from its
+parent's run or fp16 export, averages, and writes its provenance from the stage objects."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from wayvla_core.checkpoint import read_config
+from wayvla_core.training import loop, recipes
+from wayvla_core.training.config import (
+    ConfigError,
+    DataSpec,
+    Demos,
+    InitSpec,
+    ModelSpec,
+    Optimizer,
+    ReadOuts,
+    Schedule,
+    Trainable,
+    TrainConfig,
+    config_from_flags,
+    to_flags,
+)
+from wayvla_core.training.recipes import Stage, segments
+from wayvla_core.training.stages import export_dir, is_done, resolve, run_stage, segment_config
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--init-stats"], "--init-stats keeps the --init checkpoint's normalization"),
+    (["--object-yaw-weight", "1"], "it needs --object-weight or --object-vision-weight"),
+    (["--object-weight", "1", "--object-yaw-names", "a"], "--object-yaw-names picks the yaws"),
+    (["--object-weight", "1", "--object-frames", "8"], "feeds the image-token read-out"),
+    (["--object-first-block"], "--object-first-block moves the plan-position localization loss"),
+    (["--vision-only", "--object-vision-weight", "1", "--object-frames", "8"], "--vision-only trains the encoder"),
+    (["--init", "x", "--freeze-vision", "--object-vision-weight", "1"], "--freeze-vision keeps --init's encoder"),
+    (["--object-frames-pool", "p.npz"], "--object-frames-pool is where --object-frames' frames come from"),
+    (["--self-feed-prob", "1.5"], "--self-feed-prob must be in [0, 1]"),
+    (["--steps", "4", "--stop-at", "5"], "--stop-at 5 must be a step of the schedule"),
+    (["--cameras", "external", "top"], "--cameras external top: each once"),
+    (["--batch-planner", "0"], "--batch-planner must be >= 1"),
+])
+def test_a_config_that_contradicts_itself_is_refused_with_the_reason(flags: list[str], message: str) -> None:
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        config_from_flags(flags)
+
+
+def test_flags_and_configs_translate_both_ways() -> None:
+    for stage in recipes.STAGES.values():
+        for seg in stage.segments:
+            cfg = segment_config(stage, seg, Path("runs"), Path("data/demos")).with_layout_files()
+            assert config_from_flags(to_flags(cfg)) == replace(cfg, init=replace(cfg.init, parent=None,
+                                                                                  from_export=False)), stage.name
+    cfg = config_from_flags(["--demos", "pepper_banana:3", "pepper_swap:2:200", "--data", "d", "--lr", "1e-3"])
+    assert cfg.data.demos == (Demos("pepper_banana", 3, 100), Demos("pepper_swap", 2, 200))
+    assert cfg.data.episode_names() == ["pepper_banana_0100", "pepper_banana_0101", "pepper_banana_0102",
+                                        "pepper_swap_0200", "pepper_swap_0201"] and cfg.optim.lr == 1e-3
+    assert cfg.with_(**{"schedule.steps": 10, "schedule.stop_at": 5}).schedule.end == 5  # checked together
+
+
+def test_the_registry_is_a_chain_of_stages_each_after_its_parents() -> None:
+    names = list(recipes.STAGES)
+    for k, s in enumerate(recipes.STAGES.values()):
+        assert all(p in names[:k] for p in s.parents), s.name
+    assert [s.name for s in recipes.needed("visobj")] == ["block_ar_ngm", "block_ar_ngm_default", "visobj"]
+    assert recipes.chain(recipes.BUNDLE)[-2].average == ("visfz_pb", "visfz_pb2")
+    text = recipes.history("firstwin")
+    assert text.startswith("block_ar_ngm 2200 on 128 demos per task of pepper_banana, pepper_swap, shelf_placement "
+                           "(seeds 100..227); block_ar_ngm_default 3000 on 256 demos per task")
+    assert text.endswith("visobj 900 2100 from block_ar_ngm_default's fp16 export; firstwin 800 2400@1600")
+    short = recipes.scaled(recipes.get_stage("selffeed"), 0.001, 1 / 128)
+    assert short.schedule == "2 3 4" and short.config.data.demos == recipes.per_task(2)
+    assert recipes.scaled(recipes.get_stage("vision"), 1.0, 1 / 128).config.data.layouts.count == 63
+    with pytest.raises(ConfigError, match="unknown stage 'nope'"):
+        recipes.get_stage("nope")
+    with pytest.raises(ConfigError, match="must end past the one before"):
+        Stage("x", TrainConfig(), segments("10 5"))
+
+
+def tiny(name: str, schedule: str, data: DataSpec, **kw) -> Stage:
+    sch = segments(schedule)[-1]
+    cfg = TrainConfig(data=data, model=ModelSpec("tiny"), optim=Optimizer(batch_planner=6, batch_expert=6),
+                      schedule=Schedule(steps=sch.steps, stop_at=sch.stop_at, val_every=10), threads=1, **kw)
+    return Stage(name, cfg, segments(schedule))
+
+
+def test_a_stage_runs_its_segments_from_its_parent_and_records_its_provenance(demo_root: Path, tmp_path: Path,
+                                                                              monkeypatch) -> None:
+    data = DataSpec(demos=(Demos("pick", 1, 0), Demos("swap", 1, 1)))  # two of the three synthetic episodes
+    reg = {s.name: s for s in (
+        tiny("a", "3", data),
+        tiny("b", "2 4@3", data, init=InitSpec(parent="a", from_export=True, keep_stats=True)),
+        tiny("b2", "2", data, init=InitSpec(parent="b"), seed=1),
+        Stage("mean", average=("b", "b2")),
+        tiny("c", "2", DataSpec(demos=(Demos("pick", 2, 1),)), init=InitSpec(parent="mean")),
+    )}
+    runs = tmp_path / "runs"
+    trained = []
+    real = loop.train
+    monkeypatch.setattr(loop, "train", lambda cfg, prov=None: trained.append(cfg) or real(cfg, prov))
+    for s in list(reg.values())[:4]:
+        run_stage(s, runs, demo_root, f"wayvla-train {s.name}", reg)
+    assert [(c.out.name, c.schedule.steps, c.schedule.stop_at, c.resume) for c in trained] == [
+        ("a", 3, None, False), ("b", 2, None, False), ("b", 4, 3, True), ("b2", 2, None, False)]
+    assert trained[1].init.checkpoint == export_dir(runs, "a") and read_config(export_dir(runs, "a"))["dtype"] == \
+        "float16"
+    assert trained[3].init.checkpoint == runs / "b"
+    b = read_config(runs / "b")
+    assert b["norm_stats"] == read_config(runs / "a")["norm_stats"]  # keep_stats
+    meta = b["metadata"]
+    assert (meta["stage"], meta["parent"], meta["schedule"], meta["segment"], meta["step"]) == ("b", "a", "2 4@3",
+                                                                                             "4@3", 3)
+    assert meta["command"] == "wayvla-train b" and meta["init_from"] == "the fp16 export of a"
+    assert meta["episodes"] == ["pick_0000", "swap_0001"] and meta["train_config"]["schedule"]["stop_at"] == 3
+    assert meta["trained_from"] == recipes.history("b", reg) == (
+        f"a 3 on {data.describe()}; b 2 4@3 from a's fp16 export")
+    mean = read_config(runs / "mean")["metadata"]
+    assert mean["stage"] == "mean" and mean["average_of"] == ["b", "b2"] and len(mean["averaged_from"]) == 2
+    assert all(is_done(s, runs) for s in list(reg.values())[:4])
+    trained.clear()
+    for s in list(reg.values())[:4]:  # done: nothing runs again
+        run_stage(s, runs, demo_root, None, reg)
+    assert trained == []
+    with pytest.raises(ConfigError, match="1 of the 2 pick demos .* are not under"):  # pick_0001 was never recorded
+        run_stage(reg["c"], runs, demo_root, None, reg)
+    # overrides: --steps makes one segment, --init a checkpoint of one's own instead of the parent's
+    over = resolve(reg["b"], overrides={"schedule.steps": 5, "init.checkpoint": runs / "a", "optim.lr": 1e-3})
+    assert over.schedule == "5" and over.config.init.parent is None and over.config.optim.lr == 1e-3
+
+
+def test_wayvla_train_stage_resolves_the_registry_and_refuses_what_is_not_there(tmp_path: Path, capsys) -> None:
+    from wayvla_core import train as train_mod
+
+    assert train_mod.main(["visobj", "--dry-run", "--runs", str(tmp_path), "--config", "tiny"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2 and lines[0].startswith("wayvla-train --config tiny --data data/demos --demos "
+                                                   "pepper_banana:256:100")
+    assert f"--init {tmp_path}/block_ar_ngm_default_fp16" in lines[0] and "--steps 2100" in lines[1]
+    assert "--resume" in lines[1] and "--resume" not in lines[0]
+    assert train_mod.main(["nope"]) == 2
+    assert "unknown stage 'nope'" in capsys.readouterr().err
+    assert train_mod.main(["visobj", "--runs", str(tmp_path), "--data", str(tmp_path)]) == 2
+    assert "block_ar_ngm_default is not trained yet" in capsys.readouterr().err
+    cfg = train_mod.parse_args(["--data", str(tmp_path), "--out", "o", "--object-weight", "1"])
+    assert cfg.readouts == ReadOuts(object_weight=1) and cfg.trainable == Trainable()
+    assert json.dumps(cfg.to_dict())  # plain JSON for the checkpoint's metadata

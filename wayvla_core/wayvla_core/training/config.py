@@ -1,0 +1,564 @@
+"""A training run as one frozen config: what it trains on, what it starts from, how it trains.
+
+    TrainConfig(data=DataSpec(Path("data/demos"), demos=(Demos("pepper_banana", 512),)),
+                init=InitSpec(parent="vision", keep_stats=True), optim=Optimizer(lr=3e-4, warmup=20),
+                trainable=Trainable(freeze_vision=True), ...)
+
+Every section is a frozen dataclass that checks its own values; ``TrainConfig.__post_init__`` checks how they
+combine (a flag that would change nothing, or contradicts another, is refused with the reason). ``check_paths``
+is the part that looks at the disk (the demos, the layout files), run when a run starts, not when a recipe is
+written. ``FLAGS`` maps the `wayvla-train` flags onto the fields: ``config_from_flags`` / ``to_flags`` go both ways.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from wayvla_core.models.vla import FM_WEIGHT
+
+DEMO_SEED_START = 100  # training demos' first seed (the tasks' evaluation seeds are 1000+, tuning seeds 9000+)
+
+
+class ConfigError(ValueError):
+    """A training config that contradicts itself or names what does not exist."""
+
+
+def _check(ok: bool, msg: str) -> None:
+    if not ok:
+        raise ConfigError(msg)
+
+
+def _prob(v: float) -> bool:
+    return 0.0 <= v <= 1.0
+
+
+# --- data ----------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Demos:
+    """``episodes`` scripted demonstrations of ``task`` on consecutive seeds from ``seed_start``, as
+    ``wayvla-sim-demos`` names them (``<task>_<seed:04d>``)."""
+
+    task: str
+    episodes: int
+    seed_start: int = DEMO_SEED_START
+
+    def __post_init__(self) -> None:
+        _check(bool(self.task) and self.episodes >= 1 and self.seed_start >= 0,
+               f"Demos({self.task!r}, {self.episodes}, {self.seed_start}): a task, >= 1 episodes, a seed >= 0")
+
+    @property
+    def seeds(self) -> range:
+        return range(self.seed_start, self.seed_start + self.episodes)
+
+    def names(self) -> list[str]:
+        return [f"{self.task}_{s:04d}" for s in self.seeds]
+
+    def __str__(self) -> str:  # the --demos argument
+        return f"{self.task}:{self.episodes}:{self.seed_start}"
+
+    @classmethod
+    def parse(cls, text: str) -> Demos:
+        """``TASK:N[:SEED_START]`` (the --demos argument)."""
+        parts = text.split(":")
+        try:
+            if len(parts) not in (2, 3):
+                raise ValueError
+            return cls(parts[0], int(parts[1]), int(parts[2]) if len(parts) == 3 else DEMO_SEED_START)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: TASK:N[:SEED_START], e.g. pepper_banana:512:100") from None
+
+    def describe(self) -> str:
+        return f"{self.episodes} {self.task} demos (seeds {self.seed_start}..{self.seeds[-1]})"
+
+    def command(self, out: Path, image_size: int) -> list[str]:
+        """The command that records (only the missing of) these demos into ``out``."""
+        return ["wayvla-sim-demos", "--task", self.task, "--episodes", str(self.episodes), "--seed-start",
+                str(self.seed_start), "--out", str(out), "--image-size", str(image_size), "--skip-existing"]
+
+
+@dataclass(frozen=True)
+class Layouts:
+    """``count`` labelled layouts per task (``wayvla-sim-layouts``: one first-camera frame each) from seed
+    ``seed_start`` (outside the demos' and every task's evaluation seeds)."""
+
+    tasks: tuple[str, ...]
+    count: int
+    seed_start: int = 30000
+
+    def __post_init__(self) -> None:
+        _check(bool(self.tasks) and self.count >= 1, f"Layouts({self.tasks}, {self.count}): tasks and a count >= 1")
+
+    def file_name(self, size: int) -> str:
+        return f"layouts{self.count}_s{self.seed_start}_{size}px.npz"
+
+    def describe(self) -> str:
+        return f"{self.count} layouts per task of {', '.join(self.tasks)} (seeds {self.seed_start}..)"
+
+    def command(self, out: Path, image_size: int, size: int) -> list[str]:
+        return ["wayvla-sim-layouts", "--task", *self.tasks, "--count", str(self.count), "--seed-start",
+                str(self.seed_start), "--image-size", str(image_size), "--size", str(size), "--out", str(out)]
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """Which episodes train: those ``demos`` name, picked from the directory ``root`` (without rules: every episode
+    bag under it), plus labelled frames for the image read-out (``layouts`` by rule, written under ``root``, and
+    ``pool`` files)."""
+
+    root: Path | None = None
+    demos: tuple[Demos, ...] = ()
+    layouts: Layouts | None = None
+    pool: tuple[Path, ...] = ()
+    image_size: int = 224  # the camera size the demos are recorded at (the model resizes to its own)
+    val_episodes: int | None = None  # held-out episodes (None: ~10 %, at least 1)
+
+    def __post_init__(self) -> None:
+        names = self.episode_names()
+        _check(len(set(names)) == len(names), f"data: rules {self.demos} name some episodes twice")
+        _check(self.val_episodes is None or self.val_episodes >= 0, "--val-episodes must be >= 0")
+        _check(16 <= self.image_size <= 1024, "--image-size must lie in [16, 1024]")
+
+    def episode_names(self) -> list[str]:
+        """The episodes the rules name, in the order training reads them (by name); [] without rules."""
+        return sorted(n for d in self.demos for n in d.names())
+
+    def episode_dirs(self) -> list[Path] | None:
+        """The rules' episode directories under ``root``, or None (every episode under ``root``)."""
+        if not self.demos:
+            return None
+        return [self.root / n for n in self.episode_names()]
+
+    def pool_files(self, size: int) -> tuple[Path, ...]:
+        """Every layout file, the rule's (for the model's image ``size``) first."""
+        rule = (self.root / self.layouts.file_name(size),) if self.layouts is not None and self.root else ()
+        return rule + tuple(self.pool)
+
+    def describe(self) -> str:
+        """One line: the demos by rule (or the directory) and the layouts."""
+        if not self.demos:
+            text = f"every episode under {self.root}"
+        else:
+            text = describe_demos(self.demos)
+        if self.layouts is not None:
+            text += f" and {self.layouts.describe()}"
+        return text + "".join(f" and layouts {p}" for p in self.pool)
+
+
+def describe_demos(demos: tuple[Demos, ...]) -> str:
+    """E.g. "512 demos per task of pepper_banana, pepper_swap (seeds 100..611)" where every rule has the same count
+    and seeds, else each rule's own description."""
+    if len(demos) > 1 and len({(d.episodes, d.seed_start) for d in demos}) == 1:
+        d = demos[0]
+        return (f"{d.episodes} demos per task of {', '.join(x.task for x in demos)} "
+                f"(seeds {d.seed_start}..{d.seeds[-1]})")
+    return ", ".join(d.describe() for d in demos)
+
+
+# --- the other sections --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ModelSpec:
+    config: str = "small"
+    profile: str = "dual_arm"
+    decoder: str = "block_ar"
+    conditioning: str | None = None  # None: the config's (ngm)
+    cameras: tuple[str, ...] | None = None  # None: the config's
+    fm_weight: float = FM_WEIGHT
+    text_tokenizer: Path | None = None  # PaliGemma's SentencePiece model file (config pi05)
+
+    def __post_init__(self) -> None:
+        from wayvla_core.models.configs import config_names
+        from wayvla_core.models.ngm import MODES
+        from wayvla_core.models.planner import DECODERS
+        from wayvla_core.profiles import get_profile, profile_names
+
+        _check(self.config in config_names(), f"--config {self.config}: one of {', '.join(config_names())}")
+        _check(self.profile in profile_names(), f"--profile {self.profile}: one of {', '.join(profile_names())}")
+        _check(self.decoder in DECODERS, f"--decoder {self.decoder}: one of {', '.join(DECODERS)}")
+        _check(self.conditioning is None or self.conditioning in MODES,
+               f"--conditioning {self.conditioning}: one of {', '.join(MODES)}")
+        if self.cameras is not None:
+            known = get_profile(self.profile).camera_names
+            _check(bool(self.cameras) and all(c in known for c in self.cameras)
+                   and len(set(self.cameras)) == len(self.cameras),
+                   f"--cameras {' '.join(self.cameras)}: each once, of the {self.profile} robot's {', '.join(known)}")
+        _check(self.fm_weight >= 0, "--fm-weight must be >= 0")
+
+
+@dataclass(frozen=True)
+class InitSpec:
+    """What the weights start from: a recipe stage (``parent``: its run, or with ``from_export`` the fp16 export
+    of its run, as the bundle's runs started) or a wayvla checkpoint directory, and / or an openpi / LeRobot pi0.5
+    checkpoint directory (``pi05``); ``keep_stats`` keeps the checkpoint's normalization (token bins, action
+    scaling, NGM's sigma) instead of recomputing it from the data. A run resolves ``parent`` to ``checkpoint``."""
+
+    checkpoint: Path | None = None
+    parent: str | None = None
+    from_export: bool = False
+    keep_stats: bool = False
+    pi05: Path | None = None
+
+    def __post_init__(self) -> None:
+        _check(not self.from_export or self.parent is not None, "init: from_export starts from a parent stage's export")
+
+    @property
+    def given(self) -> bool:
+        """A wayvla checkpoint starts the run (or will, once ``parent`` is resolved)."""
+        return self.checkpoint is not None or self.parent is not None
+
+
+@dataclass(frozen=True)
+class Optimizer:
+    """AdamW (betas 0.9, 0.95), linear warm-up then cosine decay to ``lr * min_lr_ratio``, gradient clipping."""
+
+    lr: float = 3e-4
+    min_lr_ratio: float = 0.1
+    warmup: int | None = None  # None: 5 % of the schedule's steps
+    weight_decay: float = 0.01
+    clip: float = 1.0
+    batch_planner: int = 80  # planner windows per step (global)
+    batch_expert: int = 80  # expert segments per step (global)
+
+    def __post_init__(self) -> None:
+        _check(self.lr > 0 and _prob(self.min_lr_ratio), "--lr must be > 0 and --min-lr-ratio in [0, 1]")
+        _check(self.warmup is None or self.warmup >= 0, "--warmup must be >= 0")
+        _check(self.weight_decay >= 0 and self.clip > 0, "--weight-decay must be >= 0 and --clip > 0")
+        for name in ("batch_planner", "batch_expert"):
+            _check(getattr(self, name) >= 1, f"--{name.replace('_', '-')} must be >= 1")
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    """What the batches show besides the demonstrations as they are (targets always stay the demonstration's)."""
+
+    shift_prob: float = 0.1  # ±1-step observation shift of planner windows
+    state_noise_prob: float = 0.0  # share of planner windows whose state block is perturbed
+    state_noise_bins: int = 0
+    plan_noise_prob: float = 0.0  # share of teacher-forced plan blocks perturbed as inputs
+    plan_noise_bins: int = 0
+    first_window_frac: float = 0.0  # share of each planner batch drawn from the episodes' first windows
+    self_feed_prob: float = 0.0  # share of windows fed the planner's own greedy blocks (scheduled sampling)
+
+    def __post_init__(self) -> None:
+        _check(_prob(self.shift_prob), "--shift-prob must be in [0, 1]")
+        _check(_prob(self.state_noise_prob) and self.state_noise_bins >= 0,
+               "--state-noise-prob must be in [0, 1] and --state-noise-bins >= 0")
+        _check(_prob(self.plan_noise_prob) and self.plan_noise_bins >= 0,
+               "--plan-noise-prob must be in [0, 1] and --plan-noise-bins >= 0")
+        _check(_prob(self.self_feed_prob), "--self-feed-prob must be in [0, 1]")
+        _check(_prob(self.first_window_frac), "--first-window-frac must be in [0, 1]")
+
+
+@dataclass(frozen=True)
+class ReadOuts:
+    """The training-only localization read-outs (never saved): the target objects' xy (and grasp yaws) from the
+    plan positions (``object_weight``) and from the first camera's image tokens (``object_vision_weight``), the
+    latter also on ``object_frames`` extra labelled frames per step."""
+
+    object_weight: float = 0.0
+    object_vision_weight: float = 0.0
+    object_yaw_weight: float = 0.0
+    object_yaw_names: tuple[str, ...] | None = None  # None: every object with a yaw symmetry
+    object_first_block: bool = False  # the plan read-out on the first plan block only
+    object_frames: int = 0
+
+    def __post_init__(self) -> None:
+        _check(self.object_weight >= 0 and self.object_vision_weight >= 0,
+               "--object-weight and --object-vision-weight must be >= 0")
+        _check(self.object_yaw_weight >= 0 and (not self.object_yaw_weight or self.any),
+               "--object-yaw-weight must be >= 0 and is a part of the localization losses: it needs "
+               "--object-weight or --object-vision-weight > 0")
+        _check(not self.object_yaw_names or bool(self.object_yaw_weight),
+               "--object-yaw-names picks the yaws of --object-yaw-weight: it needs --object-yaw-weight > 0")
+        _check(self.object_frames >= 0 and (not self.object_frames or bool(self.object_vision_weight)),
+               "--object-frames must be >= 0 and feeds the image-token read-out: it needs --object-vision-weight > 0")
+        _check(not self.object_first_block or bool(self.object_weight),
+               "--object-first-block moves the plan-position localization loss: it needs --object-weight > 0")
+
+    @property
+    def any(self) -> bool:
+        return self.object_weight > 0 or self.object_vision_weight > 0
+
+
+@dataclass(frozen=True)
+class Trainable:
+    """Which weights train: all (default), the vision encoder alone, all but the vision encoder, LoRA adapters."""
+
+    vision_only: bool = False
+    freeze_vision: bool = False
+    lora_rank: int | None = None  # None: 16 for the pi05 config, 0 (full training) otherwise
+    knowledge_insulation: bool = False  # no expert gradients into the backbone
+
+    def __post_init__(self) -> None:
+        _check(self.lora_rank is None or self.lora_rank >= 0, "--lora-rank must be >= 0")
+        _check(not (self.vision_only and self.freeze_vision),
+               "--freeze-vision keeps the encoder that --vision-only trains: pass one")
+
+
+@dataclass(frozen=True)
+class Schedule:
+    steps: int = 2000  # the learning-rate schedule's length
+    stop_at: int | None = None  # end this run at this step of the schedule (resumable); None: the whole schedule
+    val_every: int = 100
+    val_batches: int = 4
+    save_every: int = 200
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "val_every", "val_batches", "save_every"):
+            _check(getattr(self, name) >= 1, f"--{name.replace('_', '-')} must be >= 1")
+        _check(self.stop_at is None or 1 <= self.stop_at <= self.steps,
+               f"--stop-at {self.stop_at} must be a step of the schedule, 1..--steps ({self.steps})")
+
+    @property
+    def end(self) -> int:
+        return self.steps if self.stop_at is None else self.stop_at
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    data: DataSpec = field(default_factory=DataSpec)
+    out: Path | None = None  # the checkpoint directory to write
+    model: ModelSpec = field(default_factory=ModelSpec)
+    init: InitSpec = field(default_factory=InitSpec)
+    optim: Optimizer = field(default_factory=Optimizer)
+    augment: Augmentation = field(default_factory=Augmentation)
+    readouts: ReadOuts = field(default_factory=ReadOuts)
+    trainable: Trainable = field(default_factory=Trainable)
+    schedule: Schedule = field(default_factory=Schedule)
+    seed: int = 0
+    resume: bool = False  # continue from out/train_state.pt
+    fp16: bool = False  # store the checkpoint's weights as float16
+    device: str = "auto"
+    threads: int | None = None  # torch CPU threads per process
+
+    def __post_init__(self) -> None:
+        r, t, init = self.readouts, self.trainable, self.init
+        _check(not init.keep_stats or init.given,
+               "--init-stats keeps the --init checkpoint's normalization: pass --init CHECKPOINT")
+        _check(not t.vision_only or bool(r.object_frames and r.object_vision_weight and init.given),
+               "--vision-only trains the encoder on --object-frames' frames (the image-token read-out, "
+               "--object-vision-weight > 0) and keeps the rest of --init: it needs all three")
+        _check(not t.freeze_vision or bool(init.given and not r.object_vision_weight and not r.object_frames),
+               "--freeze-vision keeps --init's encoder (needs --init) and contradicts --object-vision-weight and "
+               "--object-frames (they train the encoder)")
+        _check(not (self.data.layouts or self.data.pool) or bool(r.object_frames),
+               "--object-frames-pool is where --object-frames' frames come from: it needs --object-frames > 0")
+        _check(self.threads is None or self.threads >= 1, "--threads must be >= 1")
+
+    # -- derived ---------------------------------------------------------------------------------------------
+    @property
+    def lora_rank(self) -> int:
+        t = self.trainable.lora_rank
+        return t if t is not None else (16 if self.model.config == "pi05" else 0)
+
+    @property
+    def warmup(self) -> int:
+        w = self.optim.warmup
+        return w if w is not None else max(1, self.schedule.steps // 20)
+
+    def pool_files(self) -> tuple[Path, ...]:
+        from wayvla_core.models.configs import get_config
+
+        if not (self.data.layouts or self.data.pool):
+            return ()
+        return self.data.pool_files(get_config(self.model.config, self.model.profile).image_size)
+
+    def check_paths(self) -> None:
+        """What a run needs on disk (ConfigError naming the command that makes what is missing)."""
+        d = self.data
+        if d.root is None:
+            raise ConfigError("--data is needed: a directory of demonstration episode bags")
+        if self.out is None:
+            raise ConfigError("--out is needed: the checkpoint directory to write")
+        if self.init.checkpoint is None and self.init.parent is not None:
+            raise ConfigError(f"init: the parent stage {self.init.parent!r} is not resolved to a checkpoint; run the "
+                              f"stage with `wayvla-train {self.init.parent}` first, or pass --init CHECKPOINT")
+        if self.init.checkpoint is not None and not Path(self.init.checkpoint).is_dir():
+            raise ConfigError(f"--init {self.init.checkpoint} is not a checkpoint directory")
+        if not d.root.is_dir():
+            raise ConfigError(f"--data {d.root} is not a directory of episode bags")
+        for rule in d.demos:
+            missing = [n for n in rule.names() if not (d.root / n / "metadata.yaml").is_file()]
+            if missing:
+                raise ConfigError(f"{len(missing)} of the {rule.describe()} are not under {d.root} (first: "
+                                  f"{missing[0]}); record them with `{' '.join(rule.command(d.root, d.image_size))}`")
+        for f in self.pool_files():
+            if not f.is_file():
+                raise ConfigError(f"--object-frames-pool {f} does not exist (write it with wayvla-sim-layouts)")
+
+    def with_layout_files(self) -> TrainConfig:
+        """The same run with its layouts rule as the file it names (what flags can say)."""
+        return replace(self, data=replace(self.data, layouts=None, pool=self.pool_files()))
+
+    def to_dict(self) -> dict:
+        """Plain JSON types (paths as strings), for a checkpoint's metadata."""
+        return _plain(dataclasses.asdict(self))
+
+    def with_(self, **paths: Any) -> TrainConfig:
+        """A copy with dotted fields replaced: ``cfg.with_(**{"schedule.steps": 10, "seed": 1})`` (each section
+        rebuilt once, so fields that are checked together change together)."""
+        return _replace_paths(self, {tuple(k.split(".")): v for k, v in paths.items()})
+
+
+def _replace_paths(obj: Any, values: dict[tuple[str, ...], Any]) -> Any:
+    if not values:
+        return obj
+    direct = {k[0]: v for k, v in values.items() if len(k) == 1}
+    nested: dict[str, dict] = {}
+    for k, v in values.items():
+        if len(k) > 1:
+            nested.setdefault(k[0], {})[k[1:]] = v
+    for name, sub in nested.items():
+        direct[name] = _replace_paths(direct.get(name, getattr(obj, name)), sub)
+    return replace(obj, **direct)
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_plain(x) for x in v]
+    return str(v) if isinstance(v, Path) else v
+
+
+# --- flags ---------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Flag:
+    flag: str  # spelled out (the docs check greps for it)
+    path: str  # the TrainConfig field it sets ("optim.lr")
+    kind: Any  # int | float | str | Path | bool (a switch) | list[...] (one or more values)
+    help: str
+    metavar: str | None = None
+
+
+FLAGS: tuple[Flag, ...] = (
+    Flag("--config", "model.config", str, "model config (tiny | small | pi05)"),
+    Flag("--profile", "model.profile", str, "robot profile"),
+    Flag("--data", "data.root", Path, "directory of demonstration episode bags (with STAGE: where its demos are)"),
+    Flag("--demos", "data.demos", list[Demos.parse], "the episodes of --data to train on, by rule (default: all)",
+         metavar="TASK:N[:SEED]"),
+    Flag("--out", "out", Path, "checkpoint directory to write (with STAGE: default RUNS/STAGE)"),
+    Flag("--decoder", "model.decoder", str, "planner decoder: block_ar | token_ar"),
+    Flag("--conditioning", "model.conditioning", str, "ngm | suffix | naive (default: the config's)"),
+    Flag("--cameras", "model.cameras", list[str], "cameras that feed the model, in order (default: the config's)",
+         metavar="CAMERA"),
+    Flag("--steps", "schedule.steps", int, "length of the learning-rate schedule (with STAGE: one segment)"),
+    Flag("--stop-at", "schedule.stop_at", int, "end this run at this step of the schedule (resumable)"),
+    Flag("--batch-planner", "optim.batch_planner", int, "planner windows per step (global)"),
+    Flag("--batch-expert", "optim.batch_expert", int, "expert segments per step (global)"),
+    Flag("--lr", "optim.lr", float, "peak learning rate"),
+    Flag("--min-lr-ratio", "optim.min_lr_ratio", float, "cosine decay ends at lr * this"),
+    Flag("--warmup", "optim.warmup", int, "warm-up steps (default: 5%% of --steps)"),
+    Flag("--weight-decay", "optim.weight_decay", float, "AdamW weight decay"),
+    Flag("--clip", "optim.clip", float, "gradient-norm clip"),
+    Flag("--fm-weight", "model.fm_weight", float, "λ of CE + λ·FM"),
+    Flag("--knowledge-insulation", "trainable.knowledge_insulation", bool, "no expert gradients into the backbone"),
+    Flag("--lora-rank", "trainable.lora_rank", int, "LoRA rank (default: 16 for pi05, 0 = full training)"),
+    Flag("--val-episodes", "data.val_episodes", int, "held-out episodes (default: ~10%%, at least 1)"),
+    Flag("--val-every", "schedule.val_every", int, "validate every this many steps"),
+    Flag("--val-batches", "schedule.val_batches", int, "validation batches of each kind"),
+    Flag("--save-every", "schedule.save_every", int, "save every this many steps"),
+    Flag("--init", "init.checkpoint", Path, "start from this wayvla checkpoint's weights"),
+    Flag("--init-stats", "init.keep_stats", bool, "keep the --init checkpoint's normalization (token bins, σ_Δ)"),
+    Flag("--init-pi05", "init.pi05", Path, "start from an openpi / LeRobot pi0.5 PyTorch checkpoint (--config pi05)"),
+    Flag("--text-tokenizer", "model.text_tokenizer", Path, "PaliGemma's SentencePiece model file (--config pi05)"),
+    Flag("--fp16", "fp16", bool, "store the checkpoint weights as float16"),
+    Flag("--seed", "seed", int, "seed of the weights, the held-out split and the batch order"),
+    Flag("--resume", "resume", bool, "continue from --out/train_state.pt (STAGE runs resume by themselves)"),
+    Flag("--device", "device", str, "auto | cpu | cuda | cuda:N"),
+    Flag("--threads", "threads", int, "torch CPU threads per process"),
+    Flag("--shift-prob", "augment.shift_prob", float, "±1-step observation shift of planner windows"),
+    Flag("--state-noise-prob", "augment.state_noise_prob", float, "share of planner windows with a perturbed state"),
+    Flag("--state-noise-bins", "augment.state_noise_bins", int, "largest per-joint offset of that noise, bins"),
+    Flag("--plan-noise-prob", "augment.plan_noise_prob", float, "share of teacher-forced plan blocks perturbed"),
+    Flag("--plan-noise-bins", "augment.plan_noise_bins", int, "largest per-joint offset of that noise, bins"),
+    Flag("--first-window-frac", "augment.first_window_frac", float, "share of each planner batch from first windows"),
+    Flag("--self-feed-prob", "augment.self_feed_prob", float, "share of planner windows fed the planner's own blocks"),
+    Flag("--object-weight", "readouts.object_weight", float, "weight of the plan positions' object read-out (0 = off)"),
+    Flag("--object-vision-weight", "readouts.object_vision_weight", float,
+         "weight of the image tokens' object read-out (0 = off)"),
+    Flag("--object-yaw-weight", "readouts.object_yaw_weight", float, "weight of the grasp yaws in both read-outs"),
+    Flag("--object-yaw-names", "readouts.object_yaw_names", list[str], "objects whose yaw is learned (default: all)",
+         metavar="NAME"),
+    Flag("--object-first-block", "readouts.object_first_block", bool, "plan read-out on the first plan block only"),
+    Flag("--object-frames", "readouts.object_frames", int, "extra labelled frames per step for the image read-out"),
+    Flag("--object-frames-pool", "data.pool", list[Path], "wayvla-sim-layouts files half of those frames come from",
+         metavar="NPZ"),
+    Flag("--vision-only", "trainable.vision_only", bool, "train the vision encoder alone, on the image read-out"),
+    Flag("--freeze-vision", "trainable.freeze_vision", bool, "keep the --init checkpoint's vision encoder"),
+    Flag("--image-size", "data.image_size", int, "camera size the demos are recorded at, px (make policy)"),
+)
+FLAG_BY_PATH = {f.path: f for f in FLAGS}
+
+
+def add_flags(ap: argparse.ArgumentParser) -> None:
+    """Every flag, with no default (argparse.SUPPRESS): what was given is what ``config_from_flags`` sets."""
+    for f in FLAGS:
+        dest = f.flag[2:].replace("-", "_")
+        if f.kind is bool:
+            ap.add_argument(f.flag, dest=dest, action="store_true", default=argparse.SUPPRESS,
+                            help=f"{f.help} [{f.path}]")
+            continue
+        many = getattr(f.kind, "__origin__", None) is list
+        typ = f.kind.__args__[0] if many else f.kind
+        metavar = f.metavar or {int: "N", float: "X", Path: "PATH"}.get(typ, "NAME")
+        ap.add_argument(f.flag, dest=dest, type=typ, nargs="+" if many else None, default=argparse.SUPPRESS,
+                        metavar=metavar, help=f"{f.help} [{f.path}]")
+
+
+def given_fields(ns: argparse.Namespace) -> dict[str, Any]:
+    """{field path: value} of the flags in ``ns`` (lists as tuples)."""
+    out = {}
+    for f in FLAGS:
+        dest = f.flag[2:].replace("-", "_")
+        if hasattr(ns, dest):
+            v = getattr(ns, dest)
+            out[f.path] = tuple(v) if isinstance(v, list) else v
+    return out
+
+
+def config_from_flags(argv: list[str], base: TrainConfig | None = None) -> TrainConfig:
+    """The config a flag-style command line describes (``base``'s fields where a flag is not given); the recorded
+    ``command`` of a checkpoint reads back through this. Raises ConfigError."""
+    ap = argparse.ArgumentParser(add_help=False, exit_on_error=False)
+    add_flags(ap)
+    try:
+        ns = ap.parse_args(argv)
+    except (argparse.ArgumentError, SystemExit) as e:
+        raise ConfigError(f"not a wayvla-train command line: {' '.join(argv)} ({e})") from None
+    return apply_fields(base or TrainConfig(), given_fields(ns))
+
+
+def apply_fields(cfg: TrainConfig, values: dict[str, Any]) -> TrainConfig:
+    """``cfg`` with dotted fields replaced, the sections re-validated; ConfigError on a bad value."""
+    try:
+        return cfg.with_(**values)
+    except TypeError as e:  # a value of the wrong type deep in a check
+        raise ConfigError(str(e)) from None
+
+
+def to_flags(cfg: TrainConfig) -> list[str]:
+    """A flag-style command line (without the program name) of ``cfg``: the flags whose value differs from the
+    default. ``config_from_flags(to_flags(cfg))`` gives ``cfg`` back for a config without data rules."""
+    default, out = TrainConfig(), []
+    for f in FLAGS:
+        v, d = _get(cfg, f.path), _get(default, f.path)
+        if v == d:
+            continue
+        if f.kind is bool:
+            out.append(f.flag) if v else None
+        elif isinstance(v, tuple):
+            out += [f.flag, *map(str, v)]
+        else:
+            out += [f.flag, str(v)]
+    return out
+
+
+def _get(cfg: Any, path: str) -> Any:
+    for p in path.split("."):
+        cfg = getattr(cfg, p)
+    return cfg
+

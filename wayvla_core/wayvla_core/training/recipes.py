@@ -1,0 +1,278 @@
+"""The named registry of training stages: the bundled default's whole recipe, one object per run.
+
+Each ``Stage`` names its parent (``config.init.parent``: the run it starts from) and its data by rule (e.g.
+``Demos("pepper_banana", 512)``: seeds 100..611 as ``wayvla-sim-demos`` records them), and runs as one or more
+segments: learning-rate schedules resumed one after another (``"900 2100"``: a 900-step schedule, then resumed
+with a 2100-step one, the rate rising again; ``"2400@1600"``: a 2400-step schedule stopped at step 1600). A stage
+with ``average`` is the mean of those stages' weights (``wayvla-average``) instead of a training run.
+
+    wayvla-train visobj --data data/demos --runs runs/policy      # one stage (its parent's run must exist)
+    make policy                                                    # every stage, in order, then the export
+
+``BUNDLE`` is the stage exported as ``wayvla_core/wayvla_core/checkpoints/default``; ``history`` writes a stage's
+chain as a checkpoint records it (``trained_from``), ``provenance`` the metadata every checkpoint of a stage gets.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, replace
+
+from wayvla_core.training.config import (
+    Augmentation,
+    ConfigError,
+    DataSpec,
+    Demos,
+    InitSpec,
+    Layouts,
+    ModelSpec,
+    Optimizer,
+    ReadOuts,
+    Schedule,
+    Trainable,
+    TrainConfig,
+    describe_demos,
+)
+
+TASKS = ("pepper_banana", "pepper_swap", "shelf_placement")
+BUNDLE = "visfz_pbonly"  # make policy exports this stage as the bundled default
+
+
+@dataclass(frozen=True)
+class Segment:
+    steps: int  # the schedule's length
+    stop_at: int | None = None  # where this segment ends in it (None: its end)
+
+    @property
+    def end(self) -> int:
+        return self.steps if self.stop_at is None else self.stop_at
+
+    def __str__(self) -> str:
+        return str(self.steps) if self.stop_at is None else f"{self.steps}@{self.stop_at}"
+
+
+def segments(text: str) -> tuple[Segment, ...]:
+    """``"800 2400@1600"`` -> (Segment(800), Segment(2400, 1600))."""
+    out = []
+    for word in text.split():
+        m = re.fullmatch(r"(\d+)(?:@(\d+))?", word)
+        if not m:
+            raise ConfigError(f"segment {word!r}: STEPS or STEPS@STOP")
+        out.append(Segment(int(m[1]), int(m[2]) if m[2] else None))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One run of the recipe: ``config`` (data by rule, init by parent; ``out`` and the parent's checkpoint are
+    filled in when it runs, its schedule's steps / stop_at per segment) trained segment by segment, or the mean
+    of the ``average`` stages' weights."""
+
+    name: str
+    config: TrainConfig | None = None
+    segments: tuple[Segment, ...] = ()
+    average: tuple[str, ...] = ()
+    why: str = ""  # one line: what the stage is for
+
+    def __post_init__(self) -> None:
+        if self.average:
+            if self.config is not None or self.segments or len(self.average) < 2:
+                raise ConfigError(f"stage {self.name}: an average of two or more stages, with no config")
+            return
+        if self.config is None or not self.segments:
+            raise ConfigError(f"stage {self.name}: a config and at least one segment")
+        ends = [s.end for s in self.segments]
+        if any(b <= a for a, b in zip(ends, ends[1:], strict=False)):
+            raise ConfigError(f"stage {self.name}: every segment must end past the one before ({self.schedule})")
+        for s in self.segments:  # each segment is a valid config of its own
+            self.segment_config(s)
+
+    @property
+    def parent(self) -> str | None:
+        """The stage whose weights this one starts from (an average: its last input)."""
+        return self.average[-1] if self.average else self.config.init.parent
+
+    @property
+    def parents(self) -> tuple[str, ...]:
+        return self.average or ((self.parent,) if self.parent else ())
+
+    @property
+    def schedule(self) -> str:
+        return " ".join(map(str, self.segments))
+
+    @property
+    def end(self) -> int:
+        """The step the stage ends at (0 for an average)."""
+        return self.segments[-1].end if self.segments else 0
+
+    def segment_config(self, seg: Segment) -> TrainConfig:
+        return self.config.with_(**{"schedule.steps": seg.steps, "schedule.stop_at": seg.stop_at})
+
+
+# --- the bundled default's recipe ----------------------------------------------------------------------------
+def per_task(n: int, tasks: tuple[str, ...] = TASKS) -> tuple[Demos, ...]:
+    return tuple(Demos(t, n) for t in tasks)
+
+
+def _train(name: str, segs: str, why: str, **sections) -> Stage:
+    seg = segments(segs)
+    sections.setdefault("model", ModelSpec("small", decoder="block_ar", conditioning="ngm"))
+    sch = sections.pop("schedule", Schedule())
+    sections["schedule"] = replace(sch, steps=seg[-1].steps, stop_at=seg[-1].stop_at)
+    return Stage(name, TrainConfig(**sections), seg, why=why)
+
+
+def _bundle() -> tuple[Stage, ...]:
+    b16 = dict(batch_planner=16, batch_expert=16)
+    demos128, demos256, demos512 = (DataSpec(demos=per_task(n)) for n in (128, 256, 512))
+    every25 = Schedule(save_every=25, val_every=100, val_batches=4)
+    stages = [
+        _train(f"{dec}_{cond}", "2200", "the paper's three variants on the same data, init, seed and steps",
+               data=demos128, model=ModelSpec("small", decoder=dec, conditioning=cond),
+               optim=Optimizer(lr=1e-3, **b16), schedule=every25, threads=1)
+        for dec, cond in (("token_ar", "suffix"), ("block_ar", "suffix"), ("block_ar", "ngm"))
+    ]
+    stages.append(_train("block_ar_ngm_default", "3000", "block_ar_ngm trained on, on more layouts",
+                         data=demos256, init=InitSpec(parent="block_ar_ngm"), optim=Optimizer(lr=5e-4, **b16),
+                         schedule=every25))
+    noise = dict(state_noise_prob=0.5, state_noise_bins=12)
+    objects = ReadOuts(object_weight=3, object_vision_weight=3)
+    first = replace(objects, object_first_block=True)
+    stages += [
+        _train("visobj", "900 2100", "the objects' positions read off the plan positions and the images",
+               data=demos256, init=InitSpec(parent="block_ar_ngm_default", from_export=True),
+               optim=Optimizer(lr=5e-4, **b16), readouts=objects,
+               augment=Augmentation(**noise, plan_noise_prob=0.5, plan_noise_bins=12, first_window_frac=0.5),
+               schedule=Schedule(save_every=50, val_every=300, val_batches=2)),
+        _train("firstwin", "800 2400@1600", "first windows only, the objects read from the first plan block",
+               data=demos256, init=InitSpec(parent="visobj"), optim=Optimizer(lr=3e-4, warmup=20, **b16),
+               readouts=first,
+               augment=Augmentation(**noise, plan_noise_prob=0.5, plan_noise_bins=12, first_window_frac=1.0),
+               schedule=Schedule(save_every=100, val_every=400)),
+        _train("selffeed", "1200 2700 3900", "all windows again, half of them fed the planner's own blocks",
+               data=demos256, init=InitSpec(parent="firstwin"), optim=Optimizer(lr=3e-4, warmup=20, **b16),
+               readouts=first, augment=Augmentation(**noise, first_window_frac=0.5, self_feed_prob=0.5),
+               schedule=Schedule(save_every=100, val_every=400)),
+    ]
+    yaw = dict(object_yaw_weight=1, object_yaw_names=("banana",))  # the banana's yaw picks the right wrist's branch
+    stages.append(_train(
+        "vision", "5000", "the vision encoder alone on labelled layouts (the planner's own never learned the yaws)",
+        data=replace(demos512, layouts=Layouts(TASKS, 8000)), init=InitSpec(parent="selffeed", keep_stats=True),
+        trainable=Trainable(vision_only=True), readouts=ReadOuts(object_vision_weight=1, object_frames=128, **yaw),
+        optim=Optimizer(lr=1e-3, warmup=50, **b16), schedule=Schedule(val_every=500), threads=2))
+
+    def frozen(name: str, schedule: str, parent: str, why: str, data: DataSpec = demos512, seed: int = 0,
+               self_feed: float = 1.0, from_export: bool = False) -> Stage:
+        """The planner and expert on the vision stage's encoder, kept frozen."""
+        return _train(name, schedule, why, data=data, seed=seed, threads=2,
+                      init=InitSpec(parent=parent, keep_stats=True, from_export=from_export),
+                      trainable=Trainable(freeze_vision=True), optim=Optimizer(lr=3e-4, warmup=20, **b16),
+                      augment=Augmentation(**noise, first_window_frac=0.5, self_feed_prob=self_feed),
+                      readouts=ReadOuts(object_weight=3, object_first_block=True, **yaw))
+
+    focus = DataSpec(demos=(Demos("pepper_banana", 512), Demos("pepper_swap", 256)))
+    stages += [
+        frozen("visfz", "1500", "vision", "the planner and expert on that encoder, frozen", self_feed=0.5),
+        frozen("visfz_sf1", "1500", "visfz", "every planner window fed its own decoded blocks"),
+        frozen("visfz_sf2", "2000", "visfz_sf1", "more of it in another batch order", seed=1),
+        frozen("visfz_pb", "2000", "visfz_sf2", "pepper_banana's demos and half as many of pepper_swap's", data=focus),
+        frozen("visfz_pb2", "1500", "visfz_pb", "more of it in another batch order", data=focus, seed=1),
+        Stage("visfz_pb_avg", average=("visfz_pb", "visfz_pb2"), why="the mean of the two focus runs' weights"),
+        frozen(BUNDLE, "1500", "visfz_pb_avg", "the mean's fp16 export on pepper_banana's demos alone",
+               data=DataSpec(demos=(Demos("pepper_banana", 512),)), seed=2, from_export=True),
+    ]
+    return tuple(stages)
+
+
+STAGES: dict[str, Stage] = {s.name: s for s in _bundle()}
+
+
+def get_stage(name: str, registry: dict[str, Stage] | None = None) -> Stage:
+    reg = STAGES if registry is None else registry
+    if name not in reg:
+        raise ConfigError(f"unknown stage {name!r}; the stages: {', '.join(reg)}")
+    return reg[name]
+
+
+def needed(name: str, registry: dict[str, Stage] | None = None) -> list[Stage]:
+    """``name`` and every stage it needs, parents first (in registry order)."""
+    reg = STAGES if registry is None else registry
+    want: set[str] = set()
+
+    def visit(n: str) -> None:
+        if n not in want:
+            want.add(n)
+            for p in get_stage(n, reg).parents:
+                visit(p)
+
+    visit(name)
+    return [s for s in reg.values() if s.name in want]
+
+
+def chain(name: str, registry: dict[str, Stage] | None = None) -> list[Stage]:
+    """The line of stages ``name`` descends from, root first (through an average's last input)."""
+    out = [get_stage(name, registry)]
+    while out[-1].parent:
+        out.append(get_stage(out[-1].parent, registry))
+    return out[::-1]
+
+
+def history(name: str, registry: dict[str, Stage] | None = None) -> str:
+    """The chain as one line: each stage's schedule, where it starts from an export, and its data where that
+    changes ("block_ar_ngm 2200 on 128 demos per task of ... (seeds 100..227); block_ar_ngm_default 3000 on ...;
+    visobj 900 2100 from block_ar_ngm_default's fp16 export; ...")."""
+    items, last = [], None
+    for s in chain(name, registry):
+        if s.average:
+            names = " and ".join(f"{a}'s" for a in s.average)
+            items.append(f"{s.name}: the mean of {names} weights")
+            continue
+        text = f"{s.name} {s.schedule}"
+        if s.config.init.from_export:
+            text += f" from {s.config.init.parent}'s fp16 export"
+        data = s.config.data
+        if replace(data, root=None) != last:
+            text += f" on {data.describe()}"
+            last = replace(data, root=None)
+        items.append(text)
+    return "; ".join(items)
+
+
+def demo_seeds(stage: Stage) -> str:
+    """The demos the stage trains on, by rule."""
+    return describe_demos(stage.config.data.demos) if stage.config is not None else ""
+
+
+def provenance(stage: Stage, registry: dict[str, Stage] | None = None) -> dict:
+    """The metadata every checkpoint of ``stage`` carries, from the stage objects."""
+    out = {"stage": stage.name, "parent": stage.parent, "schedule": stage.schedule,
+           "recipe": "wayvla_core.training.recipes", "trained_from": history(stage.name, registry),
+           "chain": [{"stage": s.name, "parent": s.parent, "schedule": s.schedule, **({"average": list(s.average)}
+                      if s.average else {"from_export": s.config.init.from_export, "seed": s.config.seed,
+                                         "data": s.config.data.describe()})} for s in chain(stage.name, registry)]}
+    if stage.average:
+        out["average_of"] = list(stage.average)
+    elif stage.config.init.from_export:
+        out["init_from"] = f"the fp16 export of {stage.parent}"
+    return out
+
+
+# --- shortened recipes (the tests' make policy) --------------------------------------------------------------
+def scaled(stage: Stage, steps: float = 1.0, demos: float = 1.0) -> Stage:
+    """The stage with every segment's steps and every rule's demo and layout counts scaled (rounded up, at least
+    1): the whole recipe's structure in a run of seconds."""
+    if stage.average or (steps == 1.0 and demos == 1.0):
+        return stage
+
+    def up(n: int, f: float) -> int:
+        return max(1, math.ceil(n * f - 1e-9))
+
+    segs = tuple(Segment(up(s.steps, steps), None if s.stop_at is None else up(s.stop_at, steps))
+                 for s in stage.segments)
+    d = stage.config.data
+    data = replace(d, demos=tuple(replace(r, episodes=up(r.episodes, demos)) for r in d.demos),
+                   layouts=None if d.layouts is None else replace(d.layouts, count=up(d.layouts.count, demos)))
+    cfg = replace(stage.config, data=data).with_(**{"schedule.steps": segs[-1].steps,
+                                                    "schedule.stop_at": segs[-1].stop_at})
+    return replace(stage, config=cfg, segments=segs)
