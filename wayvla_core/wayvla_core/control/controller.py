@@ -1,6 +1,6 @@
 """The executor's segment state machine (no ROS): plans in, one smoothed joint command per tick out.
 
-Execution semantics (paper §4.1, DESIGN.md "Execution semantics"):
+Execution semantics (paper §4.1, docs/architecture.md "Execution semantics"):
 - each waypoint i is a segment: the expert runs from the measured state s_i, the first d_i of its
   D actions are streamed one per tick through the ruckig smoother;
 - receding horizon: a new plan is requested as soon as the first segment of the current plan has been

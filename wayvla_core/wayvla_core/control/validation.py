@@ -1,6 +1,6 @@
 """Plan validation before execution (no ROS): a bad plan is rejected with a reason, never executed.
 
-Checks (DESIGN.md, safety): joint names and count, gripper names and count, finite values, joint
+Checks (docs/architecture.md, safety): joint names and count, gripper names and count, finite values, joint
 position limits, 1 <= d <= D (32), K <= M (7). The plan may list its joints in any order; the
 accepted plan comes back in the profile's order.
 """
