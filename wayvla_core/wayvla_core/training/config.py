@@ -192,17 +192,37 @@ class ModelSpec:
 class InitSpec:
     """What the weights start from: a recipe stage (``parent``: its run, or with ``from_export`` the fp16 export
     of its run, as the bundle's runs started) or a wayvla checkpoint directory, and / or an openpi / LeRobot pi0.5
-    checkpoint directory (``pi05``); ``keep_stats`` keeps the checkpoint's normalization (token bins, action
-    scaling, NGM's sigma) instead of recomputing it from the data. A run resolves ``parent`` to ``checkpoint``."""
+    checkpoint directory (``pi05``, its layout detected; the model config is the one its shapes spell, and
+    ``pi05_asset`` picks the statistics of an openpi directory holding several robots' — ``DIR#ASSET_ID`` in
+    ``pi05`` says the same); ``keep_stats`` keeps the checkpoint's normalization (token bins, action scaling,
+    NGM's sigma; a pi0.5 directory's q01 / q99, sigma then from the data) instead of recomputing it from the data.
+    A run resolves ``parent`` to ``checkpoint``."""
 
     checkpoint: Path | None = None
     parent: str | None = None
     from_export: bool = False
     keep_stats: bool = False
     pi05: Path | None = None
+    pi05_asset: str | None = None
 
     def __post_init__(self) -> None:
         _check(not self.from_export or self.parent is not None, "init: from_export starts from a parent stage's export")
+        _check(self.pi05_asset is None or (self.pi05 is not None and bool(self.pi05_asset)),
+               "--init-pi05-asset picks the statistics of the --init-pi05 directory: pass --init-pi05 DIR")
+
+    def pi05_source(self) -> tuple[Path, str | None] | None:
+        """(the pi0.5 directory, its asset id or None); ``DIR#ASSET_ID`` (as the nodes' ``checkpoint:=``) is split
+        where DIR#ASSET_ID itself is no directory."""
+        if self.pi05 is None:
+            return None
+        path, asset = Path(self.pi05), self.pi05_asset
+        text = str(self.pi05)
+        if "#" in text and not path.is_dir():
+            head, _, tail = text.rpartition("#")
+            _check(bool(tail) and (asset is None or asset == tail),
+                   f"--init-pi05 {text}: '#' must be followed by the asset id (and agree with --init-pi05-asset)")
+            path, asset = Path(head), tail
+        return path, asset
 
     @property
     def given(self) -> bool:
@@ -336,14 +356,19 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         r, t, init = self.readouts, self.trainable, self.init
-        _check(not init.keep_stats or init.given,
-               "--init-stats keeps the --init checkpoint's normalization: pass --init CHECKPOINT")
+        _check(not init.keep_stats or init.given or init.pi05 is not None,
+               "--init-stats keeps the --init (or --init-pi05) checkpoint's normalization: pass --init CHECKPOINT "
+               "or --init-pi05 DIR")
+        _check(init.pi05 is None or self.model.config == "pi05",
+               f"--init-pi05 builds the model the checkpoint's shapes spell: pass --config pi05, not "
+               f"--config {self.model.config}")
         _check(not t.vision_only or bool(r.object_frames and r.object_vision_weight and init.given),
                "--vision-only trains the encoder on --object-frames' frames (the image-token read-out, "
                "--object-vision-weight > 0) and keeps the rest of --init: it needs all three")
-        _check(not t.freeze_vision or bool(init.given and not r.object_vision_weight and not r.object_frames),
-               "--freeze-vision keeps --init's encoder (needs --init) and contradicts --object-vision-weight and "
-               "--object-frames (they train the encoder)")
+        _check(not t.freeze_vision or bool((init.given or init.pi05 is not None) and not r.object_vision_weight
+                                           and not r.object_frames),
+               "--freeze-vision keeps --init's (or --init-pi05's) encoder (needs one) and contradicts "
+               "--object-vision-weight and --object-frames (they train the encoder)")
         _check(not (self.data.layouts or self.data.pool) or bool(r.object_frames),
                "--object-frames-pool is where --object-frames' frames come from: it needs --object-frames > 0")
         _check(self.threads is None or self.threads >= 1, "--threads must be >= 1")
@@ -351,6 +376,7 @@ class TrainConfig:
     # -- derived ---------------------------------------------------------------------------------------------
     @property
     def lora_rank(self) -> int:
+        """The LoRA rank before the model config is known (``training.model.lora_rank`` keys on the built one)."""
         t = self.trainable.lora_rank
         return t if t is not None else (16 if self.model.config == "pi05" else 0)
 
@@ -378,6 +404,10 @@ class TrainConfig:
                               f"stage with `wayvla-train {self.init.parent}` first, or pass --init CHECKPOINT")
         if self.init.checkpoint is not None and not Path(self.init.checkpoint).is_dir():
             raise ConfigError(f"--init {self.init.checkpoint} is not a checkpoint directory")
+        src = self.init.pi05_source()
+        if src is not None and not src[0].is_dir():
+            raise ConfigError(f"--init-pi05 {src[0]} is not a directory (an openpi PyTorch export or a LeRobot pi05 "
+                              "policy); check it with `python -m wayvla_core.checkpoint DIR --no-stats`")
         if not d.root.is_dir():
             raise ConfigError(f"--data {d.root} is not a directory of episode bags")
         for rule in d.demos:
@@ -462,8 +492,12 @@ FLAGS: tuple[Flag, ...] = (
     Flag("--val-batches", "schedule.val_batches", int, "validation batches of each kind"),
     Flag("--save-every", "schedule.save_every", int, "save every this many steps"),
     Flag("--init", "init.checkpoint", Path, "start from this wayvla checkpoint's weights"),
-    Flag("--init-stats", "init.keep_stats", bool, "keep the --init checkpoint's normalization (token bins, σ_Δ)"),
-    Flag("--init-pi05", "init.pi05", Path, "start from an openpi / LeRobot pi0.5 PyTorch checkpoint (--config pi05)"),
+    Flag("--init-stats", "init.keep_stats", bool,
+         "keep the --init (or --init-pi05) checkpoint's normalization (token bins, σ_Δ)"),
+    Flag("--init-pi05", "init.pi05", Path,
+         "start from an openpi / LeRobot pi0.5 PyTorch checkpoint directory (--config pi05; DIR#ASSET_ID)"),
+    Flag("--init-pi05-asset", "init.pi05_asset", str, "the openpi asset id whose statistics --init-pi05 reads",
+         metavar="ASSET_ID"),
     Flag("--text-tokenizer", "model.text_tokenizer", Path, "PaliGemma's SentencePiece model file (--config pi05)"),
     Flag("--fp16", "fp16", bool, "store the checkpoint weights as float16"),
     Flag("--seed", "seed", int, "seed of the weights, the held-out split and the batch order"),

@@ -26,7 +26,14 @@ from wayvla_core.checkpoint import default_metadata, save_checkpoint
 from wayvla_core.models.vla import trainable_share
 from wayvla_core.training import data as data_mod
 from wayvla_core.training.config import TrainConfig
-from wayvla_core.training.model import build_model, kept_normalization, merged_state_dict, model_config
+from wayvla_core.training.model import (
+    build_model,
+    kept_normalization,
+    lora_rank,
+    merged_state_dict,
+    model_config,
+    pi05_start,
+)
 from wayvla_core.training.objectives import OBJECT_LOG, joint_loss, validation, vision_only_loss
 from wayvla_core.training.plots import plot_losses
 
@@ -92,20 +99,24 @@ def train(cfg: TrainConfig, provenance: dict | None = None) -> Path:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
-    mcfg = model_config(cfg)
+    pi05 = pi05_start(cfg)  # None unless init.pi05: then the config its shapes spell
+    mcfg = model_config(cfg, pi05)
     if world > 1 and not main_proc:
         dist.barrier()  # rank 0 builds the episode cache first; concurrent builds of one cache entry collide
-    kept = kept_normalization(cfg.init.checkpoint) if cfg.init.keep_stats else (None, None)
+    kept = (None, None)
+    if cfg.init.keep_stats:  # the --init checkpoint's normalization, else the pi0.5 directory's (sigma from the data)
+        kept = kept_normalization(cfg.init.checkpoint) if cfg.init.checkpoint is not None else (pi05.stats, None)
     data = data_mod.Data(cfg, mcfg, show=main_proc, stats=kept[0], sigma=kept[1])
     if world > 1 and main_proc:
         dist.barrier()
-    model = build_model(cfg, mcfg, data, world, log=lambda m: print(m, flush=True) if main_proc else None)
+    model = build_model(cfg, mcfg, data, world, log=lambda m: print(m, flush=True) if main_proc else None,
+                        start=pi05)
     model.to(device).train()
     torch.manual_seed(cfg.seed + 1000 * rank)  # same initial weights everywhere, different t and ε per rank
     n_train, n_total = trainable_share(model)
-    lora = cfg.lora_rank
+    lora = lora_rank(cfg, mcfg)
     if main_proc:
-        print(f"wayvla-train: {cfg.model.config}/{cfg.model.profile}, {mcfg.conditioning} conditioning, "
+        print(f"wayvla-train: {mcfg.name}/{cfg.model.profile}, {mcfg.conditioning} conditioning, "
               f"{cfg.model.decoder}, {f'LoRA rank {lora}' if lora else 'full training'}; trainable {n_train:,} of "
               f"{n_total:,} parameters ({100 * n_train / n_total:.2f}%); {world} process(es) on {device}; "
               f"{len(data.train['planner'])} planner windows / {len(data.train['expert'])} expert segments "
@@ -132,11 +143,15 @@ def train(cfg: TrainConfig, provenance: dict | None = None) -> Path:
                                                   find_unused_parameters=cfg.model.decoder == "token_ar")
     root = Path(cfg.data.root).resolve()
     meta = default_metadata(data=f"{root}: {cfg.data.describe()}" if cfg.data.demos else str(root),
-                            data_seed=cfg.seed, config=cfg.model.config, decoder=cfg.model.decoder,
+                            data_seed=cfg.seed, config=mcfg.name, decoder=cfg.model.decoder,
                             conditioning=mcfg.conditioning, lora_rank=lora, episodes=data.episode_names,
                             val_episodes=[data.episode_names[k] for k in data.val_eps], world_size=world,
                             trainable_params=n_train, total_params=n_total, train_config=cfg.to_dict(),
                             **(provenance or {}))
+    if pi05 is not None:
+        meta["init_pi05"] = {"checkpoint": str(pi05.directory.path.resolve()), "kind": pi05.directory.kind,
+                             "layout": pi05.layout, "asset_id": cfg.init.pi05_source()[1],
+                             "stats_kept": bool(cfg.init.keep_stats and cfg.init.checkpoint is None)}
 
     def save(step: int) -> None:
         rng = [torch.get_rng_state()]

@@ -2,7 +2,11 @@
 training-only read-out heads, which parameters train (vision only, frozen vision, LoRA), and the LoRA merge that
 saves plain weights.
 
-LoRA (peft, rank 16 by default for the pi05 config) wraps every linear layer of the vision encoder, backbone and
+From a pi0.5 directory (``init.pi05``) the config is the one its weights' shapes spell (``checkpoint.prepare_pi05``:
+``pi05`` for the real size, ``pi05-reduced`` for the test fixtures), with the run's cameras and conditioning; its
+weights load through ``checkpoint.load_pi05_weights`` (the report's lines are logged).
+
+LoRA (peft, rank 16 by default for a pi0.5 config) wraps every linear layer of the vision encoder, backbone and
 expert; the new NGM route and the Block-AR query are trained in full. Saved weights are LoRA-merged.
 """
 
@@ -15,16 +19,46 @@ import numpy as np
 import torch
 from torch import nn
 
-from wayvla_core.checkpoint import load_checkpoint, load_into
-from wayvla_core.models.configs import get_config, with_cameras
+from wayvla_core.checkpoint import Pi05Start, load_checkpoint, load_into, load_pi05_weights, prepare_pi05
+from wayvla_core.models.configs import WayvlaConfig, get_config, with_cameras
 from wayvla_core.models.vla import WayvlaModel
-from wayvla_core.training.config import TrainConfig
+from wayvla_core.training.config import ConfigError, TrainConfig
 
 FULLY_TRAINED = ("expert.ngm.", "expert.null_", "planner.first_query")  # new parts: no pretrained weights to adapt
 
 
-def model_config(cfg: TrainConfig):
-    """The WayvlaConfig of the run: the named config with the run's cameras and conditioning."""
+def pi05_start(cfg: TrainConfig) -> Pi05Start | None:
+    """What ``init.pi05`` gives the run before its weights (config, statistics, tokenizer, notes), or None. The
+    directory's statistics are required only where they are kept (``init.keep_stats`` without ``--init``)."""
+    from wayvla_core.checkpoint import OPENPI, pi05_asset_ids, read_pi05_directory
+    from wayvla_core.models.text import SentencePieceTokenizer
+
+    src = cfg.init.pi05_source()
+    if src is None:
+        return None
+    path, asset = src
+    m = cfg.model
+    d = read_pi05_directory(path)
+    if d.kind == OPENPI and asset is None and len(ids := pi05_asset_ids(path)) > 1:
+        raise ConfigError(f"--init-pi05 {path} holds statistics of several robots ({', '.join(ids)}); name this "
+                          f"robot's with --init-pi05-asset ASSET_ID (e.g. --init-pi05-asset {ids[0]}): they check the "
+                          "action padding, and --init-stats keeps them")
+    text = SentencePieceTokenizer(m.text_tokenizer, d.max_text_len) if m.text_tokenizer is not None else None
+    return prepare_pi05(path, m.profile, asset, text, tuple(m.cameras) if m.cameras else None,
+                        m.conditioning or "ngm", require_stats=cfg.init.keep_stats and cfg.init.checkpoint is None)
+
+
+def lora_rank(cfg: TrainConfig, mcfg: WayvlaConfig) -> int:
+    """``--lora-rank``, else 16 for a pi0.5 model (the paper's LoRA) and 0 (full training) otherwise."""
+    t = cfg.trainable.lora_rank
+    return t if t is not None else (16 if mcfg.name.startswith("pi05") else 0)
+
+
+def model_config(cfg: TrainConfig, start: Pi05Start | None = None) -> WayvlaConfig:
+    """The WayvlaConfig of the run: the pi0.5 directory's (``start``, already with the run's cameras and
+    conditioning), else the named config with the run's cameras and conditioning."""
+    if start is not None:
+        return start.config
     m = cfg.model
     mcfg = get_config(m.config, m.profile)
     if m.cameras:
@@ -43,21 +77,27 @@ def kept_normalization(init: Path):
     return NormStats.from_dict(c["norm_stats"]), np.asarray(c["sigma_delta"], dtype=np.float64)
 
 
-def build_model(cfg: TrainConfig, mcfg, data, world: int = 1, log=print) -> WayvlaModel:
-    """The model on the CPU: initialized as ``cfg.init`` says, with the read-out heads, the trainable parts set,
-    LoRA applied."""
+def build_model(cfg: TrainConfig, mcfg: WayvlaConfig, data, world: int = 1, log=print,
+                start: Pi05Start | None = None) -> WayvlaModel:
+    """The model on the CPU: initialized as ``cfg.init`` says (``start``: the prepared ``init.pi05``, read here
+    where not given), with the read-out heads, the trainable parts set, LoRA applied."""
     from wayvla_core.data.dataset import MAX_OBJECTS
 
+    if start is None and cfg.init.pi05 is not None:
+        start = pi05_start(cfg)
     text = None
-    if cfg.model.text_tokenizer is not None:
+    if start is not None:
+        text = start.text_tokenizer
+    elif cfg.model.text_tokenizer is not None:
         from wayvla_core.models.text import SentencePieceTokenizer
 
         text = SentencePieceTokenizer(cfg.model.text_tokenizer, mcfg.max_text_len)
         text.model_file = str(Path(cfg.model.text_tokenizer).resolve())  # in config.json: the checkpoint reloads it
     model = WayvlaModel(mcfg, data.norm_stats, data.sigma_delta, text_tokenizer=text, fm_weight=cfg.model.fm_weight,
                         knowledge_insulation=cfg.trainable.knowledge_insulation)
-    if cfg.init.pi05 is not None:
-        log(f"wayvla-train: {init_from_pi05(model, cfg.init.pi05)}")
+    if start is not None:
+        for line in start.notes + load_pi05_weights(model, start):
+            log(f"wayvla-train: {line}")
     if cfg.init.checkpoint is not None:
         init = load_checkpoint(cfg.init.checkpoint)
         load_into(model, init.state_dict(), source=str(cfg.init.checkpoint), may_lack=("expert.ngm.", "expert.null_"))
@@ -75,8 +115,9 @@ def build_model(cfg: TrainConfig, mcfg, data, world: int = 1, log=print) -> Wayv
     if cfg.trainable.freeze_vision:
         for p in model.planner.vision.parameters():
             p.requires_grad = False
-    if cfg.lora_rank:
-        apply_lora(model, cfg.lora_rank)
+    rank = lora_rank(cfg, mcfg)
+    if rank:
+        apply_lora(model, rank)
     return model
 
 
@@ -109,7 +150,9 @@ def merged_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
 
 
 def init_from_pi05(model: WayvlaModel, path: Path) -> str:
-    """Planner (PaliGemma) and action expert weights from an openpi / LeRobot pi0.5 PyTorch checkpoint."""
+    """Planner (PaliGemma) and action expert weights from a safetensors file in openpi's / LeRobot's key names into
+    a model of the same shapes (no action padding; a real pi0.5 directory goes through ``pi05_start`` and
+    ``checkpoint.load_pi05_weights``)."""
     from wayvla_core.models.expert import load_openpi_expert
     from wayvla_core.models.weights import expert_tensors, load_planner_weights
 
