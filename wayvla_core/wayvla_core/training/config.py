@@ -357,8 +357,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         r, t, init = self.readouts, self.trainable, self.init
         _check(not init.keep_stats or init.given or init.pi05 is not None,
-               "--init-stats keeps the --init (or --init-pi05) checkpoint's normalization: pass --init CHECKPOINT "
-               "or --init-pi05 DIR")
+               "--init-stats keeps the --init checkpoint's normalization (or the --init-pi05 directory's): pass "
+               "--init CHECKPOINT or --init-pi05 DIR")
         _check(init.pi05 is None or self.model.config == "pi05",
                f"--init-pi05 builds the model the checkpoint's shapes spell: pass --config pi05, not "
                f"--config {self.model.config}")
@@ -367,7 +367,7 @@ class TrainConfig:
                "--object-vision-weight > 0) and keeps the rest of --init: it needs all three")
         _check(not t.freeze_vision or bool((init.given or init.pi05 is not None) and not r.object_vision_weight
                                            and not r.object_frames),
-               "--freeze-vision keeps --init's (or --init-pi05's) encoder (needs one) and contradicts "
+               "--freeze-vision keeps --init's encoder (or --init-pi05's; needs one) and contradicts "
                "--object-vision-weight and --object-frames (they train the encoder)")
         _check(not (self.data.layouts or self.data.pool) or bool(r.object_frames),
                "--object-frames-pool is where --object-frames' frames come from: it needs --object-frames > 0")
