@@ -469,3 +469,20 @@ def test_vision_only_trains_the_encoder_and_freeze_vision_keeps_it(demo_root: Pa
     with pytest.raises(SystemExit):  # a frozen encoder cannot learn the image read-out
         train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--init", str(out), "--freeze-vision",
                               *flags])
+
+
+def test_bf16_autocast_trains_and_saves_float32_weights(demo_root: Path, tmp_path: Path) -> None:
+    """--bf16 (mixed precision, for CUDA; CPU autocast runs the same code here): the losses are finite and fall,
+    the weights and the saved checkpoint stay float32, and the run's config records it."""
+    out = tmp_path / "bf16"
+    assert run(demo_root, out, "--steps", "20", "--lr", "3e-3", "--warmup", "2", "--bf16") == 0
+    tr = [r for r in map(json.loads, (out / "train_log.jsonl").read_text().splitlines()) if "ce" in r]
+    assert len(tr) == 20 and all(np.isfinite(r["loss"]) for r in tr)
+    assert np.mean([r["loss"] for r in tr[-4:]]) < np.mean([r["loss"] for r in tr[:4]])
+    model = load_checkpoint(out)
+    assert {p.dtype for p in model.parameters()} == {torch.float32}
+    assert json.loads((out / "config.json").read_text())["metadata"]["train_config"]["bf16"] is True
+    ref = tmp_path / "fp32"  # the same first step in float32: close to, but not, the bfloat16 loss
+    assert run(demo_root, ref, "--steps", "1", "--lr", "3e-3", "--warmup", "2") == 0
+    first32 = json.loads((ref / "train_log.jsonl").read_text().splitlines()[0])["loss"]
+    assert tr[0]["loss"] != first32 and tr[0]["loss"] == pytest.approx(first32, rel=0.05)

@@ -351,6 +351,7 @@ class TrainConfig:
     seed: int = 0
     resume: bool = False  # continue from out/train_state.pt
     fp16: bool = False  # store the checkpoint's weights as float16
+    bf16: bool = False  # mixed precision: forward and loss under bfloat16 autocast; weights and Adam stay float32
     device: str = "auto"
     threads: int | None = None  # torch CPU threads per process
 
@@ -500,6 +501,7 @@ FLAGS: tuple[Flag, ...] = (
          metavar="ASSET_ID"),
     Flag("--text-tokenizer", "model.text_tokenizer", Path, "PaliGemma's SentencePiece model file (--config pi05)"),
     Flag("--fp16", "fp16", bool, "store the checkpoint weights as float16"),
+    Flag("--bf16", "bf16", bool, "bfloat16 autocast of the forward passes (CUDA; also on CPU)"),
     Flag("--seed", "seed", int, "seed of the weights, the held-out split and the batch order"),
     Flag("--resume", "resume", bool, "continue from --out/train_state.pt (STAGE runs resume by themselves)"),
     Flag("--device", "device", str, "auto | cpu | cuda | cuda:N"),

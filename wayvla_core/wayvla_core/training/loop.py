@@ -180,14 +180,16 @@ def train(cfg: TrainConfig, provenance: dict | None = None) -> Path:
         data.planner.set_epoch(step)  # reseeds the ±1 observation shifts
         frames = (data.object_frames(max(1, r.object_frames // world), cfg.seed, step, rank)
                   if r.object_frames else None)
-        if cfg.trainable.vision_only:  # the image-token read-out alone: no planner or expert batch
-            loss, metrics = vision_only_loss(model, frames)
-        else:
-            bp = data_mod.collate_subset(data.train["planner"], data_mod.planner_batch(data, cfg, step, rank, world))
-            if frames is not None:
-                bp["object_frames"] = frames
-            be = data_mod.collate_subset(data.train["expert"], data_mod.expert_batch(data, cfg, step, rank, world))
-            loss, metrics = joint_loss(net, bp, be, cfg)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+            if cfg.trainable.vision_only:  # the image-token read-out alone: no planner or expert batch
+                loss, metrics = vision_only_loss(model, frames)
+            else:
+                bp = data_mod.collate_subset(data.train["planner"],
+                                             data_mod.planner_batch(data, cfg, step, rank, world))
+                if frames is not None:
+                    bp["object_frames"] = frames
+                be = data_mod.collate_subset(data.train["expert"], data_mod.expert_batch(data, cfg, step, rank, world))
+                loss, metrics = joint_loss(net, bp, be, cfg)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(params, opt_cfg.clip)
