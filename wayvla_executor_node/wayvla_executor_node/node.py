@@ -35,7 +35,7 @@ from std_srvs.srv import SetBool
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from wayvla_core.control.controller import REPLAN_MODES, Controller, ControllerConfig, ExpertJob, ExpertResult
-from wayvla_core.control.expert_worker import ExpertWorker, WorkerJob, WorkerSpec, raise_priority
+from wayvla_core.control.expert_worker import ExpertWorker, ExpertWorkerError, WorkerJob, WorkerSpec, raise_priority
 from wayvla_core.control.validation import PlanLimits
 from wayvla_core.profiles import get_profile
 from wayvla_core.types import Observation
@@ -44,7 +44,7 @@ from wayvla_ros.convert import ConversionError, image_to_rgb, joint_positions, s
 from wayvla_ros.fast_exit import load_interruptibly, main_fast
 from wayvla_ros.latency import MODES, LatencyInjection
 from wayvla_ros.params import Param, declare_params, policy_params
-from wayvla_ros.policy_factory import make_policies, resolve_cameras
+from wayvla_ros.policy_factory import PolicyLoadError, make_policies, resolve_cameras
 from wayvla_ros.qos import LATCHED, RELIABLE, SENSOR
 
 # Plans are rare, but every one must be validated and counted even when many arrive at once.
@@ -110,8 +110,11 @@ class ExecutorNode(Node):
                 WorkerSpec(p["checkpoint"], p["profile"], p["seed"], p["torch_threads"], p["denoise_steps"],
                            nice, self.delay if self.delay.active else None),
                 timeout_s=p["expert_timeout_s"], log=lambda line: self.get_logger().info(line))
-            info = load_interruptibly(lambda: self.worker.start(should_stop=lambda: not self.context.ok()),
-                                      self.context)
+            try:
+                info = load_interruptibly(lambda: self.worker.start(should_stop=lambda: not self.context.ok()),
+                                          self.context)
+            except ExpertWorkerError as e:  # it could not load the policy: a bad checkpoint parameter, exit 2
+                raise PolicyLoadError(f"parameter 'checkpoint': {e}") from None
             self.expert = SimpleNamespace(cameras=info["cameras"], steps=info.get("steps") or "n/a")
         else:
             self.expert = policy if policy is not None else load_interruptibly(lambda: make_policies(
