@@ -31,7 +31,11 @@ def test_planner_and_executor_nodes_serve_an_openpi_checkpoint(tmp_path: Path, o
         finally:
             stop_all(procs)
     assert not rec.violations, rec.violations[:3]
-    plan = rec.plans[0][1]
+    # a request that arrives before the planner has its sensors gets an empty plan (no pass): the first decoded one
+    first = next((i for i, (_, m) in enumerate(rec.plans) if m.backbone_passes), None)
+    assert first is not None and all(not m.waypoints for _, m in rec.plans[:first]), \
+        [(m.request_id, m.backbone_passes) for _, m in rec.plans]
+    plan = rec.plans[first][1]
     assert plan.decoder == "block_ar" and 1 <= plan.backbone_passes <= 8
     for log in ("planner.log", "executor.log"):
         text = (tmp_path / log).read_text(errors="replace")
