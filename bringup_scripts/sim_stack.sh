@@ -42,7 +42,7 @@ echo "sim_stack: ROS_DOMAIN_ID=$ROS_DOMAIN_ID, task $task seed $seed, $([ $coloc
 
 pids=() names=()
 recorder=""
-sleeper=""
+sleeper="" timer=""
 stopping=0
 # wait_for PID NAME SECONDS: wait for it to exit (SIGKILL after SECONDS, said aloud)
 wait_for() {
@@ -66,6 +66,19 @@ descendants() {
     [ -n "${kids// /}" ] && { echo "$kids"; descendants $kids; }
   done
 }
+# pid:start-time of a process (a pid the kernel has reused since is not that process)
+ident() { local st; st=$(sed 's/.*) //' "/proc/$1/stat" 2>/dev/null | cut -d' ' -f20) && [ -n "$st" ] && echo "$1:$st"; }
+same() { [ "$(sed 's/.*) //' "/proc/${1%%:*}/stat" 2>/dev/null | cut -d' ' -f20)" = "${1##*:}" ]; }
+# remember: add the processes below the nodes now; run while the stack runs, because a node killed by a signal to
+# the whole group leaves its helpers (the expert worker, multiprocessing's resource tracker) to init, off the tree
+known=""
+remember() {
+  local p i
+  for p in $(descendants "${pids[@]}" $recorder); do
+    i=$(ident "$p") || continue
+    case " $known " in *" $i "*) ;; *) known="$known $i" ;; esac
+  done
+}
 # Returns only once every process it started has exited and the bag is closed, whichever signal came (to this
 # script or to its whole process group, as Ctrl-C in a terminal or `timeout` sends) and however often: the nodes
 # are stopped first (the executor first: the sim holds its last command), then the recorder, so the bag holds
@@ -76,8 +89,9 @@ cleanup() {
   [ $stopping = 1 ] && return
   stopping=1
   [ -n "$sleeper" ] && kill "$sleeper" 2>/dev/null
-  local i p tree left waited=0
-  tree=$(descendants "${pids[@]}" $recorder)
+  [ -n "$timer" ] && kill "$timer" 2>/dev/null
+  local i p left waited=0
+  remember
   for ((i=${#pids[@]}-1; i>=0; i--)); do kill -INT "${pids[$i]}" 2>/dev/null; done
   for ((i=${#pids[@]}-1; i>=0; i--)); do wait_for "${pids[$i]}" "${names[$i]}" 10; done
   # the recorder drains its queue and closes the bag: that can take a while for a long run on a loaded machine
@@ -87,7 +101,7 @@ cleanup() {
   fi
   while :; do  # and the processes the nodes started (each node stops its own; this waits for them)
     left=""
-    for p in $tree; do kill -0 "$p" 2>/dev/null && left="$left $p"; done
+    for p in $known; do same "$p" && left="$left ${p%%:*}"; done
     [ -z "$left" ] && break
     if [ "$waited" -ge 100 ]; then
       echo "sim_stack: processes of the nodes still running after 10 s:$left; killing them" >&2
@@ -124,12 +138,14 @@ fi
 python "$root/bringup_scripts/reset_task.py" "$task" "$seed" || { echo "sim_stack: task reset failed; see $logs" >&2; exit 1; }
 echo "sim_stack: running$([ -n "$duration" ] && echo " for $duration s" || echo "; Ctrl-C stops everything")"
 if [ -n "$duration" ]; then
-  sleep "$duration" & sleeper=$!; wait $sleeper || true
+  sleep "$duration" & timer=$!
+  while kill -0 "$timer" 2>/dev/null; do remember; sleep 1 & sleeper=$!; wait $sleeper || true; done
 else
   while :; do
     for pid in "${pids[@]}" $recorder; do
       kill -0 "$pid" 2>/dev/null || { echo "sim_stack: a process exited (pid $pid); stopping; see $logs" >&2; exit 1; }
     done
+    remember
     sleep 1 & sleeper=$!; wait $sleeper || true
   done
 fi
