@@ -7,7 +7,7 @@
 - Expert: ``sample(fast=True)`` agrees with the training network (``fast=False``: ``velocity`` at every step) within
   1e-4 (normalized action units) after 10 Euler steps.
 - The bundled checkpoint gives the plans it gave before these paths existed (token ids pinned from the code of
-  410a61c on four sim scenes) and the same expert actions within 1e-4 (rad / m).
+  5403651 on four sim scenes) and the same expert actions within 1e-4 (rad / m).
 """
 
 from __future__ import annotations
@@ -144,7 +144,7 @@ def test_batched_flow_samples_run_on_the_fast_path():
 # sha256 of the bundled model.safetensors these were pinned on; another bundle only gets the fast == reference check
 BUNDLE_SHA256 = "29762e6d925779ea24331dc44057a7c14510d5cefe308e681b9d61de6bad10e6"
 SCENES = [("pepper_banana", 9000), ("pepper_banana", 9001), ("pepper_swap", 9000), ("shelf_placement", 9000)]
-# sha1 of json.dumps(greedy plan token ids), from the eager code of 410a61c (before the inference paths)
+# sha1 of json.dumps(greedy plan token ids), from the eager code of 5403651 (before the inference paths)
 PINNED_PLANS = {
     "pepper_banana_9000_block_ar": "745451c35efc1256", "pepper_banana_9000_token_ar": "7aa9eba3dea26277",
     "pepper_banana_9001_block_ar": "1b47ccb6adc14448", "pepper_banana_9001_token_ar": "ad593f52324615ca",
