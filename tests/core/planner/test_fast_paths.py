@@ -167,8 +167,7 @@ def test_bundled_checkpoint_plans_are_unchanged():
     from wayvla_sim.sim import DualArmSim
 
     path = default_checkpoint()
-    if path is None:
-        pytest.skip("no bundled checkpoint installed")
+    assert path is not None, "the bundled checkpoint (wayvla_core/checkpoints/default) is missing"
     pinned = hashlib.sha256(Path(path, "model.safetensors").read_bytes()).hexdigest() == BUNDLE_SHA256
     model, _ = load_model("")
     pl = Planner(model)
