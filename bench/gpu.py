@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import _floor
 import numpy as np
@@ -104,21 +104,6 @@ def bandwidth(device: torch.device, mib: int = 1024, repeats: int = 5) -> float:
     return 2 * n / best
 
 
-def timed(calls: dict[str, Callable[[], object]], repeats: int, warmup: int, sync: Callable[[], None]
-          ) -> dict[str, list[float]]:
-    out: dict[str, list[float]] = {k: [] for k in calls}
-    names = list(calls)
-    for r in range(warmup + repeats):
-        for k in names if r % 2 == 0 else names[::-1]:
-            sync()
-            t0 = time.perf_counter()
-            calls[k]()
-            sync()
-            if r >= warmup:
-                out[k].append(time.perf_counter() - t0)
-    return out
-
-
 def line(name: str, seconds: Sequence[float], floor_s: float, gflop: float | None = None) -> None:
     v = np.asarray(seconds) * 1e3
     q1, q3 = np.percentile(v, [25, 75])
@@ -171,7 +156,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
             "expert_segment": lambda: ex.actions(obs, None, state, wp),
             "expert_denoise": lambda: ex.actions(obs, None, state, wp, prefix=prefix),
         }
-        t = timed(calls, a.repeats, a.warmup, sync)
+        t = _floor.interleaved(calls, a.repeats, a.warmup, sync)
     b = pass_bytes(model)
     P = prefix.cache.pad.shape[1]
     floors = {
