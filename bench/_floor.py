@@ -53,8 +53,21 @@ def gemma_pass(c: GemmaConfig, n: int, keys: int, batch: int = 1) -> list[Gemm]:
     return [Gemm(x.m, x.k, x.n, x.count * c.depth) for x in per_layer]
 
 
+def conv_vision(v: VisionConfig, out_width: int, images: int) -> list[Gemm]:
+    """The conv encoder (``conv_vision.ConvEncoder``) as im2col products: each 3x3 conv is (output pixels) x
+    (9 * in channels) @ (9 * in channels) x (out channels); then the projector."""
+    out, cin, side = [], 5, v.image_size
+    for cout in v.channels:
+        side = (side + 1) // 2
+        out += [Gemm(images * side * side, 9 * cin, cout), Gemm(images * side * side, 9 * cout, cout)]
+        cin = cout
+    return out + [Gemm(images * v.num_tokens, v.width, out_width)]
+
+
 def vision(v: VisionConfig, out_width: int, images: int) -> list[Gemm]:
-    """The SigLIP tower and projector over ``images`` images."""
+    """The SigLIP tower (or the conv encoder) and projector over ``images`` images."""
+    if v.kind == "conv":
+        return conv_vision(v, out_width, images)
     t = images * v.grid**2
     hd = v.width // v.num_heads
     out = [Gemm(t, 3 * v.patch_size**2, v.width)]  # patch embedding

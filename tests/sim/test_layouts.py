@@ -51,8 +51,32 @@ def test_layouts_match_the_demos_first_frame_and_objects(tmp_path: Path) -> None
     assert np.array_equal(f["images"][1], decode_resize(first_external_frame(bag), (16, 16)))
     demo_labels = object_labels(json.loads((bag / "objects.json").read_text()))
     layout_labels = object_labels(json.loads(str(f["objects"][1])))
-    assert all(np.array_equal(a, b) for a, b in zip(demo_labels, layout_labels, strict=True))
-    assert layout_labels[1][:2].tolist() == [[True, False], [True, True]]  # pepper, banana (whose yaw counts)
+    # the targets as the demo's objects.json has them, then the goals (the two boxes: a position, no yaw)
+    assert all(np.array_equal(a[:2], b[:2]) for a, b in zip(demo_labels, layout_labels, strict=True))
+    assert layout_labels[1][:5].tolist() == [[True, False], [True, True], [True, False], [True, False],
+                                             [False, False]]
+
+
+def test_shelf_layouts_label_every_block_and_compartment_by_colour() -> None:
+    """The instruction picks two of three blocks and the seed shuffles the compartments: the vision read-out's
+    labels are every block and every compartment in colour order, whatever the instruction says."""
+    from wayvla_sim.demos import scene_layout
+    from wayvla_sim.sim import DualArmSim
+
+    sim = DualArmSim(image_size=32, cameras=("external",))
+    cells = set()
+    for seed in range(6):
+        sim.reset("shelf_placement", seed)
+        lay = scene_layout(sim)
+        names = list(lay["initial_positions_m"])
+        assert names == ["red_block", "green_block", "blue_block", "red_cell", "green_cell", "blue_cell"]
+        for c in ("red", "green", "blue"):
+            assert np.allclose(lay["initial_positions_m"][f"{c}_block"], sim.data.body(f"{c}_block").xpos)
+            assert np.allclose(lay["initial_positions_m"][f"{c}_cell"][:2], sim.task.layout["cells"][c])
+        cells.add(round(lay["initial_positions_m"]["red_cell"][1], 2))
+        labels, valid = object_labels(lay)
+        assert valid[:, 0].all() and valid[:3, 1].all() and not valid[3:, 1].any()  # cubes' yaws; cells none
+    assert len(cells) > 1  # the red compartment moves with the seed
 
 
 def test_cli_refuses_eval_seeds_an_existing_file_and_bad_sizes(tmp_path: Path) -> None:

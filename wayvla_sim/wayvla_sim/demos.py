@@ -92,6 +92,21 @@ def object_layout(sim: object) -> dict:
             "yaw_symmetry": {n: int(task.yaw_symmetry(n)) for n in names}}
 
 
+def scene_layout(sim: object) -> dict:
+    """``object_layout``'s format for the vision read-out of labelled layouts: every object a plan must find
+    (``Task.scene_objects``, instruction-independent, e.g. all three of shelf_placement's blocks), then where
+    things must go (``Task.goals``: boxes, compartments; no yaw), in a fixed order per task."""
+    task, data = sim.task, sim.data
+    names = task.scene_objects()
+    out = {"initial_positions_m": {n: [float(v) for v in data.body(n).xpos] for n in names},
+           "initial_yaw_rad": {n: task.body_yaw(data, n) for n in names},
+           "yaw_symmetry": {n: int(task.yaw_symmetry(n)) for n in names}}
+    for n, xyz in task.goals().items():
+        out["initial_positions_m"][n] = [float(v) for v in xyz]
+        out["yaw_symmetry"][n] = 0
+    return out
+
+
 def write_objects_json(path: Path, objects: dict) -> None:
     (path / OBJECTS_FILE).write_text(json.dumps(objects, indent=1) + "\n")
 

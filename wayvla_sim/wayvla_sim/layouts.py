@@ -11,7 +11,8 @@ Each entry is a reset of the task on one seed, the robot at its reset pose (the 
 rendered by the first camera exactly as the demos' frames reach training: rendered at ``--image-size``,
 JPEG-encoded at ``--jpeg-quality``, decoded and resized to ``--size`` (``decode_resize``). The file holds
 ``images`` [N, size, size, 3] uint8, ``tasks``, ``seeds`` and ``objects`` (each the JSON of the layout's
-``objects.json``: the target objects' positions, yaws and yaw symmetries).
+``scene_layout``: in ``objects.json``'s format, every object a plan must find, then the goals: boxes, plates'
+or compartments' centres; positions, yaws and yaw symmetries).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from tqdm import tqdm
 from wayvla_core.data.dataset import decode_resize
 from wayvla_core.data.layouts import save_layouts
 from wayvla_sim.bagio import CAMERAS
-from wayvla_sim.demos import object_layout
+from wayvla_sim.demos import scene_layout
 
 
 def render_layouts(sim: object, task: str, seeds: list[int], size: int, jpeg_quality: int,
@@ -42,7 +43,7 @@ def render_layouts(sim: object, task: str, seeds: list[int], size: int, jpeg_qua
         if not ok:
             raise RuntimeError(f"JPEG encoding of {task} seed {seed} failed")
         images[i] = decode_resize(jpeg.tobytes(), (size, size))
-        objects.append(json.dumps(object_layout(sim)))
+        objects.append(json.dumps(scene_layout(sim)))
     return images, objects
 
 

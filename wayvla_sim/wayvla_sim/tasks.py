@@ -143,6 +143,15 @@ class Task(ABC):
         """The objects this seed asks to move, each with its "centre inside its target region" check."""
         return {}
 
+    def scene_objects(self) -> list[str]:
+        """Every movable object a plan must find, in a fixed order per task (the vision read-out's slots; the
+        targets change with the instruction where it picks them, e.g. shelf_placement's two of three blocks)."""
+        return list(self.targets())
+
+    def goals(self) -> dict[str, np.ndarray]:
+        """Where things must go, fixed order per task: name -> xyz (m) of the region's centre."""
+        return {}
+
     def yaw_symmetry(self, name: str) -> int:
         """How many yaws of target ``name`` look alike to a parallel gripper over a full turn (the scripted grasp
         works modulo 2 pi / n): 2 for an elongated object, 4 for a cube, 0 where the yaw does not matter."""
@@ -216,6 +225,9 @@ class PepperBanana(Task):
 
     def yaw_symmetry(self, name: str) -> int:
         return 2 if name == "banana" else 0  # the grasp follows the banana's yaw modulo pi
+
+    def goals(self) -> dict[str, np.ndarray]:
+        return {b: np.array([*self.layout[b], 0.0]) for b in ("left_box", "right_box")}
 
     def in_box(self, data, obj: str, box: str) -> bool:
         p = data.body(obj).xpos
@@ -326,6 +338,12 @@ class ShelfPlacement(Task):
 
     def yaw_symmetry(self, name: str) -> int:
         return 4  # cubes: the grasp follows their yaw modulo pi / 2
+
+    def scene_objects(self) -> list[str]:
+        return [f"{c}_block" for c in self.block_colors]
+
+    def goals(self) -> dict[str, np.ndarray]:  # the compartments by colour: the seed shuffles them
+        return {f"{c}_cell": np.array([*self.layout["cells"][c], self.shelf_height]) for c in self.block_colors}
 
     def on_cell(self, data, obj: str, color: str) -> bool:
         p = data.body(obj).xpos

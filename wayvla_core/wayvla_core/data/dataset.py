@@ -48,7 +48,7 @@ from wayvla_core.tokenizer import NormStats, WaypointTokenizer
 
 CACHE_VERSION = 1
 KINDS = ("planner", "expert")
-MAX_OBJECTS = 3
+MAX_OBJECTS = 6  # read-out slots: shelf_placement's layouts label 3 blocks and 3 compartments
 
 
 def first_grasp_step(ep: Episode) -> int:

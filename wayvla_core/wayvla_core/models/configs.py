@@ -1,5 +1,7 @@
-"""Model configurations: ``tiny`` (unit tests), ``small`` (trainable on 2 CPU cores, the bundled default) and
-``pi05`` (PaliGemma 3B = SigLIP So400m/14 + Gemma-2B, with the pi0.5 Gemma-300M action expert)."""
+"""Model configurations: ``tiny`` (unit tests), ``small`` (trainable on 2 CPU cores, the bundled default),
+``small_conv`` (``small`` with a convolutional front end at 96 px: the multi-task recipe's), ``tiny_conv`` (its
+test stand-in) and ``pi05`` (PaliGemma 3B = SigLIP So400m/14 + Gemma-2B, with the pi0.5 Gemma-300M action
+expert)."""
 
 from __future__ import annotations
 
@@ -15,8 +17,10 @@ OWN_VOCAB = TEXT_VOCAB + N_RESERVED  # byte-level instruction ids + specials, th
 
 @dataclass(frozen=True)
 class VisionConfig:
-    """SigLIP-style ViT: patch embedding, learned positions, pre-LN blocks, final LN; optional average pooling
-    of the patch grid (``pool`` x ``pool``) before the linear projector to the backbone width."""
+    """``kind="vit"``: SigLIP-style ViT: patch embedding, learned positions, pre-LN blocks, final LN.
+    ``kind="conv"``: ``conv_vision.ConvEncoder``, one stride-2 stage per ``channels`` entry (so ``patch_size`` is
+    2 ** stages, ``width`` the last stage's channels; depth / heads / mlp_dim unused). Either: optional average
+    pooling of the grid (``pool`` x ``pool``) before the linear projector to the backbone width."""
 
     image_size: int
     patch_size: int
@@ -26,8 +30,18 @@ class VisionConfig:
     mlp_dim: int
     pool: int = 1
     norm_eps: float = 1e-6
+    kind: str = "vit"  # "vit" | "conv"
+    channels: tuple[int, ...] = ()  # conv: channels per stage
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "channels", tuple(self.channels))  # a list from config.json
+        if self.kind not in ("vit", "conv"):
+            raise ValueError(f"vision kind must be 'vit' or 'conv', got {self.kind!r}")
+        if self.kind == "conv" and (not self.channels or self.patch_size != 2 ** len(self.channels)
+                                    or self.width != self.channels[-1]):
+            raise ValueError(f"a conv encoder needs channels, patch_size = 2 ** len(channels) and width = "
+                             f"channels[-1]; got channels {self.channels}, patch_size {self.patch_size}, "
+                             f"width {self.width}")
         if self.image_size % self.patch_size:
             raise ValueError(f"image_size {self.image_size} must be a multiple of patch_size {self.patch_size}")
         if (self.image_size // self.patch_size) % self.pool:
@@ -87,6 +101,12 @@ _VISION = {
     "tiny": VisionConfig(image_size=28, patch_size=14, width=32, depth=1, num_heads=2, mlp_dim=64),
     "small": VisionConfig(image_size=56, patch_size=14, width=128, depth=2, num_heads=2, mlp_dim=512),
     "pi05": VisionConfig(image_size=224, patch_size=14, width=1152, depth=27, num_heads=16, mlp_dim=4304),
+    # 96 px, four stride-2 stages: a 6 x 6 grid of 128-wide tokens a camera (the ViT's 4 x 4 at 56 px cannot
+    # show a block's yaw or the shelf's blocks: docs/experiments/multitask.md)
+    "small_conv": VisionConfig(image_size=96, patch_size=16, width=128, depth=4, num_heads=1, mlp_dim=0,
+                               kind="conv", channels=(16, 32, 64, 128)),
+    "tiny_conv": VisionConfig(image_size=32, patch_size=8, width=16, depth=3, num_heads=1, mlp_dim=0,
+                              kind="conv", channels=(8, 16, 16)),
 }
 _BACKBONE = {
     "tiny": _gemma(64, 2, 128, 2, 1, 32, OWN_VOCAB),
@@ -94,12 +114,15 @@ _BACKBONE = {
     "small": _gemma(256, 4, 448, 4, 1, 64, OWN_VOCAB),
     "pi05": _gemma(2048, 18, 16384, 8, 1, 256, 257152),  # Gemma-2B
 }
+_BACKBONE |= {"small_conv": _BACKBONE["small"], "tiny_conv": _BACKBONE["tiny"]}
 _EXPERT = {
     "tiny": _gemma(32, 2, 64, 2, 1, 32, OWN_VOCAB),
     "small": _gemma(128, 4, 384, 2, 1, 64, OWN_VOCAB),  # GeGLU 3x: 10 Euler steps inside one 33 ms period
     "pi05": _gemma(1024, 18, 4096, 8, 1, 256, 257152),  # Gemma-300M
 }
-_TEXT_LEN = {"tiny": 16, "small": 72, "pi05": 200}  # bytes for ours (the sim tasks say ~65), tokens for pi05
+_EXPERT |= {"small_conv": _EXPERT["small"], "tiny_conv": _EXPERT["tiny"]}
+# bytes for ours (the sim tasks say ~65), tokens for pi05
+_TEXT_LEN = {"tiny": 16, "small": 72, "pi05": 200, "small_conv": 72, "tiny_conv": 16}
 
 
 def config_names() -> list[str]:

@@ -363,9 +363,10 @@ class TrainConfig:
         _check(init.pi05 is None or self.model.config == "pi05",
                f"--init-pi05 builds the model the checkpoint's shapes spell: pass --config pi05, not "
                f"--config {self.model.config}")
-        _check(not t.vision_only or bool(r.object_frames and r.object_vision_weight and init.given),
+        _check(not t.vision_only or bool(r.object_frames and r.object_vision_weight),
                "--vision-only trains the encoder on --object-frames' frames (the image-token read-out, "
-               "--object-vision-weight > 0) and keeps the rest of --init: it needs all three")
+               "--object-vision-weight > 0) and keeps the rest as --init has it (or at its random "
+               "initialization): it needs both")
         _check(not t.freeze_vision or bool((init.given or init.pi05 is not None) and not r.object_vision_weight
                                            and not r.object_frames),
                "--freeze-vision keeps --init's encoder (or --init-pi05's; needs one) and contradicts "
@@ -466,7 +467,7 @@ class Flag:
 
 
 FLAGS: tuple[Flag, ...] = (
-    Flag("--config", "model.config", str, "model config (tiny | small | pi05)"),
+    Flag("--config", "model.config", str, "model config (tiny | small | small_conv | tiny_conv | pi05)"),
     Flag("--profile", "model.profile", str, "robot profile"),
     Flag("--data", "data.root", Path, "directory of demonstration episode bags (with STAGE: where its demos are)"),
     Flag("--demos", "data.demos", list[Demos.parse], "the episodes of --data to train on, by rule (default: all)",

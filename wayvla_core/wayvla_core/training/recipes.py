@@ -185,7 +185,35 @@ def _bundle() -> tuple[Stage, ...]:
     return tuple(stages)
 
 
-STAGES: dict[str, Stage] = {s.name: s for s in _bundle()}
+MT_STEPS = 1500  # the multi-task policy stages' schedule, fixed before they ran (~1.2 s a step on 2 cores)
+
+
+def _multitask() -> tuple[Stage, ...]:
+    """The multi-task recipe from nothing: the ``small_conv`` encoder trained alone to find every object and goal
+    of all three tasks on labelled layouts, then the three variants of the paper on 160 demos per task on that
+    encoder, frozen (the variants share it). ``mt_block_ar_ngm`` is the one evaluated for the bundle."""
+    conv = "small_conv"
+    stages = [_train(
+        "mt_vision", "1500", "the 96 px conv encoder alone: every object and goal of the three tasks on layouts",
+        data=DataSpec(demos=per_task(16), layouts=Layouts(TASKS, 4000)),
+        model=ModelSpec(conv, decoder="block_ar", conditioning="ngm"), trainable=Trainable(vision_only=True),
+        readouts=ReadOuts(object_vision_weight=1, object_yaw_weight=1, object_frames=64),
+        optim=Optimizer(lr=1e-3, warmup=50, batch_planner=16, batch_expert=16),
+        schedule=Schedule(val_every=250, val_batches=2), threads=2)]
+    for dec, cond in (("block_ar", "ngm"), ("block_ar", "suffix"), ("token_ar", "suffix")):
+        stages.append(_train(
+            f"mt_{dec}_{cond}", str(MT_STEPS), "the policy on 160 demos per task on mt_vision's encoder, frozen",
+            data=DataSpec(demos=per_task(160)), model=ModelSpec(conv, decoder=dec, conditioning=cond),
+            init=InitSpec(parent="mt_vision"), trainable=Trainable(freeze_vision=True),
+            optim=Optimizer(lr=1e-3, warmup=50, batch_planner=16, batch_expert=16),
+            augment=Augmentation(state_noise_prob=0.5, state_noise_bins=12, first_window_frac=0.5,
+                                 self_feed_prob=0.5),
+            readouts=ReadOuts(object_weight=3, object_first_block=True, object_yaw_weight=1),
+            schedule=Schedule(save_every=100, val_every=500, val_batches=2), threads=2))
+    return tuple(stages)
+
+
+STAGES: dict[str, Stage] = {s.name: s for s in _bundle() + _multitask()}
 
 
 def get_stage(name: str, registry: dict[str, Stage] | None = None) -> Stage:
