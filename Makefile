@@ -14,8 +14,10 @@ lint: setup
 test: setup
 	@$(ENV) && ruff check . && python -m pytest tests
 
+# TASK=pepper_banana | pepper_swap | shelf_placement (default pepper_banana), SEED=N (default: the task's first
+# evaluation seed), ARGS: demo.sh's other flags.
 demo: setup
-	@bash bringup_scripts/demo.sh
+	@bash bringup_scripts/demo.sh $(if $(TASK),--task $(TASK)) $(if $(SEED),--seed $(SEED)) $(ARGS)
 
 # The recipe registry (wayvla_core/wayvla_core/training/recipes.py): demonstrations -> every stage -> the bundled
 # default checkpoint (hours on 2 cores). ARGS: bringup_scripts/make_policy.py's flags, e.g. ARGS="--parallel 1".

@@ -3,7 +3,7 @@
 # executor (bringup_scripts/sim_stack.sh) with a recorder, runs one episode to success or its step budget,
 # stops everything, and prints the bag's telemetry report; the timeline PNG is written beside the bag.
 #
-#   bringup_scripts/demo.sh [--task NAME] [--seed N] [--timeout S] [--mode wait|overlap|plan] [sim_stack args...]
+#   bringup_scripts/demo.sh [--task NAME] [--seed N (default: the task's first evaluation seed)] [--timeout S] [--mode wait|overlap|plan] [sim_stack args...]
 #
 # Default: `plan` (each plan executed to its end, then the next one decoded: the in-process evaluation's protocol,
 # the one the bundled policy is measured with) with a 6-tick expert look-ahead. `--mode overlap` (receding
@@ -12,7 +12,7 @@
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 . "$root/bringup_scripts/env.sh"
-task=pepper_banana seed=1000 timeout=240 mode=plan extra=()
+task=pepper_banana seed="" timeout=240 mode=plan extra=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --task) task="$2"; shift ;;
@@ -23,6 +23,9 @@ while [ $# -gt 0 ]; do
   esac
   shift
 done
+# the demo seed: the task's first evaluation seed (1000 / 2000 / 3000) unless --seed says otherwise
+[ -n "$seed" ] || seed=$(python -c "from wayvla_sim.tasks import TASKS; import sys; print(TASKS[sys.argv[1]]().eval_seeds[0])" "$task" 2>/dev/null) \
+  || { echo "demo: unknown --task $task" >&2; exit 2; }
 run_dir="$root/runs/demo_$(date +%Y%m%d_%H%M%S)"
 mkdir -p "$run_dir/bag"
 ckpt=$(python -c 'from wayvla_core.policy_spec import default_checkpoint as d; print(d() or "")')

@@ -21,6 +21,7 @@ setup(
             'wayvla-eval = wayvla_eval.evaluate:main',
             'wayvla-faithfulness = wayvla_eval.faithfulness:main',
             'wayvla-plan-accuracy = wayvla_eval.plan_accuracy:main',
+            'wayvla-vision-probe = wayvla_eval.vision_probe:main',
         ],
     },
 )

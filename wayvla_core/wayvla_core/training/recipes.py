@@ -195,7 +195,7 @@ def _multitask() -> tuple[Stage, ...]:
     conv = "small_conv"
     stages = [_train(
         "mt_vision", "1500", "the 96 px conv encoder alone: every object and goal of the three tasks on layouts",
-        data=DataSpec(demos=per_task(16), layouts=Layouts(TASKS, 4000)),
+        data=DataSpec(demos=per_task(16), layouts=Layouts(TASKS, 1500)),
         model=ModelSpec(conv, decoder="block_ar", conditioning="ngm"), trainable=Trainable(vision_only=True),
         readouts=ReadOuts(object_vision_weight=1, object_yaw_weight=1, object_frames=64),
         optim=Optimizer(lr=1e-3, warmup=50, batch_planner=16, batch_expert=16),

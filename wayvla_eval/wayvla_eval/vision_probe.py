@@ -1,0 +1,163 @@
+"""`wayvla-vision-probe`: which vision front end can read the three tasks' scenes, measured.
+
+    wayvla-vision-probe --config small small_conv --per-task 600 --steps 400
+
+Renders ``--per-task`` labelled layouts of each task (``wayvla-sim-layouts``' frames: the external camera at the
+reset pose, JPEG and resized as training sees them; labels from ``scene_layout``: every object a plan must find,
+then every goal), holds out every fifth, and for each config trains a fresh copy of its encoder with a linear
+read-out of the flattened tokens (the training read-out's: positions in dm, (cos n*yaw, sin n*yaw)) for the same
+steps, batch and seed. Prints, per config and task, on the held-out layouts: the objects' and the goals' position
+error (cm, RMS) beside a layout-blind guess (the training mean), and the yaw error (squared error of the (cos,
+sin) pair over the blind guess's: 0 exact, 1 blind). The goals of shelf_placement are its compartments by colour,
+so their figure is also the colour probe; pepper_swap's objects are the red and the green pepper by name.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from wayvla_core.data.dataset import MAX_OBJECTS, object_labels
+from wayvla_core.models.configs import config_names, get_config
+from wayvla_core.models.conv_vision import ConvEncoder
+from wayvla_core.models.vision import VisionEncoder, preprocess_image
+
+TASKS = ("pepper_banana", "pepper_swap", "shelf_placement")
+
+
+def render(tasks: tuple[str, ...], per_task: int, seed_start: int) -> dict[str, dict]:
+    """{task: {"images": [N, 224, 224, 3] uint8, "labels", "valid", "n_objects"}}."""
+    from wayvla_sim.bagio import CAMERAS
+    from wayvla_sim.layouts import render_layouts
+    from wayvla_sim.sim import DualArmSim
+
+    sim = DualArmSim(image_size=224, cameras=CAMERAS[:1])
+    seeds = list(range(seed_start, seed_start + per_task))
+    out = {}
+    for t in tasks:
+        images, objects = render_layouts(sim, t, seeds, 224, 90)
+        lab = [object_labels(json.loads(o)) for o in objects]
+        out[t] = {"images": images, "labels": np.stack([a for a, _ in lab]), "valid": np.stack([v for _, v in lab]),
+                  "n_objects": len(sim.task.scene_objects())}
+        if objects:
+            assert len(json.loads(objects[0])["initial_positions_m"]) <= MAX_OBJECTS
+    sim.close()
+    return out
+
+
+def resize(images: np.ndarray, size: int) -> torch.Tensor:
+    small = [cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA) if im.shape[0] != size else im
+             for im in images]
+    return torch.stack([preprocess_image(im, size) for im in small])
+
+
+def probe(config: str, data: dict[str, dict], steps: int, batch: int, seed: int, held: int = 5) -> dict:
+    cfg = get_config(config)
+    torch.manual_seed(seed)
+    width = cfg.backbone.width
+    enc = (ConvEncoder if cfg.vision.kind == "conv" else VisionEncoder)(cfg.vision, width)
+    head = torch.nn.Linear(cfg.vision.num_tokens * width, 4 * MAX_OBJECTS)
+    x = torch.cat([resize(d["images"], cfg.image_size) for d in data.values()])
+    y = torch.from_numpy(np.concatenate([d["labels"] for d in data.values()]))
+    v = torch.from_numpy(np.concatenate([d["valid"] for d in data.values()]))
+    task_of = np.concatenate([[t] * len(d["images"]) for t, d in data.items()])
+    test = np.arange(len(x)) % held == 0
+    tr = torch.from_numpy(np.flatnonzero(~test))
+    opt = torch.optim.AdamW([*enc.parameters(), *head.parameters()], lr=1e-3, weight_decay=1e-4)
+    gen = torch.Generator().manual_seed(seed)
+
+    def predict(images: torch.Tensor) -> torch.Tensor:
+        return head(enc(images).flatten(1)).view(-1, MAX_OBJECTS, 4)
+
+    t0 = time.perf_counter()
+    for step in tqdm(range(steps), desc=f"probe {config}", unit="step"):
+        lr = 1e-3 * min(1.0, (step + 1) / 20) * 0.5 * (1 + np.cos(np.pi * step / steps))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        idx = tr[torch.randint(len(tr), (batch,), generator=gen)]
+        p, lab, val = predict(x[idx]), y[idx], v[idx]
+        pos = ((p[..., :2] - 10 * lab[..., :2]) ** 2).sum(-1)[val[..., 0]].mean()
+        yaw = ((p[..., 2:] - lab[..., 2:]) ** 2).sum(-1)[val[..., 1]]
+        loss = pos + (yaw.mean() if len(yaw) else 0.0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    train_s = time.perf_counter() - t0
+    enc.eval()
+    with torch.inference_mode():
+        te = np.flatnonzero(test)
+        pred = torch.cat([predict(x[te[i:i + 64]]) for i in range(0, len(te), 64)])
+    out = {"config": config, "image_size": cfg.image_size, "tokens": cfg.vision.num_tokens,
+           "train_s": round(train_s, 1), "tasks": {}}
+    for t, d in data.items():
+        rows_tr = np.flatnonzero(~test & (task_of == t))
+        rows_te = np.flatnonzero(test & (task_of == t))
+        k = np.searchsorted(te, rows_te)
+        P, L, V = pred[k].numpy(), y[rows_te].numpy(), v[rows_te].numpy()
+        mean = y[rows_tr].numpy().mean(0)  # the layout-blind guess
+        res = {}
+        for group, slots in (("objects", range(d["n_objects"])), ("goals", range(d["n_objects"], MAX_OBJECTS))):
+            s = [i for i in slots if V[:, i, 0].any()]
+            if not s:
+                continue
+            err = np.sqrt(((P[:, s, :2] / 10 - L[:, s, :2]) ** 2).sum(-1)[V[:, s, 0]].mean()) * 100
+            blind = np.sqrt(((mean[s, :2] - L[:, s, :2]) ** 2).sum(-1)[V[:, s, 0]].mean()) * 100
+            res[group] = (float(err), float(blind))
+        yv = V[:, :, 1]
+        if yv.any():
+            e = ((P[..., 2:] - L[..., 2:]) ** 2).sum(-1)[yv].mean()
+            b = ((mean[None, :, 2:] - L[..., 2:]) ** 2).sum(-1)[yv].mean()
+            res["yaw"] = float(e / b)
+        out["tasks"][t] = res
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="wayvla-vision-probe", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", nargs="+", default=["small", "small_conv"], help="model configs whose encoders run")
+    ap.add_argument("--task", nargs="+", default=list(TASKS), help="tasks whose layouts are rendered")
+    ap.add_argument("--per-task", type=int, default=600, help="layouts per task (every fifth held out)")
+    ap.add_argument("--seed-start", type=int, default=50000, help="first layout seed (outside demos and evaluation)")
+    ap.add_argument("--steps", type=int, default=400, help="training steps of each encoder")
+    ap.add_argument("--batch", type=int, default=32, help="layouts per step")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the weights and the batch order")
+    ap.add_argument("--json", help="also write the figures to this file")
+    a = ap.parse_args(argv)
+    bad = [c for c in a.config if c not in config_names() or c == "pi05"]
+    if bad:
+        print(f"wayvla-vision-probe: error: configs {bad}: one of {[c for c in config_names() if c != 'pi05']}",
+              file=sys.stderr)
+        return 2
+    if a.per_task < 5 or a.steps < 1 or a.batch < 1:
+        print("wayvla-vision-probe: error: --per-task >= 5, --steps and --batch >= 1", file=sys.stderr)
+        return 2
+    data = render(tuple(a.task), a.per_task, a.seed_start)
+    results = [probe(c, data, a.steps, a.batch, a.seed) for c in a.config]
+    for r in results:
+        c = r["config"]
+        print(f"{c} image_size: {r['image_size']} px")
+        print(f"{c} tokens: {r['tokens']} per camera")
+        print(f"{c} train time: {r['train_s']} s")
+        for t, res in r["tasks"].items():
+            for group in ("objects", "goals"):
+                if group in res:
+                    err, blind = res[group]
+                    print(f"{c} {t} {group} position error: {err:.2f} cm (blind {blind:.2f})")
+            if "yaw" in res:
+                print(f"{c} {t} yaw error: {res['yaw']:.2f} (1 = blind)")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({"args": vars(a), "results": results}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
