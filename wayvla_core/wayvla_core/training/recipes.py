@@ -185,7 +185,7 @@ def _bundle() -> tuple[Stage, ...]:
     return tuple(stages)
 
 
-MT_STEPS = 1500  # the multi-task policy stages' schedule, fixed before they ran (~1.2 s a step on 2 cores)
+MT_STEPS = 2000  # the multi-task policy stages' schedule, fixed before they ran (~1.3 s a step on 2 cores)
 
 
 def _multitask() -> tuple[Stage, ...]:
@@ -194,7 +194,7 @@ def _multitask() -> tuple[Stage, ...]:
     encoder, frozen (the variants share it). ``mt_block_ar_ngm`` is the one evaluated for the bundle."""
     conv = "small_conv"
     stages = [_train(
-        "mt_vision", "1500", "the 96 px conv encoder alone: every object and goal of the three tasks on layouts",
+        "mt_vision", "800", "the 96 px conv encoder alone: every object and goal of the three tasks on layouts",
         data=DataSpec(demos=per_task(16), layouts=Layouts(TASKS, 1500)),
         model=ModelSpec(conv, decoder="block_ar", conditioning="ngm"), trainable=Trainable(vision_only=True),
         readouts=ReadOuts(object_vision_weight=1, object_yaw_weight=1, object_frames=64),
