@@ -185,7 +185,7 @@ def _bundle() -> tuple[Stage, ...]:
     return tuple(stages)
 
 
-MT_STEPS = 2000  # the multi-task policy stages' schedule, fixed before they ran (~1.3 s a step on 2 cores)
+MT_STEPS = 1200  # the multi-task policy stages' schedule, fixed before they ran (2.6 s a step on the 2 cores: ~52 min)
 
 
 def _multitask() -> tuple[Stage, ...]:
