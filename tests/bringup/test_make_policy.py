@@ -28,7 +28,7 @@ SHORT = ["--scale-steps", str(STEPS), "--scale-demos", str(DEMOS), "--config", "
 def make_policy(tmp: Path) -> subprocess.CompletedProcess:
     cmd = [sys.executable, str(SCRIPT), "--data", str(tmp / "demos"), "--runs", str(tmp / "runs"), "--export-to",
            str(tmp / "default"), *SHORT]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=800, stdin=subprocess.DEVNULL)
 
 
 def names(d: Path) -> list[str]:
@@ -40,7 +40,7 @@ def meta(tmp: Path, run: str) -> dict:
 
 
 @pytest.mark.integration
-@pytest.mark.timeout(600)  # fourteen tiny training runs and their data, then all of it again (kept)
+@pytest.mark.timeout(900)  # eighteen tiny training runs and their data, then all of it again (kept)
 def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -> None:
     r = make_policy(tmp_path)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -89,6 +89,17 @@ def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -
     assert "selffeed 2 3 4; vision 5 on 3 demos per task" in m["trained_from"]
     assert m["demo_seeds"] == "3 pepper_banana demos (seeds 100..102)" and m["exported_by"] == "make policy"
     assert str(ROOT) + "/" not in json.dumps(m)  # repository-relative: the bundle is committed
+    # the multi-task recipe: the encoder alone, then the three variants on it, frozen (the suffix ones take the
+    # encoder alone: an NGM route has no place in them)
+    from safetensors.torch import load_file
+
+    enc = {k: v for k, v in load_file(tmp_path / "runs" / "mt_vision" / "model.safetensors").items()
+           if k.startswith("planner.vision.")}
+    assert meta(tmp_path, "mt_vision")["train_config"]["trainable"]["vision_only"]
+    for v in ("mt_block_ar_ngm", "mt_block_ar_suffix", "mt_token_ar_suffix"):
+        w = load_file(tmp_path / "runs" / v / "model.safetensors")
+        assert all(w[k].equal(t) for k, t in enc.items()), v
+        assert meta(tmp_path, v)["train_config"]["init"]["encoder_only"] == (v != "mt_block_ar_ngm")
     # everything is done already: kept, not redone
     again = make_policy(tmp_path)
     assert again.returncode == 0, again.stderr[-3000:]

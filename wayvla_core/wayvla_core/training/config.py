@@ -204,9 +204,12 @@ class InitSpec:
     keep_stats: bool = False
     pi05: Path | None = None
     pi05_asset: str | None = None
+    encoder_only: bool = False  # take only the vision encoder from the checkpoint (the rest: a fresh init)
 
     def __post_init__(self) -> None:
         _check(not self.from_export or self.parent is not None, "init: from_export starts from a parent stage's export")
+        _check(not self.encoder_only or self.given,
+               "--init-encoder-only takes the vision encoder of --init: pass --init CHECKPOINT")
         _check(self.pi05_asset is None or (self.pi05 is not None and bool(self.pi05_asset)),
                "--init-pi05-asset picks the statistics of the --init-pi05 directory: pass --init-pi05 DIR")
 
@@ -494,6 +497,8 @@ FLAGS: tuple[Flag, ...] = (
     Flag("--val-batches", "schedule.val_batches", int, "validation batches of each kind"),
     Flag("--save-every", "schedule.save_every", int, "save every this many steps"),
     Flag("--init", "init.checkpoint", Path, "start from this wayvla checkpoint's weights"),
+    Flag("--init-encoder-only", "init.encoder_only", bool,
+         "take only the vision encoder from --init (e.g. another conditioning mode's); the rest starts fresh"),
     Flag("--init-stats", "init.keep_stats", bool,
          "keep the --init (or --init-pi05) checkpoint's normalization (token bins, σ_Δ)"),
     Flag("--init-pi05", "init.pi05", Path,

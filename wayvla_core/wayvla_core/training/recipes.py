@@ -204,7 +204,9 @@ def _multitask() -> tuple[Stage, ...]:
         stages.append(_train(
             f"mt_{dec}_{cond}", str(MT_STEPS), "the policy on 160 demos per task on mt_vision's encoder, frozen",
             data=DataSpec(demos=per_task(160)), model=ModelSpec(conv, decoder=dec, conditioning=cond),
-            init=InitSpec(parent="mt_vision"), trainable=Trainable(freeze_vision=True),
+            # the suffix variants have no NGM route to load: they take mt_vision's encoder alone (for the NGM one
+            # that is the same: vision_only never trains the rest of mt_vision, its seed-0 initialization)
+            init=InitSpec(parent="mt_vision", encoder_only=cond != "ngm"), trainable=Trainable(freeze_vision=True),
             optim=Optimizer(lr=1e-3, warmup=50, batch_planner=16, batch_expert=16),
             augment=Augmentation(state_noise_prob=0.5, state_noise_bins=12, first_window_frac=0.5,
                                  self_feed_prob=0.5),
