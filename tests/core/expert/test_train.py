@@ -448,8 +448,11 @@ def test_vision_only_trains_the_encoder_and_freeze_vision_keeps_it(demo_root: Pa
     init = tmp_path / "init"
     assert run(data, init, "--steps", "2") == 0
     flags = ("--object-vision-weight", "1", "--object-frames", "32", "--object-frames-pool", str(pool))
-    with pytest.raises(SystemExit):  # nothing to keep the other weights from
-        train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--vision-only", *flags])
+    # without --init the rest keeps its random initialization (the multi-task recipe's first stage)
+    train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--vision-only", *flags])
+    with pytest.raises(SystemExit):  # the read-out's frames are what it trains on
+        train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--vision-only",
+                              "--object-vision-weight", "1"])
     out = tmp_path / "vis"
     assert run(data, out, "--steps", "40", "--lr", "3e-3", "--warmup", "3", "--vision-only", "--init", str(init),
                *flags) == 0
