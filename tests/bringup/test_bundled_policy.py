@@ -185,3 +185,10 @@ def test_demo_runs_a_short_recorded_episode_and_reports(tmp_path: Path) -> None:
     bag = ROOT / text.split("demo: bag ")[1].split(",")[0]
     assert (bag / "metadata.yaml").is_file() and (bag / "timeline.png").stat().st_size > 10_000
     assert "success=" in text
+
+
+def test_demo_refuses_an_unknown_task_before_starting_anything() -> None:
+    out = subprocess.run([str(ROOT / "bringup_scripts" / "demo.sh"), "--task", "pepper_salad"], capture_output=True,
+                         text=True, timeout=60, stdin=subprocess.DEVNULL, cwd=ROOT)
+    assert out.returncode == 2 and "demo: unknown --task pepper_salad" in out.stderr
+    assert "sim_stack" not in out.stdout
