@@ -26,8 +26,8 @@ from tqdm import tqdm
 
 from wayvla_core.data.dataset import MAX_OBJECTS, object_labels
 from wayvla_core.models.configs import config_names, get_config
-from wayvla_core.models.conv_vision import ConvEncoder
-from wayvla_core.models.vision import VisionEncoder, preprocess_image
+from wayvla_core.models.conv_vision import make_encoder
+from wayvla_core.models.vision import preprocess_image
 
 TASKS = ("pepper_banana", "pepper_swap", "shelf_placement")
 
@@ -62,7 +62,7 @@ def probe(config: str, data: dict[str, dict], steps: int, batch: int, seed: int,
     cfg = get_config(config)
     torch.manual_seed(seed)
     width = cfg.backbone.width
-    enc = (ConvEncoder if cfg.vision.kind == "conv" else VisionEncoder)(cfg.vision, width)
+    enc = make_encoder(cfg.vision, width)
     head = torch.nn.Linear(cfg.vision.num_tokens * width, 4 * MAX_OBJECTS)
     x = torch.cat([resize(d["images"], cfg.image_size) for d in data.values()])
     y = torch.from_numpy(np.concatenate([d["labels"] for d in data.values()]))

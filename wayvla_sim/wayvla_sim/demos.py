@@ -86,7 +86,11 @@ def object_layout(sim: object) -> dict:
     """The task's target objects now, the labels of training's auxiliary localization loss (``objects.json``
     beside an episode's bag; the objects stay where they are until the first grasp): world positions (m), yaws
     (rad) and how many yaws look alike to the gripper (``Task.yaw_symmetry``; 0 = the yaw does not matter)."""
-    names, task, data = list(sim.task.targets()), sim.task, sim.data
+    return _labels(sim, list(sim.task.targets()))
+
+
+def _labels(sim: object, names: list[str]) -> dict:
+    task, data = sim.task, sim.data
     return {"initial_positions_m": {n: [float(v) for v in data.body(n).xpos] for n in names},
             "initial_yaw_rad": {n: task.body_yaw(data, n) for n in names},
             "yaw_symmetry": {n: int(task.yaw_symmetry(n)) for n in names}}
@@ -96,12 +100,8 @@ def scene_layout(sim: object) -> dict:
     """``object_layout``'s format for the vision read-out of labelled layouts: every object a plan must find
     (``Task.scene_objects``, instruction-independent, e.g. all three of shelf_placement's blocks), then where
     things must go (``Task.goals``: boxes, compartments; no yaw), in a fixed order per task."""
-    task, data = sim.task, sim.data
-    names = task.scene_objects()
-    out = {"initial_positions_m": {n: [float(v) for v in data.body(n).xpos] for n in names},
-           "initial_yaw_rad": {n: task.body_yaw(data, n) for n in names},
-           "yaw_symmetry": {n: int(task.yaw_symmetry(n)) for n in names}}
-    for n, xyz in task.goals().items():
+    out = _labels(sim, sim.task.scene_objects())
+    for n, xyz in sim.task.goals().items():
         out["initial_positions_m"][n] = [float(v) for v in xyz]
         out["yaw_symmetry"][n] = 0
     return out

@@ -66,3 +66,10 @@ class ConvEncoder(nn.Module):
             x = F.avg_pool2d(x, c.pool)
         x = x.flatten(2).transpose(1, 2) + self.position_embedding  # [B, tokens, width]
         return self.projector(self.norm(x))
+
+
+def make_encoder(cfg: VisionConfig, out_width: int) -> nn.Module:
+    """The encoder ``cfg.kind`` names: this module's ``ConvEncoder`` or ``vision.VisionEncoder`` (SigLIP)."""
+    from wayvla_core.models.vision import VisionEncoder
+
+    return (ConvEncoder if cfg.kind == "conv" else VisionEncoder)(cfg, out_width)

@@ -32,10 +32,10 @@ from torch import nn
 
 from wayvla_core.models import masks
 from wayvla_core.models.configs import OWN_VOCAB, WayvlaConfig
-from wayvla_core.models.conv_vision import ConvEncoder
+from wayvla_core.models.conv_vision import make_encoder
 from wayvla_core.models.gemma import KV, FastStack, Gemma, KVCache, attention_bias, rope_tables_full
 from wayvla_core.models.text import ByteTokenizer, TextTokenizer
-from wayvla_core.models.vision import VisionEncoder, preprocess_image
+from wayvla_core.models.vision import preprocess_image
 from wayvla_core.profiles import get_profile
 from wayvla_core.tokenizer import END_CODE, WaypointTokenizer
 from wayvla_core.types import Observation, Plan
@@ -133,7 +133,7 @@ class PlannerModel(nn.Module):
         self.L = self.profile.block_len
         self.M = self.profile.max_blocks
         W = cfg.backbone.width
-        self.vision = (ConvEncoder if cfg.vision.kind == "conv" else VisionEncoder)(cfg.vision, W)
+        self.vision = make_encoder(cfg.vision, W)
         self.backbone = Gemma(cfg.backbone)
         # Block-AR first-block query: added to the current-state block through a zero-initialized gate.
         self.first_query = nn.Parameter(torch.randn(self.L, W))  # unit scale, like the sqrt(W)-scaled embeddings

@@ -98,14 +98,14 @@ def build_model(cfg: TrainConfig, mcfg: WayvlaConfig, data, world: int = 1, log=
     if start is not None:
         for line in start.notes + load_pi05_weights(model, start):
             log(f"wayvla-train: {line}")
-    if cfg.init.checkpoint is not None and cfg.init.encoder_only:
-        init = load_checkpoint(cfg.init.checkpoint)
-        enc = {k[len("planner.vision."):]: v for k, v in init.state_dict().items() if k.startswith("planner.vision.")}
-        load_into(model.planner.vision, enc, source=f"{cfg.init.checkpoint}'s vision encoder")
-    elif cfg.init.checkpoint is not None:
-        init = load_checkpoint(cfg.init.checkpoint)
-        load_into(model, init.state_dict(), source=str(cfg.init.checkpoint), may_lack=("expert.ngm.", "expert.null_"))
-        model.set_sigma_delta(data.sigma_delta)
+    if cfg.init.checkpoint is not None:
+        weights = load_checkpoint(cfg.init.checkpoint).state_dict()
+        if cfg.init.encoder_only:
+            enc = {k[len("planner.vision."):]: v for k, v in weights.items() if k.startswith("planner.vision.")}
+            load_into(model.planner.vision, enc, source=f"{cfg.init.checkpoint}'s vision encoder")
+        else:
+            load_into(model, weights, source=str(cfg.init.checkpoint), may_lack=("expert.ngm.", "expert.null_"))
+            model.set_sigma_delta(data.sigma_delta)
     r = cfg.readouts
     if r.any:
         data.check_labels(cfg)
