@@ -31,8 +31,7 @@ from wayvla_ros.convert import seconds_from_stamp
 BARE_TOPIC = "/bench/bare_timer"
 BARE_TIMER = f"""
 import rclpy, sys
-from rclpy.executors import MultiThreadedExecutor
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import SingleThreadedExecutor
 from wayvla_msgs.msg import ExecutorState
 rclpy.init()
 n = rclpy.create_node("bare_timer")
@@ -41,8 +40,8 @@ def tick():
     m = ExecutorState(phase="moving")
     m.header.stamp = n.get_clock().now().to_msg()
     pub.publish(m)
-n.create_timer(1 / 30, tick, callback_group=MutuallyExclusiveCallbackGroup())
-ex = MultiThreadedExecutor(4)
+n.create_timer(1 / 30, tick)
+ex = SingleThreadedExecutor()  # the executor every node runs (wayvla_ros.run)
 ex.add_node(n)
 try:
     ex.spin()

@@ -150,7 +150,7 @@ def counter(count_file: str) -> None:
             print(f"recording {topic}", flush=True)
         return node
 
-    run_node(make, num_threads=2, args=[])
+    run_node(make, args=[])
     Path(count_file).write_text(json.dumps({"counts": counts, "latency_ms": latency}))
 
 

@@ -125,7 +125,8 @@ def test_a_nan_expert_output_is_never_sent_and_the_plan_asked_for_after_it_runs(
     assert not (s.faults / "nan").exists()
     assert "unusable actions" in s.procs["executor"].output()
     # nothing of the NaN segment was sent: its plan never became `moving`, and the commands of the holding ticks
-    # (matched by their tick stamps) are finite and only brake the previous motion (its last few mm)
+    # (matched by their tick stamps) are finite and only brake the previous motion: no joint faster than in the tick
+    # before the hold, none against its direction (the arms may still be moving when a fast expert answers NaN)
     # (receipt order across topics is not the executor's order on a loaded machine: its stamps and ids are)
     hold_stamp = seconds_from_stamp(hold.header.stamp)
     nan_plan = max(m.request_id for _, m in s.rec.requests if seconds_from_stamp(m.header.stamp) < hold_stamp)
@@ -133,14 +134,18 @@ def test_a_nan_expert_output_is_never_sent_and_the_plan_asked_for_after_it_runs(
     hold_stamps = {seconds_from_stamp(m.header.stamp) for t, m in s.rec.states
                    if t_hold <= t < t_move and m.phase == "holding"}
     held = np.array([q for st, q in s.rec.command_stamps if st in hold_stamps])
-    before = [q for st, q in s.rec.command_stamps if st < min(hold_stamps)][-1]
-    assert len(held) and np.all(np.isfinite(held)) and np.abs(held - before).max() < 0.02, np.abs(held - before).max()
+    prev, before = [q for st, q in s.rec.command_stamps if st < min(hold_stamps)][-2:]
+    assert len(held) and np.all(np.isfinite(held))
+    steps = np.abs(np.diff(np.vstack([before, held]), axis=0))
+    assert np.all(steps <= 1.2 * np.abs(before - prev) + 1e-3), (steps.max(axis=1), np.abs(before - prev).max())
+    assert np.all((held - before) * np.sign(before - prev) >= -1e-3)
     assert not s.rec.violations, s.rec.violations[:3]
     # the plan that ended the hold (the first one answered after it) is the one executed
     answered = sorted((m for _, m in s.rec.plans if m.request_id > nan_plan and len(m.waypoints) > 0),
                       key=lambda m: m.request_id)
-    assert answered and moving.request_id == answered[0].request_id, (moving.request_id,
-                                                                       [m.request_id for m in answered])
+    assert answered and moving.request_id == answered[0].request_id, (
+        moving.request_id, nan_plan, [(m.request_id, len(m.waypoints)) for _, m in s.rec.plans][-8:],
+        [(m.phase, m.request_id, m.hold_reason) for t, m in s.rec.states if t >= t_hold - 0.5][:40])
 
 
 @pytest.mark.integration
@@ -180,6 +185,7 @@ def test_the_planner_killed_and_restarted_mid_plan(stack: Stack) -> None:
     s.start("planner")
     t_restart = s.now()
     t_move, moving = s.wait_first(t_restart, lambda m: m.phase == "moving", timeout=60)
+    s.rec.spin(0.5)  # two topics keep no order between them: the plan may reach this recorder after the state
     answers = [m for t, m in s.rec.plans if t >= t_restart]
     first = next((i for i, m in enumerate(answers) if len(m.waypoints) > 0), None)
     assert first is not None, s.logs()

@@ -16,7 +16,7 @@ import threading
 
 import numpy as np
 import rclpy
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from wayvla_executor_node.node import ExecutorNode
@@ -104,7 +104,7 @@ def _run() -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         rclpy.try_shutdown()  # stopped while loading: a clean stop
         return 0
-    executor = MultiThreadedExecutor(num_threads=6)
+    executor = SingleThreadedExecutor()  # decoding and the expert have threads of their own (wayvla_ros.run)
     executor.add_node(planner_node)
     executor.add_node(executor_node)
     executor_node.get_logger().info("co-located with the planner: one model, shared first-segment prefix")

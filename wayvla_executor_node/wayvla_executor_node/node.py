@@ -58,6 +58,8 @@ PARAMS = policy_params("expert") + [
           "plan: after the plan is used up", choices=REPLAN_MODES),
     Param("lookahead_ticks", 0, "start the next segment's expert this many ticks before the segment ends; 0 = off",
           min=0, max=32),
+    Param("lookahead_adaptive", True, "with look-ahead on, start it earlier when the expert's last calls took longer "
+          "than lookahead_ticks (a slower or busier machine)"),
     Param("smoother_lead_ticks", 3, "ruckig is steered to the expert's action this many ticks ahead (arriving at "
           "rest): larger follows a fast stream more closely, 0 = the current action", min=0, max=16),
     Param("stale_joint_state_s", 0.1, "joint states older than this make the executor hold", min=0.001, max=10.0),
@@ -129,7 +131,7 @@ class ExecutorNode(Node):
         p["cameras"] = resolve_cameras(self.expert, p["cameras"])
         self.dt = 1.0 / p["control_rate_hz"]
         cfg = ControllerConfig(dt=self.dt, replan_mode=p["replan_mode"], lookahead_ticks=p["lookahead_ticks"],
-                               smoother_lead_ticks=p["smoother_lead_ticks"],
+                               lookahead_adaptive=p["lookahead_adaptive"], smoother_lead_ticks=p["smoother_lead_ticks"],
                                stale_joint_state_s=p["stale_joint_state_s"], planner_timeout_s=p["planner_timeout_s"],
                                resync_threshold=p["resync_threshold"])
         n = self.profile.n_config
@@ -316,6 +318,8 @@ class ExecutorNode(Node):
             self._pool.shutdown(wait=False, cancel_futures=True)
         if self.worker is not None:
             self.worker.close()
+            # printed, not logged: on a stop signal the context (and so /rosout) is already shut down
+            print(f"[executor] {self.worker.stats.summary()}", file=sys.stderr, flush=True)
 
 
 def main() -> None:

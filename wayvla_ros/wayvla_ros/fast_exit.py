@@ -61,5 +61,5 @@ def load_interruptibly(load: Callable[[], T], context: Context) -> T:
     return box["value"]
 
 
-def main_fast(make_node: Callable[[], Node], num_threads: int = 4) -> None:
-    exit_after(lambda: run_node(make_node, num_threads))
+def main_fast(make_node: Callable[[], Node]) -> None:
+    exit_after(lambda: run_node(make_node))

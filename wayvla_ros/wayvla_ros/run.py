@@ -6,14 +6,14 @@ import sys
 from collections.abc import Callable
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from wayvla_ros.params import ParameterError
 
 
-def run_node(make_node: Callable[[], Node], num_threads: int = 4, args: list[str] | None = None) -> int:
+def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> int:
     # rclpy's own handlers (C level, so they wake a blocked wait set) turn SIGINT and SIGTERM
     # into a context shutdown; a Python-level handler would only run once the main thread
     # returned to Python, which a node with nothing to do may never do.
@@ -31,7 +31,11 @@ def run_node(make_node: Callable[[], Node], num_threads: int = 4, args: list[str
         if not rclpy.ok():  # the context was shut down under a node still being built
             return 0
         raise
-    executor = MultiThreadedExecutor(num_threads=num_threads)
+    # One thread: every callback only stores or converts a message (decoding and the expert run on threads or
+    # processes of their own). rclpy's MultiThreadedExecutor busy-waits while a mutually exclusive group is taken:
+    # a node with 100 Hz joint states and three cameras cost a whole core that way, and the single-threaded one
+    # ~10 % (bench/node_executor.py).
+    executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
         executor.spin()
@@ -53,5 +57,5 @@ def run_node(make_node: Callable[[], Node], num_threads: int = 4, args: list[str
     return 0
 
 
-def main_for(make_node: Callable[[], Node], num_threads: int = 4) -> None:
-    sys.exit(run_node(make_node, num_threads))
+def main_for(make_node: Callable[[], Node]) -> None:
+    sys.exit(run_node(make_node))

@@ -318,4 +318,4 @@ class RecorderNode(Node):
 
 
 def main() -> None:
-    main_for(RecorderNode, num_threads=2)  # callbacks only enqueue; more threads only add contention
+    main_for(RecorderNode)  # callbacks only enqueue; the writer thread writes

@@ -135,6 +135,24 @@ def test_lookahead_hides_the_expert_latency_in_overlap_mode() -> None:
     check_limits(rig_la.commands)
 
 
+def test_adaptive_lookahead_starts_a_slow_expert_early_enough() -> None:
+    """An expert slower than the fixed look-ahead (a busier machine): the fixed one waits at every boundary, the
+    adaptive one learns the expert's wall latency and starts early enough to hide it."""
+    fixed = Rig("plan", expert_ticks=10, plan_ticks=2, lookahead=3, d=16, k=4, lookahead_adaptive=False)
+    adaptive = Rig("plan", expert_ticks=10, plan_ticks=2, lookahead=3, d=16, k=4)
+    for rig in (fixed, adaptive):
+        rig.step(400)
+    # within a plan (segments 1..3), the expert waits; the plan boundary (segment 0) waits for planner + expert
+    waits = {}
+    for name, rig in (("fixed", fixed), ("adaptive", adaptive)):
+        s = rig.phase_string()[100:]
+        waits[name] = len(re.findall(r"ME+M", s))  # an expert wait between two moving segments of one plan
+    assert waits["fixed"] >= 6 and waits["adaptive"] == 0, waits
+    assert adaptive.ctl.lookahead_lead() == 12 and fixed.ctl.lookahead_lead() == 3  # 11 ticks submit -> result, + 1
+    assert all(np.allclose(j.state, j.command) for j in adaptive.expert.jobs if j.lookahead)
+    check_limits(adaptive.commands)
+
+
 def test_segments_start_from_the_measured_state() -> None:
     rig = Rig("wait", expert_ticks=1, plan_ticks=2, d=5)
     rig.step(10)

@@ -10,7 +10,9 @@ Execution semantics (paper §4.1, docs/architecture.md "Execution semantics"):
   protocol, `wayvla-eval --replan plan`: the arms hold while the planner works, once per plan);
 - an ended (d = 0) plan whose waypoints are used up, or an empty plan, leads to a new request;
 - look-ahead (optional): the next segment's expert starts `lookahead_ticks` before the current segment
-  ends, from the state the current segment is commanded to reach (its last action);
+  ends, from the state the current segment is commanded to reach (its last action); adaptive (the default),
+  it starts earlier when the expert's recent wall latencies say it needs longer (a slower or busier machine),
+  never before the segment's own first tick;
 - safety: stale joint states, a disabled executor, a silent planner, NaN actions or a failed expert make
   it hold (ruckig braking to zero velocity) and it recovers when the inputs return; a measured state far
   from the command (the robot is blocked, or was moved by a reset) makes it bring the command to the
@@ -30,7 +32,9 @@ once per control period; the expert runs behind `submit`, a function returning a
 
 from __future__ import annotations
 
+import math
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
@@ -54,6 +58,7 @@ class ControllerConfig:
     dt: float = 1.0 / 30.0
     replan_mode: str = "wait"
     lookahead_ticks: int = 0  # 0 = off
+    lookahead_adaptive: bool = True  # start earlier than lookahead_ticks when the expert has lately taken longer
     smoother_lead_ticks: int = 3  # ruckig is steered to the action this many ticks ahead, to arrive there at rest
     stale_joint_state_s: float = 0.1
     planner_timeout_s: float = 5.0
@@ -123,6 +128,7 @@ class _Segment:
     lookahead: bool
     tick: int = 0
     horizon: np.ndarray | None = None  # (D, action_dim): all the expert's actions, for the smoother's lead target
+    launched_next: bool = False  # the look-ahead for the next segment was tried
 
 
 class Controller:
@@ -161,6 +167,7 @@ class Controller:
         self.tracking = False  # the measured state is far from the command: converging before replanning
         self.last_command: np.ndarray | None = None
         self.unsafe_commands = 0
+        self.expert_wall_s: deque[float] = deque(maxlen=4)  # submit -> result of the last expert calls
         self._log: list[str] = []
 
     # ------------------------------------------------------------------ inputs
@@ -257,12 +264,22 @@ class Controller:
         st.phase, st.request_id, st.waypoint_index = MOVING, seg.request_id, seg.index
         st.segment_tick, st.expert_latency_ms, st.lookahead = seg.tick, seg.latency_ms, seg.lookahead
         left = len(seg.actions) - seg.tick
-        if self.cfg.lookahead_ticks and left == self.cfg.lookahead_ticks and self.future is None:
+        if self.cfg.lookahead_ticks and not seg.launched_next and left <= self.lookahead_lead() \
+                and self.future is None:
+            seg.launched_next = True
             self._launch_next(now, seg, lookahead=True)
         if left == 0:
             r = self._end_segment(now)
             request = r if r is not None else request
         return self._out(command, request)
+
+    def lookahead_lead(self) -> int:
+        """Ticks before a segment's end at which the next segment's expert starts: `lookahead_ticks`, or (adaptive)
+        enough for the slowest of the last expert calls, submit to result, plus one tick."""
+        lead = self.cfg.lookahead_ticks
+        if self.cfg.lookahead_adaptive and self.expert_wall_s:
+            lead = max(lead, math.ceil(max(self.expert_wall_s) / self.cfg.dt) + 1)
+        return lead
 
     def tick_fault(self, request: int | None) -> TickOutput:
         st = self.status
@@ -391,6 +408,9 @@ class Controller:
     def _submit(self, job: ExpertJob, now: float) -> None:
         job.submitted_s = now
         self.job, self.future = job, self.submit(job)
+        # the wall latency the look-ahead plans for (the callback runs on whichever thread ends the future)
+        self.future.add_done_callback(lambda f: f.exception() is None
+                                      and self.expert_wall_s.append(self.clock() - job.submitted_s))
 
     def _start_segment_if_ready(self, now: float) -> None:
         if self.plan is None or self.wp_index >= len(self.plan.waypoints):

@@ -94,6 +94,16 @@ class WorkerStats:
     failures: int = 0
     answered: int = 0
     events: list[str] = field(default_factory=list)
+    compute_ms: list[float] = field(default_factory=list)  # per answer: the call inside the worker
+    round_trip_ms: list[float] = field(default_factory=list)  # per answer: submit -> result in this process
+
+    def summary(self) -> str:
+        """One line: answers, median compute and round trip (their gap is queueing, pipes and waiting for a core)."""
+        if not self.compute_ms:
+            return f"expert worker: {self.answered} answers"
+        c, r = np.median(self.compute_ms), np.median(self.round_trip_ms)
+        return (f"expert worker: {self.answered} answers, compute median {c:.1f} ms, round trip median {r:.1f} ms; "
+                f"{self.started} started, {self.stalls} stalls, {self.deaths} deaths, {self.failures} failures")
 
 
 # --- the worker process ------------------------------------------------------------------------------------------
@@ -342,7 +352,11 @@ class ExpertWorker:
             return
         if kind == "result":
             self.stats.answered += 1
-            p.future.set_result(ExpertResult(msg[2], 1000.0 * (time.monotonic() - p.submitted_s)))
+            rt = 1000.0 * (time.monotonic() - p.submitted_s)
+            if len(self.stats.compute_ms) < 100_000:
+                self.stats.compute_ms.append(float(msg[3]))
+                self.stats.round_trip_ms.append(rt)
+            p.future.set_result(ExpertResult(msg[2], rt))
         else:
             self.stats.failures += 1
             p.future.set_exception(ExpertWorkerError(f"the expert failed in its worker: {msg[2]}"))
