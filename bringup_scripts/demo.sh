@@ -63,7 +63,8 @@ echo
 python - "$run_dir/episode.json" <<'PY'
 import json, sys
 r = json.load(open(sys.argv[1]))
+steps = r.get("first_success_step") if r.get("first_success_step") is not None else r.get("steps", "?")
 print(f"demo: {r.get('task')} seed {r.get('seed')}: success={r['success']} ({r.get('reason')}, "
-      f"{r.get('steps', '?')}/{r.get('step_budget', '?')} steps, {r.get('wall_time_s', '?')} s)")
+      f"{steps}/{r.get('step_budget', '?')} steps, {r.get('wall_time_s', '?')} s)")
 PY
 echo "demo: bag ${bag#"$root"/}, timeline ${bag#"$root"/}/timeline.png"

@@ -85,8 +85,15 @@ def main() -> int:
                 outcome = {"task": st.task, "seed": st.seed, "success": bool(st.success), "steps": int(st.steps),
                            "step_budget": int(st.step_budget), "sim_time_s": round(st.sim_time, 2),
                            "wall_time_s": round(time.monotonic() - t0, 1)}
-                if st.success:
-                    outcome["reason"] = "success"
+                # the step at which the task was first solved (the bridge latches it): polled every 0.5 s, the
+                # verdict must not count a success reached after the budget
+                first = dict(kv.split("=", 1) for kv in st.message.split() if "=" in kv).get("first_success_step")
+                first = int(first) if first and first.isdigit() else (st.steps if st.success else None)  # -1: no
+                outcome["first_success_step"] = first
+                if first is not None:
+                    within = not st.step_budget or first <= st.step_budget
+                    outcome["success"] = within
+                    outcome["reason"] = "success" if within else f"solved after the step budget (step {first})"
                     break
                 if st.step_budget and st.steps >= st.step_budget:
                     outcome["reason"] = "step budget spent"

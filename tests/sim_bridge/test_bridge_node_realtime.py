@@ -127,3 +127,21 @@ def test_commands_merge_by_index_clamp_and_reset_reanchors() -> None:
     assert runner.status()["task"] == "pepper_swap"
     runner.stop()
     assert np.all(runner.sim.joint_positions() >= lo - 1e-3)
+
+
+def test_the_first_success_step_is_latched_until_the_next_reset() -> None:
+    """The demo polls the bridge every 0.5 s: the step at which the task was first solved decides whether it was
+    solved within the budget, even if the check no longer holds (or the budget is spent) when it is polled."""
+    runner = SimRunner(DualArmSim(image_size=32), real_time_factor=2.0)
+    runner.reset("pepper_banana", 5)
+    t0 = runner.sim.time
+    runner.sim.success = lambda: 0.3 <= runner.sim.time - t0 < 0.5  # solved from 0.3 s to 0.5 s of sim time
+    assert runner.status()["first_success_step"] is None
+    runner.start()
+    time.sleep(0.6)  # >= 1.2 simulated s at factor 2
+    s = runner.status()
+    runner.stop()
+    assert s["sim_time"] > 0.6 and not s["success"]  # no longer holds ...
+    assert s["first_success_step"] in (9, 10), s  # ... but was first met at control step 9-10 (0.3 s at 30 Hz)
+    runner.reset("pepper_banana", 5)
+    assert runner.status()["first_success_step"] is None

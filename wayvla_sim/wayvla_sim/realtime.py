@@ -192,6 +192,8 @@ class SimRunner:
         self.instruction = ""
         self.target = np.zeros(len(self.names))
         self._t_reset = 0.0  # sim.time right after the last reset
+        self._checked_step = -1  # the last control step whose success was checked
+        self.first_success_step: int | None = None  # when the success check first held since the reset
         self._clock_base = 0.0  # simulated seconds before the last reset: the clock never runs backwards
 
     # ------------------------------------------------------------------ control (any thread)
@@ -202,6 +204,7 @@ class SimRunner:
             instruction = self.sim.reset(task, seed)  # raises ValueError on an unknown task: state unchanged
             self._clock_base = clock
             self._t_reset = self.sim.time
+            self._checked_step, self.first_success_step = -1, None
             self.task, self.seed, self.instruction = task, seed, instruction
             self.target = np.clip(self.sim.command(), self.lo, self.hi)  # hold the task's initial pose
             self.sim.set_command(self.target)
@@ -234,7 +237,8 @@ class SimRunner:
         with self.lock:
             t = self.sim.time - self._t_reset
             return {"task": self.task, "seed": self.seed, "success": bool(self.sim.success()),
-                    "steps": int(t * CONTROL_HZ + 1e-6), "step_budget": int(self.sim.task.step_budget),
+                    "first_success_step": self.first_success_step, "steps": int(t * CONTROL_HZ + 1e-6),
+                    "step_budget": int(self.sim.task.step_budget),
                     "sim_time": t, "instruction": self.instruction, "real_time_factor": self.rate.factor(),
                     "counters": Counters(**self.counters.__dict__)}
 
@@ -295,6 +299,12 @@ class SimRunner:
                 self.sim.step(1)
                 self._emit()
             sim_now = self.sim.time
+            step = int((sim_now - self._t_reset) * CONTROL_HZ + 1e-6)
+            if n and self.first_success_step is None and step != self._checked_step and self.task:
+                # latched once per control step, so a verdict polled later still says when the task was solved
+                self._checked_step = step
+                if self.sim.success():
+                    self.first_success_step = step
             self.rate.add(time.monotonic(), sim_now)
             return self.pacer.wall_at(sim_now + dt)
 

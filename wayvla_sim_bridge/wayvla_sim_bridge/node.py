@@ -10,7 +10,8 @@ Bad commands (unknown or repeated names, lengths that differ, non-finite values)
 with a throttled warning; targets beyond the joint limits are clamped. The counts are in the
 `message` of `/sim/task_status`, as space-separated `key=value` pairs:
 `real_time_factor=… commands_accepted=… commands_rejected=… targets_clamped=… frames_rendered=…
-frames_dropped=… lag_resets=…` (see `realtime.Counters`).
+frames_dropped=… lag_resets=… first_success_step=…` (see `realtime.Counters`; the last is the control step at which
+the task's success check first held since the reset, -1 if not yet: `success` says only whether it holds now).
 
 Stamps: with `publish_clock` false (default) headers carry the node's clock (wall time), so nodes
 that check staleness need no sim-time setup; with it true they carry the simulated clock (monotonic
@@ -145,7 +146,9 @@ class SimBridgeNode(Node):
         s = self.runner.status()
         response.task, response.seed, response.success = s["task"], s["seed"], s["success"]
         response.steps, response.step_budget, response.sim_time = s["steps"], s["step_budget"], s["sim_time"]
-        response.message = f"real_time_factor={s['real_time_factor']:.3f} {s['counters'].summary()}"
+        first = s["first_success_step"]
+        response.message = (f"real_time_factor={s['real_time_factor']:.3f} {s['counters'].summary()} "
+                            f"first_success_step={-1 if first is None else first}")  # -1: not solved since the reset
         return response
 
     def _watch(self) -> None:
