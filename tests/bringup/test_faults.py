@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import time
 from collections.abc import Iterator
@@ -185,16 +186,18 @@ def test_the_planner_killed_and_restarted_mid_plan(stack: Stack) -> None:
     s.start("planner")
     t_restart = s.now()
     t_move, moving = s.wait_first(t_restart, lambda m: m.phase == "moving", timeout=60)
-    s.rec.spin(0.5)  # two topics keep no order between them: the plan may reach this recorder after the state
-    answers = [m for t, m in s.rec.plans if t >= t_restart]
-    first = next((i for i, m in enumerate(answers) if len(m.waypoints) > 0), None)
-    assert first is not None, s.logs()
-    # the restarted planner's first answer ends the hold and moves the arms. (A planner asked before its sensors
-    # have arrived answers with an empty plan, which the executor takes as "ask again": the first answer with
-    # waypoints counts; the earlier ones must be those empty plans.)
-    assert moving.request_id == answers[first].request_id, \
-        ([(m.request_id, len(m.waypoints)) for m in answers], moving.request_id)
-    assert all(len(m.waypoints) == 0 for m in answers[:first])
+    # the restarted planner's first answer with waypoints ends the hold and moves the arms. What the executor took is
+    # read from its log ("plan N: K waypoints"): this test's recorder may discover the new planner only after its
+    # first answers (a volatile topic keeps nothing for a late reader), the executor is the one they were for. (A
+    # planner asked before its sensors have arrived answers with an empty plan, which the executor takes as "ask
+    # again".)
+    first, deadline = None, time.monotonic() + 3.0
+    while first is None and time.monotonic() < deadline:  # the tick logs after it publishes its state
+        log = s.procs["executor"].output()
+        taken = re.findall(r"plan (\d+): (\d+) waypoints", log[log.rindex("holding: planner_timeout"):])
+        first = next((int(rid) for rid, n in taken if int(n) > 0), None)
+        s.rec.spin(0.1)
+    assert first is not None and moving.request_id == first, (moving.request_id, taken, s.logs())
     move_stamp = seconds_from_stamp(moving.header.stamp)
     assert not [m for _, m in s.rec.requests
                 if m.request_id > moving.request_id and seconds_from_stamp(m.header.stamp) < move_stamp]
