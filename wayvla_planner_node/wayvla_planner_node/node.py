@@ -66,7 +66,9 @@ class PlannerNode(Node):
         self.instruction = ""
         self._stop = False
         sensors = MutuallyExclusiveCallbackGroup()
-        for cam in self.profile.camera_names:
+        # the cameras the policy reads (co-located: not known before the shared model is built, so all of them)
+        cameras = self.profile.camera_names if getattr(self.planner, "deferred", False) else p["cameras"]
+        for cam in cameras:
             self.create_subscription(Image, f"/camera/{cam}/image_raw",
                                      lambda msg, cam=cam: self._images.__setitem__(cam, msg), SENSOR,
                                      callback_group=sensors)
