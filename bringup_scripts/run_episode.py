@@ -88,7 +88,8 @@ def main() -> int:
                 # the step at which the task was first solved (the bridge latches it): polled every 0.5 s, the
                 # verdict must not count a success reached after the budget
                 first = dict(kv.split("=", 1) for kv in st.message.split() if "=" in kv).get("first_success_step")
-                first = int(first) if first and first.isdigit() else (st.steps if st.success else None)  # -1: no
+                # -1 (not solved yet) is not a digit string: then only a success seen now counts, at this step
+                first = int(first) if first and first.isdigit() else (st.steps if st.success else None)
                 outcome["first_success_step"] = first
                 if first is not None:
                     within = not st.step_budget or first <= st.step_budget

@@ -408,9 +408,12 @@ class Controller:
     def _submit(self, job: ExpertJob, now: float) -> None:
         job.submitted_s = now
         self.job, self.future = job, self.submit(job)
-        # the wall latency the look-ahead plans for (the callback runs on whichever thread ends the future)
-        self.future.add_done_callback(lambda f: f.exception() is None
-                                      and self.expert_wall_s.append(self.clock() - job.submitted_s))
+        self.future.add_done_callback(lambda f: self._expert_done(job, f))
+
+    def _expert_done(self, job: ExpertJob, fut: Future) -> None:
+        """Record the call's wall latency, submit to result, for the look-ahead (on the thread that ended `fut`)."""
+        if fut.exception() is None:
+            self.expert_wall_s.append(self.clock() - job.submitted_s)
 
     def _start_segment_if_ready(self, now: float) -> None:
         if self.plan is None or self.wp_index >= len(self.plan.waypoints):
