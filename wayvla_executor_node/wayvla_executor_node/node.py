@@ -4,10 +4,11 @@ A thin ROS wrapper around `controller.Controller` (segment state machine, replan
 policy's expert. The expert runs in a worker process (`wayvla_core.control.expert_worker`: its own interpreter,
 fed through pipes, loaded from the same `checkpoint` spec), so inference never holds the GIL this loop needs; a
 worker that stalls or dies is a hold with the reason in the log, then a restart. The control process asks for a
-higher priority than the worker where the OS allows it (`control_nice`, `control_rt_priority`; the worker
-lowers its own, `expert_nice`). With a policy object handed in (the co-located mode shares the planner's model
-and its prefix) or `expert_process:=false`, the expert runs on a worker thread of this process instead. The timer
-has its own callback group under the multi-threaded executor; inputs arrive on another.
+higher priority where the OS allows it (`control_nice`, `control_rt_priority`); the worker runs at `expert_nice`
+(default 0, never below a user's own jobs). With a policy object handed in (the co-located mode shares the
+planner's model and its prefix) or `expert_process:=false`, the expert runs on a worker thread of this process
+instead. The timer and the inputs have callback groups of their own (they matter where the node is composed into
+a multi-threaded executor; `wayvla_ros.run` spins one thread).
 
 Outputs: `/wayvla/joint_command` (sensor_msgs/JointState, all 16 names, one per tick), optionally the
 same stream as trajectory_msgs/JointTrajectory (one point per tick) for a ros2_control joint trajectory
@@ -82,8 +83,8 @@ PARAMS = policy_params("expert") + [
           "holds this loop's GIL); false = a thread of this process"),
     Param("expert_timeout_s", 2.0, "an expert answer later than this is a stalled worker process: hold, kill and "
           "restart it", min=0.05, max=600.0),
-    Param("expert_nice", -1, "niceness of the expert worker process; -1 = auto: 0 when the control loop got a "
-          "higher priority (control_nice / control_rt_priority), else 5 (below it either way)", min=-1, max=19),
+    Param("expert_nice", 0, "niceness of the expert worker process (0: a user's own jobs; the control loop is raised "
+          "above it where the OS allows: control_nice / control_rt_priority)", min=0, max=19),
     Param("control_nice", -5, "niceness of the control loop where the OS allows it (< 0 needs CAP_SYS_NICE); "
           "0 = leave it", min=-20, max=19),
     Param("control_rt_priority", 0, "SCHED_FIFO priority of the control loop where the OS allows it; 0 = off",
@@ -103,11 +104,10 @@ class ExecutorNode(Node):
         self.priority = "unchanged (the expert shares this process)"
         if policy is None and p["expert_process"]:
             # the expert in its own process; this one never imports torch. The priority first (this thread's, so
-            # the executor's threads started later inherit it), then the worker a step below: a worker far below
-            # every other job would starve on a loaded machine
+            # the executor's threads started later inherit it), then the worker at expert_nice: not below a user's
+            # own jobs, where it starved (one busy loop: expert 1.1 s at nice 5 against 0.5 s at 0, median)
             self.priority = raise_priority(p["control_nice"], p["control_rt_priority"])
-            raised = "refused" not in self.priority and "unchanged" not in self.priority
-            nice = p["expert_nice"] if p["expert_nice"] >= 0 else (0 if raised else 5)
+            nice = p["expert_nice"]
             self.worker = ExpertWorker(
                 WorkerSpec(p["checkpoint"], p["profile"], p["seed"], p["torch_threads"], p["denoise_steps"],
                            nice, self.delay if self.delay.active else None),
