@@ -33,8 +33,8 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> in
         raise
     # One thread: every callback only stores or converts a message (decoding and the expert run on threads or
     # processes of their own). rclpy's MultiThreadedExecutor busy-waits while a mutually exclusive group is taken:
-    # a node with 100 Hz joint states and three cameras cost a whole core that way, and the single-threaded one
-    # ~10 % (bench/node_executor.py).
+    # a node with 100 Hz joint states and three cameras cost 79-95 % of a core that way (and dropped messages), the
+    # single-threaded one 11-16 % (bench/node_executor.py).
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
