@@ -54,7 +54,7 @@ def test_flags_and_configs_translate_both_ways() -> None:
     for stage in recipes.STAGES.values():
         for seg in stage.segments:
             cfg = segment_config(stage, seg, Path("runs"), Path("data/demos")).with_layout_files()
-            assert config_from_flags(to_flags(cfg)) == replace(cfg, init=replace(cfg.init, parent=None,
+            assert config_from_flags(to_flags(cfg)) == replace(cfg, init=replace(cfg.init, parent=None, committed=None,
                                                                                   from_export=False)), stage.name
     cfg = config_from_flags(["--demos", "pepper_banana:3", "pepper_swap:2:200", "--data", "d", "--lr", "1e-3"])
     assert cfg.data.demos == (Demos("pepper_banana", 3, 100), Demos("pepper_swap", 2, 200))
@@ -68,7 +68,8 @@ def test_the_registry_is_a_chain_of_stages_each_after_its_parents() -> None:
     for k, s in enumerate(recipes.STAGES.values()):
         assert all(p in names[:k] for p in s.parents), s.name
     assert [s.name for s in recipes.needed("visobj")] == ["block_ar_ngm", "block_ar_ngm_default", "visobj"]
-    assert recipes.chain(recipes.BUNDLE)[-2].average == ("visfz_pb", "visfz_pb2")
+    assert recipes.chain(recipes.BUNDLE)[-3].average == ("visfz_pb", "visfz_pb2")
+    assert [s.name for s in recipes.chain(recipes.BUNDLE)[-2:]] == [recipes.SPECIALIST, recipes.BUNDLE]
     text = recipes.history("firstwin")
     assert text.startswith("block_ar_ngm 2200 on 128 demos per task of pepper_banana, pepper_swap, shelf_placement "
                            "(seeds 100..227); block_ar_ngm_default 3000 on 256 demos per task")
@@ -149,3 +150,30 @@ def test_wayvla_train_stage_resolves_the_registry_and_refuses_what_is_not_there(
     cfg = train_mod.parse_args(["--data", str(tmp_path), "--out", "o", "--object-weight", "1"])
     assert cfg.readouts == ReadOuts(object_weight=1) and cfg.trainable == Trainable()
     assert json.dumps(cfg.to_dict())  # plain JSON for the checkpoint's metadata
+
+
+def test_a_stage_from_a_committed_bundle_takes_it_from_git_and_needs_no_chain(tmp_path: Path) -> None:
+    import subprocess
+
+    from wayvla_core.training.stages import BUNDLED, export_from_git
+
+    committed = [s for s in recipes.STAGES.values() if s.config is not None and s.config.init.committed]
+    assert committed and all(recipes.needed(s.name) == [s] for s in committed)  # the full recipe starts from git
+    short = resolve(committed[0], 0.001, 0.01)  # a shortened recipe has no such bundle: it runs the chain
+    assert short.parents == (committed[0].parent,) and short.config.init.committed is None
+    root = Path(__file__).resolve().parents[3]
+    head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                          check=True).stdout.strip()
+    def committed(name: str) -> bytes:
+        return subprocess.run(["git", "-C", str(root), "show", f"{head}:{BUNDLED}/{name}"], capture_output=True,
+                              check=True).stdout
+
+    source = Path(json.loads(committed("config.json"))["metadata"]["exported_from"]).name
+    want = committed("model.safetensors")
+    dst = export_from_git(head, source, tmp_path / "export", log=lambda m: None)
+    assert (dst / "model.safetensors").read_bytes() == want and read_config(dst)["dtype"] == "float16"
+    with pytest.raises(ConfigError, match=f"was exported from {source}, not from the stage other"):
+        export_from_git(head, "other", tmp_path / "wrong")
+    assert not (tmp_path / "wrong").exists()  # nothing half-written
+    with pytest.raises(ConfigError, match="committed names the git revision"):
+        InitSpec(parent="p", committed="9bf2d34")  # without from_export

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -196,7 +197,8 @@ class InitSpec:
     ``pi05_asset`` picks the statistics of an openpi directory holding several robots' — ``DIR#ASSET_ID`` in
     ``pi05`` says the same); ``keep_stats`` keeps the checkpoint's normalization (token bins, action scaling,
     NGM's sigma; a pi0.5 directory's q01 / q99, sigma then from the data) instead of recomputing it from the data.
-    A run resolves ``parent`` to ``checkpoint``."""
+    ``committed`` (with ``from_export``): that export is the bundled default as committed at this git revision,
+    taken from git instead of re-running the parent's chain. A run resolves ``parent`` to ``checkpoint``."""
 
     checkpoint: Path | None = None
     parent: str | None = None
@@ -205,9 +207,12 @@ class InitSpec:
     pi05: Path | None = None
     pi05_asset: str | None = None
     encoder_only: bool = False  # take only the vision encoder from the checkpoint (the rest: a fresh init)
+    committed: str | None = None  # git revision whose bundled default is the parent's fp16 export
 
     def __post_init__(self) -> None:
         _check(not self.from_export or self.parent is not None, "init: from_export starts from a parent stage's export")
+        _check(self.committed is None or (self.from_export and bool(re.fullmatch(r"[0-9a-f]{7,40}", self.committed))),
+               "init: committed names the git revision (hex) of a bundled parent export; it needs from_export")
         _check(not self.encoder_only or self.given,
                "--init-encoder-only takes the vision encoder of --init: pass --init CHECKPOINT")
         _check(self.pi05_asset is None or (self.pi05 is not None and bool(self.pi05_asset)),

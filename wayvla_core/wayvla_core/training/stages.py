@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -42,6 +43,10 @@ def resolve(stage: Stage, scale_steps: float = 1.0, scale_demos: float = 1.0, ov
             ) -> Stage:
     """The stage as a run will see it: scaled (``recipes.scaled``), then the given fields (``{"optim.lr": 1e-3}``)
     set on every segment; ``schedule.steps`` (and ``schedule.stop_at``) replace the segments by one."""
+    if stage.config is not None and stage.config.init.committed and (
+            (scale_steps, scale_demos) != (1.0, 1.0) or any(k.startswith("model.") for k in overrides or {})):
+        # the committed bundle is the full recipe's: a shortened or reconfigured recipe runs the parent's chain
+        stage = replace(stage, config=replace(stage.config, init=replace(stage.config.init, committed=None)))
     stage = recipes.scaled(stage, scale_steps, scale_demos)
     over = dict(overrides or {})
     if stage.average:
@@ -86,6 +91,36 @@ def export_fp16(src: Path, dst: Path, extra: dict | None = None, root: Path | No
     return save_checkpoint(dst, model, fp16=True, metadata=meta)
 
 
+BUNDLED = "wayvla_core/wayvla_core/checkpoints/default"  # the bundled default, relative to the repository
+
+
+def export_from_git(rev: str, parent: str, dst: Path, log=print) -> Path:
+    """Write the bundled default as committed at git revision ``rev`` to ``dst``, where it is not there yet; it must
+    be ``parent``'s export (its metadata says which run it was exported from)."""
+    dst = Path(dst)
+    if (dst / "config.json").is_file():
+        return dst
+    repo = Path(__file__).resolve().parents[3]
+    files = {}
+    for name in ("model.safetensors", "config.json"):
+        r = subprocess.run(["git", "-C", str(repo), "show", f"{rev}:{BUNDLED}/{name}"], capture_output=True)
+        if r.returncode != 0:
+            raise ConfigError(f"the bundled default of git revision {rev} is not readable from {repo} "
+                              f"({r.stderr.decode().strip()}): run from a git clone of wayvla with its history, or "
+                              f"put {parent}'s fp16 export in {dst}")
+        files[name] = r.stdout
+    meta = json.loads(files["config.json"]).get("metadata", {})
+    source = Path(str(meta.get("exported_from", ""))).name
+    if source != parent:
+        raise ConfigError(f"the bundled default of git revision {rev} was exported from {source or 'an unnamed run'}, "
+                          f"not from the stage {parent}: fix init.committed in the recipe")
+    dst.mkdir(parents=True, exist_ok=True)
+    (dst / "model.safetensors").write_bytes(files["model.safetensors"])
+    (dst / "config.json").write_bytes(files["config.json"])  # last: a complete export has its config.json
+    log(f"wayvla-train: {parent}'s fp16 export taken from the bundled default of git revision {rev} ({dst})")
+    return dst
+
+
 def run_stage(stage: Stage, runs: Path, data_root: Path | None, command: str | None = None,
               registry: dict[str, Stage] | None = None, log=print) -> Path:
     """Train (or average) ``stage`` (already ``resolve``d) into ``RUNS/<stage>``; what is done is skipped."""
@@ -114,9 +149,11 @@ def run_stage(stage: Stage, runs: Path, data_root: Path | None, command: str | N
         log(f"wayvla-train: {stage.name}: the mean of {', '.join(stage.average)} written to {out}")
         return out
     init = stage.config.init
+    if init.committed and init.checkpoint is None and rank == 0:
+        export_from_git(init.committed, init.parent, export_dir(runs, init.parent), log)
     if init.from_export and init.checkpoint is None:  # the parent's fp16 export, written once
         src, dst = run_dir(runs, init.parent), export_dir(runs, init.parent)
-        if not (src / "config.json").is_file():
+        if not (dst / "config.json").is_file() and not (src / "config.json").is_file():
             raise ConfigError(f"stage {stage.name} starts from {init.parent}'s export: {src} is not trained yet")
         if rank == 0 and not (dst / "config.json").is_file():
             export_fp16(src, dst, {"exported_by": f"wayvla-train {stage.name}"})
