@@ -60,8 +60,8 @@ def test_episode_runs_within_limits_and_replans_after_the_plan(policy):
     states = [s for s, _ in calls]
     assert not np.allclose(states[0], states[1])
     # progress diagnostics: a random policy in 70 ticks grasps nothing; the TCPs start well away from the objects
-    assert r["stages"] == {"pepper grasped": False, "pepper at target": False,
-                           "banana grasped": False, "banana at target": False}
+    assert r["stages"] == {"pepper grasped": False, "pepper at target": False, "pepper released": False,
+                           "banana grasped": False, "banana at target": False, "banana released": False}
     assert all(0.05 < d < 1.0 for d in r["closest_tcp_m"].values()), r["closest_tcp_m"]
 
 

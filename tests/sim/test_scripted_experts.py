@@ -42,8 +42,8 @@ def test_expert_solves_seeds_with_physical_grasps(sim, task):
 
         ok, steps = run_episode(sim, task, seed, on_step=on_step)
         assert ok, f"{task} seed {seed} failed after {steps} steps"
-        # the eval's progress diagnostics see what happened: every object grasped and at its target
-        assert all(reached.values()) and len(reached) == 4, reached
+        # the eval's progress diagnostics see what happened: every object grasped, at its target and let go there
+        assert all(reached.values()) and len(reached) == 6, reached
         assert all(v < 0.05 for v in closest.values()), closest  # a TCP came within 5 cm of each object
         assert steps == len(cmds) <= sim.task.step_budget
         assert len(held_high) == 2  # both objects were lifted while touching the pads: carried by friction

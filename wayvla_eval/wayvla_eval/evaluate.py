@@ -17,8 +17,8 @@ by linear interpolation from s_i to q_i over d_i steps with the waypoint's gripp
 without the expert's refinement).
 Both together execute the oracle plan by interpolation (a check of the waypoints and of the controller).
 
-Each episode also records which of the task's sub-goals it reached (``<obj> grasped``, ``<obj> at target``) and how
-close a TCP came to each object, so an unsuccessful policy shows where it stops.
+Each episode also records which of the task's sub-goals it reached (``<obj> grasped``, ``<obj> at target``,
+``<obj> released``) and how close a TCP came to each object, so an unsuccessful policy shows where it stops.
 
 Failure kinds of an unsuccessful episode, first that applies: sim_error (physics diverged or raised),
 policy_error (the planner raised), nan_action (the expert gave non-finite actions at least once), invalid_plan

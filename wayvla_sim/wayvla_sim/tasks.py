@@ -159,12 +159,14 @@ class Task(ABC):
 
     def stages(self, model, data) -> dict[str, bool]:
         """Sub-goals met now, for progress diagnostics of failed episodes: per target object, ``<obj> grasped``
-        (held and lifted 3 cm above its resting height) and ``<obj> at target`` (inside its target region)."""
+        (held and lifted 3 cm above its resting height), ``<obj> at target`` (inside its target region) and
+        ``<obj> released`` (there, at rest and let go: what success asks of every target at once)."""
         out: dict[str, bool] = {}
         for obj, at_target in self.targets().items():
             lifted = data.body(obj).xpos[2] > self.layout.get("rest_z", {}).get(obj, np.inf) + 0.03
             out[f"{obj} grasped"] = bool(lifted and self.held(model, data, obj))
-            out[f"{obj} at target"] = at_target(data)
+            out[f"{obj} at target"] = there = at_target(data)
+            out[f"{obj} released"] = bool(there and self.placed(model, data, obj))
         return out
 
     def remember_rest_heights(self, model, data) -> None:
