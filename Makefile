@@ -19,8 +19,8 @@ test: setup
 demo: setup
 	@bash bringup_scripts/demo.sh $(if $(TASK),--task $(TASK)) $(if $(SEED),--seed $(SEED)) $(ARGS)
 
-# The recipe registry (wayvla_core/wayvla_core/training/recipes.py): demonstrations -> every stage -> the bundled
-# default checkpoint (hours on 2 cores). ARGS: bringup_scripts/make_policy.py's flags, e.g. ARGS="--parallel 1".
+# The recipe registry (wayvla_core/wayvla_core/training/recipes.py): demonstrations -> the bundle's stages -> the
+# bundled default checkpoint (~1 h on 2 cores). ARGS: bringup_scripts/make_policy.py's flags, e.g. ARGS="--all".
 policy: setup
 	@$(ENV) && python bringup_scripts/make_policy.py $(ARGS)
 

@@ -1,9 +1,10 @@
 #!/usr/bin/env python3
 """`make policy`: the recipe registry (wayvla_core.training.recipes) run in order, then the bundled default.
 
-    python bringup_scripts/make_policy.py                       # every stage, then the export (hours on 2 cores)
+    python bringup_scripts/make_policy.py                       # the bundle's stages, then its export (~1 h)
+    python bringup_scripts/make_policy.py --all                 # every stage of the registry (many hours)
     python bringup_scripts/make_policy.py --until block_ar_ngm  # one stage and what it needs, exported
-    python bringup_scripts/make_policy.py --scale-steps 0.001 --scale-demos 0.005 --config tiny   # the tests' form
+    python bringup_scripts/make_policy.py --all --scale-steps 0.001 --scale-demos 0.005 --config tiny  # the tests'
 
 Each stage's demos (and labelled layouts) are recorded by rule into one store (--data) where missing; stages whose
 parents are done run side by side (--parallel), each as `wayvla-train STAGE` with its log in RUNS/STAGE.log;
@@ -136,6 +137,8 @@ def parse(argv: list[str] | None):
     ap.add_argument("--export-to", type=Path, default=ROOT / "wayvla_core" / "wayvla_core" / "checkpoints" / "default",
                     help="where the last stage is exported (fp16)")
     ap.add_argument("--until", metavar="STAGE", default=None, help="run STAGE and what it needs, and export it")
+    ap.add_argument("--all", action="store_true", help="run every stage of the registry (the ablation variants and "
+                    "the bundle's whole chain too), then export the bundle")
     ap.add_argument("--no-export", action="store_true", help="leave the bundled checkpoint as it is")
     ap.add_argument("--parallel", type=int, default=3, help="stages and recordings side by side (1: in turn)")
     ap.add_argument("--scale-steps", type=float, default=1.0, help="scale every stage's steps (a shortened run)")
@@ -160,10 +163,10 @@ def make_policy(argv: list[str] | None = None) -> int:
     ap, a, rest, overrides = parse(argv)
     target = a.until or recipes.BUNDLE
     try:
-        names = [s.name for s in (recipes.needed(target) if a.until else recipes.STAGES.values())]
         # every stage as its run sees it (scaled, overridden): their provenance and progress come from these
         reg = {n: resolve(s, a.scale_steps, a.scale_demos, None if s.average else overrides)
                for n, s in recipes.STAGES.items()}
+        names = [s.name for s in (reg.values() if a.all else recipes.needed(target, reg))]
     except ConfigError as e:
         ap.error(str(e))
     todo = [reg[n] for n in names]

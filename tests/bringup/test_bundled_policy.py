@@ -1,6 +1,7 @@
 """The bundled default checkpoint loads, plans a valid plan on a simulated observation, and `make demo`'s
 pieces run end to end in a shortened form (one short recorded episode, no success required); the recipe
-registry reproduces the provenance the checkpoint (and the bundles before it in its chain) recorded."""
+registry reproduces the provenance the checkpoint (and the bundles before it in its chain, read from git)
+recorded."""
 
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ from wayvla_core.profiles import get_profile
 from wayvla_core.training import recipes
 from wayvla_core.training.config import DataSpec, Demos, TrainConfig, config_from_flags
 from wayvla_core.training.data import held_out
+from wayvla_core.training.stages import segment_config
 from wayvla_core.types import Observation
 from wayvla_ros.plan_msgs import plan_to_msg
 from wayvla_sim.sim import DualArmSim
@@ -40,7 +42,8 @@ def test_bundled_checkpoint_is_the_trained_block_ar_ngm_policy() -> None:
     # trained by wayvla-train, or the mean of such runs (wayvla-average: each run's own command kept)
     runs = meta["averaged_from"] if meta["command"].startswith("wayvla-average ") else [meta]
     assert runs and all(r["command"].startswith("wayvla-train ") for r in runs)
-    assert all("--decoder block_ar" in r["command"] and "--conditioning ngm" in r["command"] for r in runs)
+    assert all((r["train_config"]["model"]["decoder"], r["train_config"]["model"]["conditioning"])
+               == ("block_ar", "ngm") for r in runs)
     assert cfg["dtype"] == "float16"
     assert "/work/" not in json.dumps(meta)  # committed: no paths of the machine it was trained on
     assert (ckpt / "model.safetensors").stat().st_size < 12 * 2**20
@@ -79,6 +82,29 @@ def digest(names: list[str]) -> tuple[int, str]:
     return len(names), hashlib.sha1(" ".join(names).encode()).hexdigest()[:12]
 
 
+def specialist_metadata() -> dict:
+    """The metadata of the bundle the current one starts from, as committed at ``recipes.SPECIALIST_REV``."""
+    path = f"{recipes.SPECIALIST_REV}:wayvla_core/wayvla_core/checkpoints/default/config.json"
+    out = subprocess.run(["git", "-C", str(ROOT), "show", path], capture_output=True, text=True, check=True).stdout
+    return json.loads(out)["metadata"]
+
+
+def test_the_bundle_is_its_registry_stage_run_as_recorded() -> None:
+    """The bundle's run is the registry's BUNDLE stage: its config (but paths), its chain, its data rules' episodes
+    and its seed's held-out ones; it started from the specialist's export as committed at SPECIALIST_REV."""
+    meta = read_config(default_checkpoint())["metadata"]
+    stage = recipes.get_stage(recipes.BUNDLE)
+    assert meta["command"].startswith(f"wayvla-train {recipes.BUNDLE} ") and meta["exported_by"] == "make policy"
+    # the run's config as `make policy` (or `wayvla-train STAGE --runs runs/policy`) resolves it: paths relative
+    ours = segment_config(stage, stage.segments[-1], Path("runs/policy"), Path("data/demos")).to_dict()
+    assert {**meta["train_config"], "resume": None} == {**ours, "resume": None}  # resumed or not: the same run
+    assert ours["init"]["checkpoint"] == f"runs/policy/{recipes.SPECIALIST}_fp16" and stage.config.init.committed
+    assert meta["step"] == stage.end and meta["trained_from"] == recipes.history(recipes.BUNDLE)
+    names = stage.config.data.episode_names()
+    assert meta["episodes"] == names
+    assert meta["val_episodes"] == [names[k] for k in held_out(len(names), stage.config.seed)]
+
+
 def same_training(recorded: TrainConfig, ours: TrainConfig) -> None:
     """Every field equal but where the data, the output and the init checkpoint are (paths of the run)."""
     def strip(c: TrainConfig) -> TrainConfig:
@@ -91,9 +117,9 @@ def same_training(recorded: TrainConfig, ours: TrainConfig) -> None:
 def test_the_registry_reproduces_the_recorded_runs_of_the_bundles_chain() -> None:
     """Each recorded command, read back as a config, is the registry stage's (flags, steps, seed, init); the
     stage's data rules name exactly the recorded episodes, and its seed draws exactly the recorded held-out ones."""
-    meta = read_config(default_checkpoint())["metadata"]
+    meta = specialist_metadata()
     runs = {name: (cmd, digest_eps, digest_val) for name, (_, cmd, digest_eps, digest_val) in RECORDED.items()}
-    runs[recipes.BUNDLE] = (meta["command"], digest(meta["episodes"]), digest(meta["val_episodes"]))
+    runs[recipes.SPECIALIST] = (meta["command"], digest(meta["episodes"]), digest(meta["val_episodes"]))
     for name, (command, eps, val) in runs.items():
         stage = recipes.get_stage(name)
         words = shlex.split(command)
@@ -101,7 +127,7 @@ def test_the_registry_reproduces_the_recorded_runs_of_the_bundles_chain() -> Non
         same_training(recorded, stage.segment_config(stage.segments[-1]))
         assert len(stage.segments) == 1 and stage.end == recorded.schedule.steps
         init = words[words.index("--init") + 1] if "--init" in words else None
-        if name == recipes.BUNDLE:  # trained from the previous bundle, the fp16 mean that stage re-creates
+        if name == recipes.SPECIALIST:  # trained from the bundle before it, the fp16 mean that stage re-creates
             assert init == "wayvla_core/wayvla_core/checkpoints/default" and "visfz_pb_avg fp16" in meta["init"]
             assert stage.parent == "visfz_pb_avg" and stage.config.init.from_export
         else:
@@ -109,14 +135,14 @@ def test_the_registry_reproduces_the_recorded_runs_of_the_bundles_chain() -> Non
         names = stage.config.data.episode_names()
         assert digest(names) == eps, name
         assert digest([names[k] for k in held_out(len(names), stage.config.seed)]) == val, name
-    assert meta["data_seed"] == 2 and meta["step"] == recipes.get_stage(recipes.BUNDLE).end == 1500
+    assert meta["data_seed"] == 2 and meta["step"] == recipes.get_stage(recipes.SPECIALIST).end == 1500
     assert meta["demo_seeds"].endswith("this run: pepper_banana 100..611")
 
 
 def test_the_registry_reproduces_the_bundles_recorded_chain() -> None:
     """metadata.trained_from (written by the shell recipe the registry replaced) names the chain's stages, their
     schedules and their data: the registry's chain to the bundle is that one."""
-    text = read_config(default_checkpoint())["metadata"]["trained_from"]
+    text = specialist_metadata()["trained_from"]
     m = re.fullmatch(r"block_ar_ngm after (\d+) steps on (\d+) demos per task, then (\d+) steps on (\d+), then "
                      r"the fine-tuning stages \(schedules\) (.*)", text)
     assert m, text
@@ -141,7 +167,7 @@ def test_the_registry_reproduces_the_bundles_recorded_chain() -> None:
         name, schedule = item.split(" ", 1)
         expected.append((name, schedule, data, export))
         export = False
-    chain = recipes.chain(recipes.BUNDLE)
+    chain = recipes.chain(recipes.SPECIALIST)
     ours = [("mean", " ".join(s.average), None, False) if s.average else
             (s.name, s.schedule, replace(s.config.data, layouts=None), s.config.init.from_export
              and s.name != "visobj") for s in chain]  # visobj's start from the default's export goes unsaid there

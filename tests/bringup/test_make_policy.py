@@ -2,8 +2,8 @@
 stage's steps and demo counts scaled down, tiny config): demos by rule into one store -> the three variants side
 by side -> the default's further training -> the fine-tuning stages (a stopped schedule, a resumed longer one) ->
 the vision chain on labelled layouts -> the focus stages, their mean, its fp16 export trained on pepper_banana alone
--> that run's fp16 export with its provenance from the stage objects; a second run redoes nothing; a stage that
-fails fails the command, naming it."""
+-> that run's export trained on the three tasks -> its fp16 export with its provenance from the stage objects; a
+second run redoes nothing; a stage that fails fails the command, naming it."""
 
 from __future__ import annotations
 
@@ -26,8 +26,8 @@ SHORT = ["--scale-steps", str(STEPS), "--scale-demos", str(DEMOS), "--config", "
 
 
 def make_policy(tmp: Path) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, str(SCRIPT), "--data", str(tmp / "demos"), "--runs", str(tmp / "runs"), "--export-to",
-           str(tmp / "default"), *SHORT]
+    cmd = [sys.executable, str(SCRIPT), "--all", "--data", str(tmp / "demos"), "--runs", str(tmp / "runs"),
+           "--export-to", str(tmp / "default"), *SHORT]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=800, stdin=subprocess.DEVNULL)
 
 
@@ -76,18 +76,23 @@ def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -
     avg = meta(tmp_path, "visfz_pb_avg")
     assert avg["stage"] == "visfz_pb_avg" and avg["average_of"] == ["visfz_pb", "visfz_pb2"]
     assert [r["step"] for r in avg["averaged_from"]] == [2, 2] and avg["averaged_from"][1]["data_seed"] == 1
-    # then its fp16 export on pepper_banana's demos alone; that run is the bundle
+    # then its fp16 export on pepper_banana's demos alone (the specialist)
     assert read_config(tmp_path / "runs" / "visfz_pb_avg_fp16")["dtype"] == "float16"
+    spec = meta(tmp_path, recipes.SPECIALIST)
+    assert spec["train_config"]["init"]["checkpoint"].endswith("visfz_pb_avg_fp16") and spec["data_seed"] == 2
+    assert spec["episodes"] == ["pepper_banana_0100", "pepper_banana_0101", "pepper_banana_0102"]
+    # then the specialist's fp16 export on all three tasks (a shortened recipe re-runs the chain instead of taking
+    # the committed specialist from git): that run is the bundle
     cfg = read_config(tmp_path / "default")
     m = cfg["metadata"]
     assert cfg["dtype"] == "float16" and (m["decoder"], m["conditioning"]) == ("block_ar", "ngm")
-    assert m["command"].startswith("wayvla-train visfz_pbonly") and m["exported_from"].endswith("visfz_pbonly")
-    assert m["train_config"]["init"]["checkpoint"].endswith("visfz_pb_avg_fp16") and m["data_seed"] == 2
-    assert m["episodes"] == ["pepper_banana_0100", "pepper_banana_0101", "pepper_banana_0102"] and m["step"] == 2
+    assert m["command"].startswith(f"wayvla-train {recipes.BUNDLE}") and m["exported_from"].endswith(recipes.BUNDLE)
+    assert m["train_config"]["init"]["checkpoint"].endswith(f"{recipes.SPECIALIST}_fp16") and m["data_seed"] == 3
+    assert m["episodes"] == [f"{t}_{s:04d}" for t in recipes.TASKS for s in (100, 101)] and m["step"] == 2
     short = {n: recipes.scaled(s, STEPS, DEMOS) for n, s in recipes.STAGES.items()}
     assert m["trained_from"] == recipes.history(recipes.BUNDLE, short)
     assert "selffeed 2 3 4; vision 5 on 3 demos per task" in m["trained_from"]
-    assert m["demo_seeds"] == "3 pepper_banana demos (seeds 100..102)" and m["exported_by"] == "make policy"
+    assert m["demo_seeds"] == recipes.demo_seeds(short[recipes.BUNDLE]) and m["exported_by"] == "make policy"
     assert str(ROOT) + "/" not in json.dumps(m)  # repository-relative: the bundle is committed
     # the multi-task recipe: the encoder alone, then the three variants on it, frozen (the suffix ones take the
     # encoder alone: an NGM route has no place in them)

@@ -7,7 +7,7 @@ with a 2100-step one, the rate rising again; ``"2400@1600"``: a 2400-step schedu
 with ``average`` is the mean of those stages' weights (``wayvla-average``) instead of a training run.
 
     wayvla-train visobj --data data/demos --runs runs/policy      # one stage (its parent's run must exist)
-    make policy                                                    # every stage, in order, then the export
+    make policy                                                    # the bundle's stages, then its export
 
 ``BUNDLE`` is the stage exported as ``wayvla_core/wayvla_core/checkpoints/default``; ``history`` writes a stage's
 chain as a checkpoint records it (``trained_from``), ``provenance`` the metadata every checkpoint of a stage gets.
@@ -36,7 +36,9 @@ from wayvla_core.training.config import (
 )
 
 TASKS = ("pepper_banana", "pepper_swap", "shelf_placement")
-BUNDLE = "visfz_pbonly"  # make policy exports this stage as the bundled default
+BUNDLE = "visfz_mt"  # make policy exports this stage as the bundled default
+SPECIALIST = "visfz_pbonly"  # the bundle before it (pepper_banana alone), which it starts from
+SPECIALIST_REV = "9bf2d34"  # a git revision whose committed bundled default is SPECIALIST's fp16 export
 
 
 @dataclass(frozen=True)
@@ -95,6 +97,9 @@ class Stage:
 
     @property
     def parents(self) -> tuple[str, ...]:
+        """The stages that must run before this one (none where the parent's export is a committed bundle)."""
+        if self.config is not None and self.config.init.committed:
+            return ()
         return self.average or ((self.parent,) if self.parent else ())
 
     @property
@@ -163,10 +168,10 @@ def _bundle() -> tuple[Stage, ...]:
         optim=Optimizer(lr=1e-3, warmup=50, **b16), schedule=Schedule(val_every=500), threads=2))
 
     def frozen(name: str, schedule: str, parent: str, why: str, data: DataSpec = demos512, seed: int = 0,
-               self_feed: float = 1.0, from_export: bool = False) -> Stage:
+               self_feed: float = 1.0, from_export: bool = False, committed: str | None = None) -> Stage:
         """The planner and expert on the vision stage's encoder, kept frozen."""
         return _train(name, schedule, why, data=data, seed=seed, threads=2,
-                      init=InitSpec(parent=parent, keep_stats=True, from_export=from_export),
+                      init=InitSpec(parent=parent, keep_stats=True, from_export=from_export, committed=committed),
                       trainable=Trainable(freeze_vision=True), optim=Optimizer(lr=3e-4, warmup=20, **b16),
                       augment=Augmentation(**noise, first_window_frac=0.5, self_feed_prob=self_feed),
                       readouts=ReadOuts(object_weight=3, object_first_block=True, **yaw))
@@ -179,8 +184,11 @@ def _bundle() -> tuple[Stage, ...]:
         frozen("visfz_pb", "2000", "visfz_sf2", "pepper_banana's demos and half as many of pepper_swap's", data=focus),
         frozen("visfz_pb2", "1500", "visfz_pb", "more of it in another batch order", data=focus, seed=1),
         Stage("visfz_pb_avg", average=("visfz_pb", "visfz_pb2"), why="the mean of the two focus runs' weights"),
-        frozen(BUNDLE, "1500", "visfz_pb_avg", "the mean's fp16 export on pepper_banana's demos alone",
+        frozen(SPECIALIST, "1500", "visfz_pb_avg", "the mean's fp16 export on pepper_banana's demos alone",
                data=DataSpec(demos=(Demos("pepper_banana", 512),)), seed=2, from_export=True),
+        # the bundle committed at SPECIALIST_REV is SPECIALIST's export: BUNDLE starts from git, not from the chain
+        frozen(BUNDLE, "1500", SPECIALIST, "the pepper_banana specialist on 256 demos of each of the three tasks",
+               data=demos256, seed=3, from_export=True, committed=SPECIALIST_REV),
     ]
     return tuple(stages)
 
