@@ -39,6 +39,7 @@ TASKS = ("pepper_banana", "pepper_swap", "shelf_placement")
 BUNDLE = "visfz_mt"  # make policy exports this stage as the bundled default
 SPECIALIST = "visfz_pbonly"  # the bundle before it (pepper_banana alone), which it starts from
 SPECIALIST_REV = "9bf2d34"  # a git revision whose committed bundled default is SPECIALIST's fp16 export
+MT_REV = "05cae1a"  # a git revision whose committed bundled default is visfz_mt's fp16 export
 
 
 @dataclass(frozen=True)
@@ -189,6 +190,11 @@ def _bundle() -> tuple[Stage, ...]:
         # the bundle committed at SPECIALIST_REV is SPECIALIST's export: BUNDLE starts from git, not from the chain
         frozen(BUNDLE, "1500", SPECIALIST, "the pepper_banana specialist on 256 demos of each of the three tasks",
                data=demos256, seed=3, from_export=True, committed=SPECIALIST_REV),
+        # pepper_swap fails at its second place-and-release: twice its demos; shelf's blocks are not seen at 56 px
+        frozen("visfz_mt2", "1500", BUNDLE, "visfz_mt on pepper_swap's 512 demos, 256 of pepper_banana's, 128 of "
+               "shelf_placement's", data=DataSpec(demos=(Demos("pepper_banana", 256), Demos("pepper_swap", 512),
+                                                        Demos("shelf_placement", 128))),
+               seed=4, from_export=True, committed=MT_REV),
     ]
     return tuple(stages)
 
