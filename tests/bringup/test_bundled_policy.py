@@ -82,23 +82,31 @@ def digest(names: list[str]) -> tuple[int, str]:
     return len(names), hashlib.sha1(" ".join(names).encode()).hexdigest()[:12]
 
 
-def specialist_metadata() -> dict:
-    """The metadata of the bundle the current one starts from, as committed at ``recipes.SPECIALIST_REV``."""
-    path = f"{recipes.SPECIALIST_REV}:wayvla_core/wayvla_core/checkpoints/default/config.json"
+def committed_metadata(rev: str) -> dict:
+    """The metadata of the bundled default as committed at git revision ``rev``."""
+    path = f"{rev}:wayvla_core/wayvla_core/checkpoints/default/config.json"
     out = subprocess.run(["git", "-C", str(ROOT), "show", path], capture_output=True, text=True, check=True).stdout
     return json.loads(out)["metadata"]
 
 
+def specialist_metadata() -> dict:
+    """The metadata of the pepper_banana specialist, as committed at ``recipes.SPECIALIST_REV``."""
+    return committed_metadata(recipes.SPECIALIST_REV)
+
+
 def test_the_bundle_is_its_registry_stage_run_as_recorded() -> None:
     """The bundle's run is the registry's BUNDLE stage: its config (but paths), its chain, its data rules' episodes
-    and its seed's held-out ones; it started from the specialist's export as committed at SPECIALIST_REV."""
+    and its seed's held-out ones; it started from its parent's export as committed at the revision it names."""
     meta = read_config(default_checkpoint())["metadata"]
     stage = recipes.get_stage(recipes.BUNDLE)
     assert meta["command"].startswith(f"wayvla-train {recipes.BUNDLE} ") and meta["exported_by"] == "make policy"
     # the run's config as `make policy` (or `wayvla-train STAGE --runs runs/policy`) resolves it: paths relative
     ours = segment_config(stage, stage.segments[-1], Path("runs/policy"), Path("data/demos")).to_dict()
     assert {**meta["train_config"], "resume": None} == {**ours, "resume": None}  # resumed or not: the same run
-    assert ours["init"]["checkpoint"] == f"runs/policy/{recipes.SPECIALIST}_fp16" and stage.config.init.committed
+    assert ours["init"]["checkpoint"] == f"runs/policy/{stage.parent}_fp16" and stage.config.init.committed
+    parent = committed_metadata(stage.config.init.committed)
+    assert parent["command"].startswith(f"wayvla-train {stage.parent} ") or stage.parent == recipes.SPECIALIST
+    assert Path(parent["exported_from"]).name == stage.parent
     assert meta["step"] == stage.end and meta["trained_from"] == recipes.history(recipes.BUNDLE)
     names = stage.config.data.episode_names()
     assert meta["episodes"] == names
