@@ -24,7 +24,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from wayvla_core.training import recipes
-from wayvla_core.training.config import ConfigError, add_flags, given_fields
+from wayvla_core.training.config import ConfigError, Demos, add_flags, given_fields
 from wayvla_core.training.model import model_config
 from wayvla_core.training.stages import export_fp16, is_done, progress, resolve, run_dir
 
@@ -105,18 +105,31 @@ def run_here(name: str, cmd: list[str], log: Path, on_poll) -> list[str]:
     return []
 
 
+def recording_jobs(stage: recipes.Stage, store: Path, runs: Path, parallel: int) -> list[tuple[str, list[str], Path]]:
+    """The recordings of the stage's missing demos, each rule's split into seed ranges of at most an even share of
+    all that is missing, so that ``parallel`` recorders stay busy to the end (one rule may hold most of them)."""
+    d = stage.config.data
+    present = lambda name: (store / name / "metadata.yaml").is_file()  # noqa: E731
+    missing = {rule: [s for s, n in zip(rule.seeds, rule.names(), strict=True) if not present(n)] for rule in d.demos}
+    share = max(1, -(-sum(map(len, missing.values())) // max(1, parallel)))  # ceil(missing / parallel)
+    jobs = []
+    for rule, seeds in missing.items():
+        if seeds:
+            say(f"recording {len(seeds)} of the {rule.describe()} for {stage.name}")
+        for part in (seeds[i:i + share] for i in range(0, len(seeds), share)):
+            # the seed range from the part's first to its last missing seed; the recorder skips those present
+            chunk = Demos(rule.task, part[-1] - part[0] + 1, part[0])
+            jobs.append((len(part), f"recording {rule.task} {part[0]}..{part[-1]}",
+                         chunk.command(store, d.image_size), runs / f"record_{rule.task}_{part[0]}.log"))
+    return [job for _, *job in sorted(jobs, key=lambda j: -j[0])]  # the largest first: they end together
+
+
 def ensure_data(stage: recipes.Stage, store: Path, runs: Path, parallel: int) -> None:
     """Record the stage's missing demos (one process per rule), annotate them for the read-outs, write its
     layouts file."""
     cfg = stage.config
     d = cfg.data
-    jobs = []
-    for rule in d.demos:
-        missing = [n for n in rule.names() if not (store / n / "metadata.yaml").is_file()]
-        if missing:
-            say(f"recording {len(missing)} of the {rule.describe()} for {stage.name}")
-            jobs.append((f"recording {rule.task}", rule.command(store, d.image_size), runs / f"record_{rule.task}.log"))
-    if run_side_by_side(jobs, parallel):
+    if run_side_by_side(recording_jobs(stage, store, runs, parallel), parallel):
         raise SystemExit(1)
     if cfg.readouts.any and any(not (store / n / "objects.json").is_file() for n in d.episode_names()):
         subprocess.run(["wayvla-sim-demos", "--annotate", "--out", str(store)], check=True)

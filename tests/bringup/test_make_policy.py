@@ -114,3 +114,35 @@ def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -
     (tmp_path / "runs" / "block_ar_suffix" / "train_state.pt").write_text("not a saved state")
     bad = make_policy(tmp_path)
     assert bad.returncode != 0 and "block_ar_suffix failed" in bad.stderr
+
+
+def test_recordings_are_split_so_every_recorder_stays_busy(tmp_path: Path) -> None:
+    """One rule holding most of the missing demos (visfz_mt2: 512 of pepper_swap's) is split into seed ranges; the
+    jobs cover exactly the missing demos, none more than an even share, the largest first (one recorder went on
+    alone for 15 of 31 minutes when each rule was one job)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_policy", SCRIPT)
+    mp = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mp)
+    stage = recipes.get_stage("visfz_mt2")
+    present = {f"pepper_swap_{s:04d}" for s in range(150, 250)} | {f"shelf_placement_{s:04d}" for s in range(100, 228)}
+    for name in present:
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "metadata.yaml").write_text("{}")
+    (tmp_path / "pepper_banana_0100").mkdir()  # an interrupted recording (no metadata.yaml) is missing
+    jobs = mp.recording_jobs(stage, tmp_path, tmp_path / "runs", parallel=2)
+    missing = {n for n in stage.config.data.episode_names() if n not in present}
+    assert len(missing) == 256 + 412
+    covered, sizes = set(), []
+    for _, cmd, _ in jobs:
+        task, n, start = cmd[cmd.index("--task") + 1], int(cmd[cmd.index("--episodes") + 1]), \
+            int(cmd[cmd.index("--seed-start") + 1])
+        assert "--skip-existing" in cmd and cmd[cmd.index("--out") + 1] == str(tmp_path)
+        ours = {f"{task}_{s:04d}" for s in range(start, start + n)} - present
+        assert not ours & covered
+        covered |= ours
+        sizes.append(len(ours))
+    assert covered == missing and max(sizes) <= 334 and sizes == sorted(sizes, reverse=True)
+    assert len(jobs) == 3  # pepper_swap in two ranges, pepper_banana in one, shelf_placement complete
+    assert len(mp.recording_jobs(stage, tmp_path, tmp_path / "runs", parallel=1)) == 2  # one a rule
