@@ -94,12 +94,12 @@ def specialist_metadata() -> dict:
     return committed_metadata(recipes.SPECIALIST_REV)
 
 
-def test_the_bundle_is_its_registry_stage_run_as_recorded() -> None:
-    """The bundle's run is the registry's BUNDLE stage: its config (but paths), its chain, its data rules' episodes
-    and its seed's held-out ones; it started from its parent's export as committed at the revision it names."""
-    meta = read_config(default_checkpoint())["metadata"]
-    stage = recipes.get_stage(recipes.BUNDLE)
-    assert meta["command"].startswith(f"wayvla-train {recipes.BUNDLE} ") and meta["exported_by"] == "make policy"
+def check_stage_run(meta: dict, name: str) -> None:
+    """A `make policy` run's metadata is the registry stage's: its config (but paths), its chain, its data rules'
+    episodes and its seed's held-out ones; it started from its parent's export as committed at the revision the
+    stage names."""
+    stage = recipes.get_stage(name)
+    assert meta["command"].startswith(f"wayvla-train {name} ") and meta["exported_by"] == "make policy"
     # the run's config as `make policy` (or `wayvla-train STAGE --runs runs/policy`) resolves it: paths relative
     ours = segment_config(stage, stage.segments[-1], Path("runs/policy"), Path("data/demos")).to_dict()
     assert {**meta["train_config"], "resume": None} == {**ours, "resume": None}  # resumed or not: the same run
@@ -107,10 +107,19 @@ def test_the_bundle_is_its_registry_stage_run_as_recorded() -> None:
     parent = committed_metadata(stage.config.init.committed)
     assert parent["command"].startswith(f"wayvla-train {stage.parent} ") or stage.parent == recipes.SPECIALIST
     assert Path(parent["exported_from"]).name == stage.parent
-    assert meta["step"] == stage.end and meta["trained_from"] == recipes.history(recipes.BUNDLE)
+    assert meta["step"] == stage.end and meta["trained_from"] == recipes.history(name)
     names = stage.config.data.episode_names()
     assert meta["episodes"] == names
     assert meta["val_episodes"] == [names[k] for k in held_out(len(names), stage.config.seed)]
+
+
+def test_the_bundle_is_its_registry_stage_run_as_recorded() -> None:
+    check_stage_run(read_config(default_checkpoint())["metadata"], recipes.BUNDLE)
+
+
+def test_the_bundle_before_it_is_its_registry_stage_run_as_recorded() -> None:
+    """The multi-task bundle the current one starts from, as git holds it at MULTITASK_REV."""
+    check_stage_run(committed_metadata(recipes.MULTITASK_REV), recipes.MULTITASK)
 
 
 def same_training(recorded: TrainConfig, ours: TrainConfig) -> None:

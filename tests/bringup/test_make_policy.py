@@ -2,8 +2,9 @@
 stage's steps and demo counts scaled down, tiny config): demos by rule into one store -> the three variants side
 by side -> the default's further training -> the fine-tuning stages (a stopped schedule, a resumed longer one) ->
 the vision chain on labelled layouts -> the focus stages, their mean, its fp16 export trained on pepper_banana alone
--> that run's export trained on the three tasks -> its fp16 export with its provenance from the stage objects; a
-second run redoes nothing; a stage that fails fails the command, naming it."""
+-> that run's export trained on the three tasks -> that one's on twice pepper_swap's demos -> its fp16 export with
+its provenance from the stage objects; a second run redoes nothing; a stage that fails fails the command, naming
+it."""
 
 from __future__ import annotations
 
@@ -82,13 +83,17 @@ def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -
     assert spec["train_config"]["init"]["checkpoint"].endswith("visfz_pb_avg_fp16") and spec["data_seed"] == 2
     assert spec["episodes"] == ["pepper_banana_0100", "pepper_banana_0101", "pepper_banana_0102"]
     # then the specialist's fp16 export on all three tasks (a shortened recipe re-runs the chain instead of taking
-    # the committed specialist from git): that run is the bundle
+    # the committed bundles from git), then that run's export on twice pepper_swap's demos: that run is the bundle
+    mt = meta(tmp_path, recipes.MULTITASK)
+    assert mt["train_config"]["init"]["checkpoint"].endswith(f"{recipes.SPECIALIST}_fp16") and mt["data_seed"] == 3
+    assert mt["episodes"] == [f"{t}_{s:04d}" for t in recipes.TASKS for s in (100, 101)] and mt["step"] == 2
     cfg = read_config(tmp_path / "default")
     m = cfg["metadata"]
     assert cfg["dtype"] == "float16" and (m["decoder"], m["conditioning"]) == ("block_ar", "ngm")
     assert m["command"].startswith(f"wayvla-train {recipes.BUNDLE}") and m["exported_from"].endswith(recipes.BUNDLE)
-    assert m["train_config"]["init"]["checkpoint"].endswith(f"{recipes.SPECIALIST}_fp16") and m["data_seed"] == 3
-    assert m["episodes"] == [f"{t}_{s:04d}" for t in recipes.TASKS for s in (100, 101)] and m["step"] == 2
+    assert m["train_config"]["init"]["checkpoint"].endswith(f"{recipes.MULTITASK}_fp16") and m["data_seed"] == 4
+    assert m["episodes"] == ["pepper_banana_0100", "pepper_banana_0101", "pepper_swap_0100", "pepper_swap_0101",
+                             "pepper_swap_0102", "shelf_placement_0100"] and m["step"] == 2
     short = {n: recipes.scaled(s, STEPS, DEMOS) for n, s in recipes.STAGES.items()}
     assert m["trained_from"] == recipes.history(recipes.BUNDLE, short)
     assert "selffeed 2 3 4; vision 5 on 3 demos per task" in m["trained_from"]

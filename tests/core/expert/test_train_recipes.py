@@ -68,8 +68,9 @@ def test_the_registry_is_a_chain_of_stages_each_after_its_parents() -> None:
     for k, s in enumerate(recipes.STAGES.values()):
         assert all(p in names[:k] for p in s.parents), s.name
     assert [s.name for s in recipes.needed("visobj")] == ["block_ar_ngm", "block_ar_ngm_default", "visobj"]
-    assert recipes.chain(recipes.BUNDLE)[-3].average == ("visfz_pb", "visfz_pb2")
-    assert [s.name for s in recipes.chain(recipes.BUNDLE)[-2:]] == [recipes.SPECIALIST, recipes.BUNDLE]
+    assert recipes.chain(recipes.BUNDLE)[-4].average == ("visfz_pb", "visfz_pb2")
+    assert [s.name for s in recipes.chain(recipes.BUNDLE)[-3:]] == [recipes.SPECIALIST, recipes.MULTITASK,
+                                                                     recipes.BUNDLE]
     text = recipes.history("firstwin")
     assert text.startswith("block_ar_ngm 2200 on 128 demos per task of pepper_banana, pepper_swap, shelf_placement "
                            "(seeds 100..227); block_ar_ngm_default 3000 on 256 demos per task")

@@ -36,10 +36,11 @@ from wayvla_core.training.config import (
 )
 
 TASKS = ("pepper_banana", "pepper_swap", "shelf_placement")
-BUNDLE = "visfz_mt"  # make policy exports this stage as the bundled default
-SPECIALIST = "visfz_pbonly"  # the bundle before it (pepper_banana alone), which it starts from
+BUNDLE = "visfz_mt2"  # make policy exports this stage as the bundled default
+MULTITASK = "visfz_mt"  # the bundle before it (the first on the three tasks), which it starts from
+MULTITASK_REV = "05cae1a"  # a git revision whose committed bundled default is MULTITASK's fp16 export
+SPECIALIST = "visfz_pbonly"  # the bundle before that (pepper_banana alone), which MULTITASK starts from
 SPECIALIST_REV = "9bf2d34"  # a git revision whose committed bundled default is SPECIALIST's fp16 export
-MT_REV = "05cae1a"  # a git revision whose committed bundled default is visfz_mt's fp16 export
 
 
 @dataclass(frozen=True)
@@ -187,14 +188,15 @@ def _bundle() -> tuple[Stage, ...]:
         Stage("visfz_pb_avg", average=("visfz_pb", "visfz_pb2"), why="the mean of the two focus runs' weights"),
         frozen(SPECIALIST, "1500", "visfz_pb_avg", "the mean's fp16 export on pepper_banana's demos alone",
                data=DataSpec(demos=(Demos("pepper_banana", 512),)), seed=2, from_export=True),
-        # the bundle committed at SPECIALIST_REV is SPECIALIST's export: BUNDLE starts from git, not from the chain
-        frozen(BUNDLE, "1500", SPECIALIST, "the pepper_banana specialist on 256 demos of each of the three tasks",
+        # the bundles committed at SPECIALIST_REV and MULTITASK_REV are those stages' exports: the stages after
+        # them start from git, not from the chain
+        frozen(MULTITASK, "1500", SPECIALIST, "the pepper_banana specialist on 256 demos of each of the three tasks",
                data=demos256, seed=3, from_export=True, committed=SPECIALIST_REV),
         # pepper_swap fails at its second place-and-release: twice its demos; shelf's blocks are not seen at 56 px
-        frozen("visfz_mt2", "1500", BUNDLE, "visfz_mt on pepper_swap's 512 demos, 256 of pepper_banana's, 128 of "
+        frozen(BUNDLE, "1500", MULTITASK, "visfz_mt on pepper_swap's 512 demos, 256 of pepper_banana's, 128 of "
                "shelf_placement's", data=DataSpec(demos=(Demos("pepper_banana", 256), Demos("pepper_swap", 512),
                                                         Demos("shelf_placement", 128))),
-               seed=4, from_export=True, committed=MT_REV),
+               seed=4, from_export=True, committed=MULTITASK_REV),
     ]
     return tuple(stages)
 
