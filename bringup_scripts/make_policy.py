@@ -125,8 +125,8 @@ def recording_jobs(stage: recipes.Stage, store: Path, runs: Path, parallel: int)
 
 
 def ensure_data(stage: recipes.Stage, store: Path, runs: Path, parallel: int) -> None:
-    """Record the stage's missing demos (one process per rule), annotate them for the read-outs, write its
-    layouts file."""
+    """Record the stage's missing demos (``recording_jobs``, ``parallel`` processes at a time), annotate them for the
+    read-outs, write its layouts file."""
     cfg = stage.config
     d = cfg.data
     if run_side_by_side(recording_jobs(stage, store, runs, parallel), parallel):
