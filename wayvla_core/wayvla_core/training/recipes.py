@@ -192,7 +192,8 @@ def _bundle() -> tuple[Stage, ...]:
         # them start from git, not from the chain
         frozen(MULTITASK, "1500", SPECIALIST, "the pepper_banana specialist on 256 demos of each of the three tasks",
                data=demos256, seed=3, from_export=True, committed=SPECIALIST_REV),
-        # pepper_swap fails at its second place-and-release: twice its demos; shelf's blocks are not seen at 56 px
+        # tried because pepper_swap's second pepper seldom ended let go on its plate (the cause, measured after:
+        # the planner's place waypoints, docs/experiments/multitask.md); shelf's blocks are not seen at 56 px
         frozen(BUNDLE, "1500", MULTITASK, "visfz_mt on pepper_swap's 512 demos, 256 of pepper_banana's, 128 of "
                "shelf_placement's", data=DataSpec(demos=(Demos("pepper_banana", 256), Demos("pepper_swap", 512),
                                                         Demos("shelf_placement", 128))),
