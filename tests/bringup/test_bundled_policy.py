@@ -24,7 +24,7 @@ from wayvla_core.profiles import get_profile
 from wayvla_core.training import recipes
 from wayvla_core.training.config import DataSpec, Demos, TrainConfig, config_from_flags
 from wayvla_core.training.data import held_out
-from wayvla_core.training.stages import segment_config
+from wayvla_core.training.stages import BUNDLED, segment_config
 from wayvla_core.types import Observation
 from wayvla_ros.plan_msgs import plan_to_msg
 from wayvla_sim.sim import DualArmSim
@@ -84,7 +84,7 @@ def digest(names: list[str]) -> tuple[int, str]:
 
 def committed_metadata(rev: str) -> dict:
     """The metadata of the bundled default as committed at git revision ``rev``."""
-    path = f"{rev}:wayvla_core/wayvla_core/checkpoints/default/config.json"
+    path = f"{rev}:{BUNDLED}/config.json"
     out = subprocess.run(["git", "-C", str(ROOT), "show", path], capture_output=True, text=True, check=True).stdout
     return json.loads(out)["metadata"]
 
