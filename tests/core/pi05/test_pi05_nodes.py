@@ -24,9 +24,11 @@ def test_planner_and_executor_nodes_serve_an_openpi_checkpoint(tmp_path: Path, o
                       tmp_path / "executor.log")]
         try:
             logs = lambda: "\n".join(p.output()[-3000:] for p in procs)  # noqa: E731
-            assert rec.wait_for(lambda: bool(rec.plans), timeout=240), logs()
-            answered = {m.request_id for _, m in rec.plans}
-            assert answered & {m.request_id for _, m in rec.requests}, (answered, logs())
+            # the executor's first request can go out before this test node has matched its publisher (DDS
+            # discovery), so wait for a plan that answers a request seen here, not for the first plan
+            answered = lambda: {m.request_id for _, m in rec.plans} & {m.request_id for _, m in rec.requests}  # noqa: E731
+            assert rec.wait_for(lambda: bool(answered()), timeout=240), \
+                ([m.request_id for _, m in rec.plans], [m.request_id for _, m in rec.requests], logs())
             assert rec.wait_for(lambda: "moving" in rec.phases() and len(rec.commands) >= 5, timeout=120), logs()
         finally:
             stop_all(procs)
