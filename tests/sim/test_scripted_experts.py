@@ -86,3 +86,49 @@ def test_a_pick_that_starts_low_corrects_at_its_height_instead_of_rising_back() 
     assert low[0].pos.tolist() == pytest.approx([0.4, 0.2, 0.11]) and low[1].pos[2] == pytest.approx(0.04)
     too_low = pick_place("left", obj, 0.0, 1e-3, 0.04, place, None, np.pi, 0.07, tcp_z=0.045)
     assert too_low[0].pos[2] == pytest.approx(0.04 + MIN_CLEARANCE)
+
+
+def _disturbed_carry(sim, seed: int, offset: np.ndarray) -> None:
+    """pepper_swap's expert until both peppers are lifted, then the left arm (holding its pepper) moved by
+    ``offset`` at carry height: the state a policy leaves behind mid-carry."""
+    from wayvla_sim.scripted import kinematics
+
+    sim.reset("pepper_swap", seed)
+    expert = ScriptedExpert(sim, "pepper_swap")
+    for step in range(2000):
+        cmd = expert.next_command(step)
+        sim.set_command(cmd)
+        sim.step(sim.steps_per_control)
+        lifted = [sim.tcp_pose(s)[0][2] > 0.15 for s in robot.ARM_SIDES]
+        if np.all(cmd[14:] < 0.01) and all(lifted):
+            break
+    kin, q = kinematics(), sim.command()
+    target = kin.fk(q[:14], "left")
+    target.translation = target.translation + offset
+    q_new, err = kin.ik("left", target, q[:14], robot.home_configuration()[:14])
+    assert err < 2e-3
+    for a in np.linspace(0.0, 1.0, 40):  # slowly, so that the pepper stays in the gripper
+        sim.set_command(np.concatenate([(1 - a) * q[:14] + a * q_new[:14], q[14:]]))
+        sim.step(sim.steps_per_control)
+
+
+def test_a_swap_taken_over_mid_carry_is_finished_from_what_the_arms_hold(sim) -> None:
+    """Takeover demos of pepper_swap start after the grasps (scripted.RESUMES_HELD): the expert carries on from the
+    peppers the arms hold, wherever the policy left them, and places both; a pepper let go off its target plate
+    is no state the demos show recovering from: a PlanError, so no takeover demo is kept."""
+    from wayvla_sim.scripted import PlanError, holding, run_from_here
+
+    seed = TASKS["pepper_swap"]().eval_seeds[0]
+    _disturbed_carry(sim, seed, np.array([0.05, -0.04, 0.0]))
+    lay = sim.task.layout
+    left_obj = "red_pepper" if lay["red_start"] == "left_plate" else "green_pepper"
+    assert holding(sim, "left", left_obj, sim.command()[14:])
+    ok, steps = run_from_here(sim, "pepper_swap")
+    assert ok and steps > 30, (ok, steps, sim.stages())
+
+    _disturbed_carry(sim, seed, np.array([0.0, 0.0, 0.0]))
+    sim.set_command(np.concatenate([sim.command()[:14], [robot.GRIPPER_STROKE_M, 0.0]]))  # the left lets go here
+    sim.step(30 * sim.steps_per_control)
+    with pytest.raises(PlanError, match="no recovery"):
+        ScriptedExpert(sim, "pepper_swap")
+    assert run_from_here(sim, "pepper_swap") == (False, 0)

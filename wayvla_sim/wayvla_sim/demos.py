@@ -161,17 +161,19 @@ def record_takeover_episode(runner, policy: str, task: str, seed: int, policy_st
                             ) -> tuple[EpisodeInfo | None, dict]:
     """DAgger's labels on the policy's own states: run ``runner`` (an ``evaluate.EpisodeRunner`` of checkpoint
     ``policy`` whose sim renders every camera) on (task, seed) for ``policy_steps`` control steps, or fewer if it
-    closes a gripper (the expert plans its picks from open grippers), then record the scripted expert from that
+    closes a gripper where the task's expert plans from open grippers only (``scripted.RESUMES_HELD`` names the
+    tasks whose expert also carries on from a grasp), then record the scripted expert from that
     state as an episode, `<out>/<task>_<seed:04d>_t<steps:03d>/`. Returns (its metadata, the policy's episode
     result); no episode (None) when the policy did not hand over (it succeeded or its episode ended in an error)
     or closed a gripper within its first 10 steps."""
-    from wayvla_sim.scripted import run_from_here
+    from wayvla_sim.scripted import RESUMES_HELD, run_from_here
 
     n = runner.profile.n_config
     closes = runner.profile.gripper_closed
+    picks_only = task not in RESUMES_HELD
 
     def until(step: int, cmd: np.ndarray) -> bool:
-        return step >= policy_steps or bool(np.any(closes(cmd[n:])))
+        return step >= policy_steps or (picks_only and bool(np.any(closes(cmd[n:]))))
 
     res = runner.run(task, seed, until=until)
     if not res["handed_over"] or res["steps"] < 10:

@@ -232,6 +232,17 @@ def _plan_pepper_banana(sim, q0, g0) -> list[Key]:
     return merge(q0, g0, L, R) + [Key(np.concatenate([L[-1][0], R[-1][0]]), np.full(2, OPEN), hold=10)]
 
 
+RESUMES_HELD = frozenset({"pepper_swap"})  # tasks whose expert also plans from a grasp made (a takeover mid-carry)
+HOLD_RADIUS = 0.05  # an object this close to a closed gripper's TCP is held, m
+NEAR_TARGET = 0.12  # a holding arm this close (xy) to its target plate places from where it is, m
+
+
+def holding(sim, side: str, obj: str, g0: np.ndarray) -> bool:
+    """Whether ``side``'s gripper is commanded closed with ``obj`` in it (a takeover mid-carry)."""
+    closed = g0[robot.ARM_SIDES.index(side)] < OPEN / 2
+    return bool(closed and np.linalg.norm(sim.task.body_pos(sim.data, obj) - sim.tcp_pose(side)[0]) < HOLD_RADIUS)
+
+
 def _plan_pepper_swap(sim, q0, g0) -> list[Key]:
     t, d = sim.task, sim.data
     lay = t.layout
@@ -245,6 +256,8 @@ def _plan_pepper_swap(sim, q0, g0) -> list[Key]:
     rk = pick_place("right", pr, 0.0, grasp_period(t, right_obj), 0.046, lp, None, np.pi, rz,
                     tcp_z=tcp_height(sim, "right"))
     park_l, park_r = np.array([-0.17, 0.36, CARRY_Z]), np.array([-0.17, -0.36, CARRY_Z])
+    if np.any(g0 < OPEN / 2):  # a takeover after a grasp: carry on from what each arm holds
+        return _swap_from_held(sim, q0, g0, (left_obj, right_obj), (rp, lp), (lk[4:], rk[4:]), (park_l, park_r))
     # phase 1 (parallel): both arms pick and carry to their parking spots
     ln = [k for k in lk[:4]] + [ArmKey(park_l, natural_yaw("left", park_l), CLOSED)]
     rn = [k for k in rk[:4]] + [ArmKey(park_r, natural_yaw("right", park_r), CLOSED)]
@@ -257,6 +270,37 @@ def _plan_pepper_swap(sim, q0, g0) -> list[Key]:
     q, g = keys[-1].q, keys[-1].grip
     R2 = solve_arm("right", rk[4:] + home_keys("right"), q)
     keys += merge(q, g, None, R2)
+    return keys + [Key(keys[-1].q, np.full(2, OPEN), hold=10)]
+
+
+def _swap_from_held(sim, q0, g0, objs, targets, place_keys, parks) -> list[Key]:
+    """pepper_swap's expert from a state after a grasp, in the demos' order: an arm holding its pepper parks
+    (unless it is already over its target plate), the left places, then the right; an arm that let go goes home,
+    if its pepper lies on its target plate. Anything else (a pepper dropped elsewhere) is a PlanError."""
+    t, d = sim.task, sim.data
+    held = [holding(sim, s, o, g0) for s, o in zip(robot.ARM_SIDES, objs, strict=True)]
+    done = [not h and t.on_plate(d, o, p) for h, o, p in zip(held, objs, ("right_plate", "left_plate"), strict=True)]
+    if not all(h or k for h, k in zip(held, done, strict=True)) or (done[1] and held[0]):
+        raise PlanError(f"pepper_swap from here: held {held}, placed {done}: no recovery the demos show")
+    pre, place = [], []
+    for i, side in enumerate(robot.ARM_SIDES):
+        tcp = sim.tcp_pose(side)[0]
+        if done[i]:
+            pre.append(home_keys(side))
+            place.append([])
+            continue
+        rise = ArmKey(np.array([tcp[0], tcp[1], max(tcp[2], CARRY_Z)]), natural_yaw(side, tcp), CLOSED)
+        near = np.linalg.norm(tcp[:2] - np.asarray(targets[i])[:2]) < NEAR_TARGET and (i == 0 or not held[0])
+        pre.append([] if near else [rise, ArmKey(parks[i], natural_yaw(side, parks[i]), CLOSED)])
+        place.append(place_keys[i] + home_keys(side))
+    L1 = solve_arm("left", pre[0], q0) if pre[0] else None
+    R1 = solve_arm("right", pre[1], q0) if pre[1] else None
+    keys = merge(q0, g0, L1, R1) or [Key(np.array(q0, float), np.array(g0, float))]
+    for i, side in enumerate(robot.ARM_SIDES):  # the left places first, then the right
+        if place[i]:
+            q, g = keys[-1].q, keys[-1].grip
+            arm = solve_arm(side, place[i], q)
+            keys += merge(q, g, arm if i == 0 else None, arm if i == 1 else None)
     return keys + [Key(keys[-1].q, np.full(2, OPEN), hold=10)]
 
 
