@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -24,9 +25,9 @@ from pathlib import Path
 from tqdm import tqdm
 
 from wayvla_core.training import recipes
-from wayvla_core.training.config import ConfigError, Demos, add_flags, given_fields
+from wayvla_core.training.config import ConfigError, Demos, Takeovers, add_flags, given_fields
 from wayvla_core.training.model import model_config
-from wayvla_core.training.stages import export_fp16, is_done, progress, resolve, run_dir
+from wayvla_core.training.stages import export_fp16, is_done, parent_export, progress, resolve, run_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -124,13 +125,39 @@ def recording_jobs(stage: recipes.Stage, store: Path, runs: Path, parallel: int)
     return [job for _, *job in sorted(jobs, key=lambda j: -j[0])]  # the largest first: they end together
 
 
+def record_takeovers(stage: recipes.Stage, rule: Takeovers, store: Path, runs: Path, parallel: int) -> None:
+    """Record a takeover rule of the stage (its seeds split over ``parallel`` recorders) into the rule's directory,
+    complete with its ``DONE`` file; a directory left by an interrupted recording is recorded again."""
+    out = store / rule.dir_name()
+    if (out / rule.DONE).is_file():
+        return
+    init = stage.config.init
+    if rule.policy != init.parent or not init.from_export:
+        raise ConfigError(f"stage {stage.name}: {rule.describe()}: the takeovers' policy must be the fp16 export "
+                          f"the stage starts from ({init.parent})")
+    export = parent_export(stage, runs, say)
+    shutil.rmtree(out, ignore_errors=True)
+    share, end = -(-rule.seeds // max(1, parallel)), rule.seed_start + rule.seeds
+    jobs = [(f"takeovers {rule.task} {s}..{min(s + share, end) - 1}",
+             rule.command(out, export, stage.config.data.image_size, s, min(share, end - s)),
+             runs / f"takeovers_{rule.task}_{s}.log") for s in range(rule.seed_start, end, share)]
+    say(f"recording {rule.describe()} for {stage.name}")
+    if run_side_by_side(jobs, parallel):
+        raise SystemExit(1)
+    kept = sum((e / "metadata.yaml").is_file() for e in out.iterdir())
+    (out / rule.DONE).write_text(json.dumps({"rule": str(rule), "kept": kept, "policy_export": str(export)}))
+    say(f"{kept} takeover demos of {rule.seeds} seeds kept in {out}")
+
+
 def ensure_data(stage: recipes.Stage, store: Path, runs: Path, parallel: int) -> None:
-    """Record the stage's missing demos (``recording_jobs``, ``parallel`` processes at a time), annotate them for the
-    read-outs, write its layouts file."""
+    """Record the stage's missing demos (``recording_jobs``, ``parallel`` processes at a time) and takeovers,
+    annotate the demos for the read-outs, write its layouts file."""
     cfg = stage.config
     d = cfg.data
     if run_side_by_side(recording_jobs(stage, store, runs, parallel), parallel):
         raise SystemExit(1)
+    for rule in d.takeovers:
+        record_takeovers(stage, rule, store, runs, parallel)
     if cfg.readouts.any and any(not (store / n / "objects.json").is_file() for n in d.episode_names()):
         subprocess.run(["wayvla-sim-demos", "--annotate", "--out", str(store)], check=True)
     if d.layouts is not None:
@@ -208,7 +235,11 @@ def make_policy(argv: list[str] | None = None) -> int:
         jobs = []
         for s in ready[:max(1, a.parallel)]:
             if not s.average:
-                ensure_data(s, store, runs, a.parallel)
+                try:
+                    ensure_data(s, store, runs, a.parallel)
+                except ConfigError as e:
+                    print(f"make policy: {e}", file=sys.stderr)
+                    return 1
             cmd = [sys.executable, "-m", "wayvla_core.train", s.name, "--runs", str(runs), "--data", str(store)]
             if not s.average:
                 cmd += ["--scale-steps", str(a.scale_steps), "--scale-demos", str(a.scale_demos), *rest]

@@ -2,9 +2,9 @@
 stage's steps and demo counts scaled down, tiny config): demos by rule into one store -> the three variants side
 by side -> the default's further training -> the fine-tuning stages (a stopped schedule, a resumed longer one) ->
 the vision chain on labelled layouts -> the focus stages, their mean, its fp16 export trained on pepper_banana alone
--> that run's export trained on the three tasks -> that one's on twice pepper_swap's demos -> its fp16 export with
-its provenance from the stage objects; a second run redoes nothing; a stage that fails fails the command, naming
-it."""
+-> that run's export trained on the three tasks -> that one's on twice pepper_swap's demos -> that one's on its
+pepper_swap takeovers too -> the bundle's fp16 export with its provenance from the stage objects; a second run
+redoes nothing; a stage that fails fails the command, naming it."""
 
 from __future__ import annotations
 
@@ -41,12 +41,15 @@ def meta(tmp: Path, run: str) -> dict:
 
 
 @pytest.mark.integration
-@pytest.mark.timeout(900)  # eighteen tiny training runs and their data, then all of it again (kept)
+@pytest.mark.timeout(900)  # nineteen tiny training runs and their data, then all of it again (kept)
 def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -> None:
     r = make_policy(tmp_path)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     store = tmp_path / "demos"  # every stage's demos by rule in one store: real directories, no links
-    assert names(store) == [f"{t}_{s:04d}" for t in recipes.TASKS for s in (100, 101, 102)]
+    takeovers = "takeovers_visfz_mt2_pepper_swap_6000_2_130-320"  # 400 seeds scaled; their own directory
+    assert names(store) == [f"{t}_{s:04d}" for t in recipes.TASKS for s in (100, 101, 102)] + [takeovers]
+    done = json.loads((store / takeovers / "takeovers_done.json").read_text())
+    assert done["rule"] == "pepper_swap:2:6000:visfz_mt2:130:320" and done["policy_export"].endswith("visfz_mt2_fp16")
     assert not any(p.is_symlink() for p in store.iterdir())
     assert (store / "layouts40_s30000_28px.npz").is_file()  # 8000 per task scaled, at the tiny config's size
     variants = {v: meta(tmp_path, v) for v in VARIANTS}
@@ -99,6 +102,11 @@ def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -
     assert "selffeed 2 3 4; vision 5 on 3 demos per task" in m["trained_from"]
     assert m["demo_seeds"] == recipes.demo_seeds(short[recipes.BUNDLE]) and m["exported_by"] == "make policy"
     assert str(ROOT) + "/" not in json.dumps(m)  # repository-relative: the bundle is committed
+    # the takeovers' stage: visfz_mt2's export (the policy the takeovers ran) on its demos and the takeovers kept
+    dg = meta(tmp_path, "visfz_mt2_dg")
+    assert dg["train_config"]["init"]["checkpoint"].endswith("visfz_mt2_fp16") and dg["data_seed"] == 5
+    assert "pepper_swap takeovers of visfz_mt2's export on seeds 6000..6001" in dg["data"]
+    assert len(dg["episodes"]) == 6 + done["kept"]
     # the multi-task recipe: the encoder alone, then the three variants on it, frozen (the suffix ones take the
     # encoder alone: an NGM route has no place in them)
     from safetensors.torch import load_file

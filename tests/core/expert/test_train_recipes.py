@@ -21,6 +21,7 @@ from wayvla_core.training.config import (
     Optimizer,
     ReadOuts,
     Schedule,
+    Takeovers,
     Trainable,
     TrainConfig,
     config_from_flags,
@@ -61,6 +62,30 @@ def test_flags_and_configs_translate_both_ways() -> None:
     assert cfg.data.episode_names() == ["pepper_banana_0100", "pepper_banana_0101", "pepper_banana_0102",
                                         "pepper_swap_0200", "pepper_swap_0201"] and cfg.optim.lr == 1e-3
     assert cfg.with_(**{"schedule.steps": 10, "schedule.stop_at": 5}).schedule.end == 5  # checked together
+
+
+def test_takeover_rules_read_their_episodes_off_the_disk_once_recorded(tmp_path: Path) -> None:
+    """A takeover rule names seeds, not episodes (a seed keeps one only where the expert finished): its episodes
+    are what its directory holds once recorded, in the order of their own names among the demos'."""
+    cfg = config_from_flags(["--data", str(tmp_path), "--demos", "pepper_swap:2:100",
+                             "--takeovers", "pepper_swap:3:6000:visfz_mt2:130:320"])
+    rule = Takeovers("pepper_swap", 3, 6000, "visfz_mt2", (130, 320))
+    assert cfg.data.takeovers == (rule,) and Takeovers.parse(str(rule)) == rule
+    assert "pepper_swap takeovers of visfz_mt2's export on seeds 6000..6002" in cfg.data.describe()
+    with pytest.raises(ConfigError, match="not recorded yet"):
+        cfg.data.episode_dirs()
+    out = tmp_path / rule.dir_name()
+    for name in ("pepper_swap_6000_t257", "pepper_swap_6002_t131"):
+        (out / name).mkdir(parents=True)
+        (out / name / "metadata.yaml").write_text("")
+    (out / "pepper_swap_6001_t200").mkdir()  # an interrupted recording's: no metadata.yaml
+    (out / Takeovers.DONE).write_text("{}")
+    assert [p.relative_to(tmp_path).as_posix() for p in cfg.data.episode_dirs()] == [
+        "pepper_swap_0100", "pepper_swap_0101", f"{rule.dir_name()}/pepper_swap_6000_t257",
+        f"{rule.dir_name()}/pepper_swap_6002_t131"]
+    for bad in ("pepper_swap:3:6000:visfz_mt2:5:320", "pepper_swap:3:6000:visfz_mt2:130"):
+        with pytest.raises(ConfigError, match="TASK:SEEDS:SEED_START:POLICY_STAGE:LO:HI"):
+            config_from_flags(["--takeovers", bad])
 
 
 def test_the_registry_is_a_chain_of_stages_each_after_its_parents() -> None:

@@ -82,6 +82,66 @@ class Demos:
 
 
 @dataclass(frozen=True)
+class Takeovers:
+    """DAgger's labels on a policy's own states: ``wayvla-sim-demos --takeover`` of stage ``policy``'s fp16 export on
+    ``seeds`` consecutive seeds of ``task`` from ``seed_start``, handed over after a number of control steps drawn
+    per seed in ``steps``. Only the seeds where the scripted expert finished keep an episode
+    (``<task>_<seed:04d>_t<steps:03d>``, the steps known once recorded), so the rule's episodes are read off its own
+    directory of the store, complete once its ``DONE`` file is there."""
+
+    task: str
+    seeds: int
+    seed_start: int
+    policy: str
+    steps: tuple[int, int] = (15, 60)
+    DONE = "takeovers_done.json"
+
+    def __post_init__(self) -> None:
+        lo, hi = self.steps
+        _check(bool(self.task) and self.seeds >= 1 and self.seed_start >= 0 and bool(self.policy) and 10 <= lo <= hi,
+               f"Takeovers({self.task!r}, {self.seeds}, {self.seed_start}, {self.policy!r}, {self.steps}): a task, "
+               ">= 1 seeds, a seed >= 0, a policy stage and 10 <= LO <= HI control steps")
+
+    def __str__(self) -> str:  # the --takeovers argument
+        return f"{self.task}:{self.seeds}:{self.seed_start}:{self.policy}:{self.steps[0]}:{self.steps[1]}"
+
+    @classmethod
+    def parse(cls, text: str) -> Takeovers:
+        """``TASK:SEEDS:SEED_START:POLICY_STAGE:LO:HI`` (the --takeovers argument)."""
+        parts = text.split(":")
+        try:
+            if len(parts) != 6:
+                raise ValueError
+            return cls(parts[0], int(parts[1]), int(parts[2]), parts[3], (int(parts[4]), int(parts[5])))
+        except (ValueError, ConfigError):
+            raise argparse.ArgumentTypeError(f"{text!r}: TASK:SEEDS:SEED_START:POLICY_STAGE:LO:HI, e.g. "
+                                             "pepper_swap:400:6000:visfz_mt2:130:320") from None
+
+    def dir_name(self) -> str:
+        lo, hi = self.steps
+        return f"takeovers_{self.policy}_{self.task}_{self.seed_start}_{self.seeds}_{lo}-{hi}"
+
+    def names(self, root: Path) -> list[str]:
+        """The recorded episodes, relative to ``root``; a ConfigError while the recording is not complete."""
+        d = Path(root) / self.dir_name()
+        if not (d / self.DONE).is_file():
+            raise ConfigError(f"{self.describe()}: not recorded yet in {d} (make policy records them)")
+        return sorted(f"{d.name}/{e.name}" for e in d.iterdir() if (e / "metadata.yaml").is_file())
+
+    def describe(self) -> str:
+        lo, hi = self.steps
+        return (f"{self.task} takeovers of {self.policy}'s export on seeds {self.seed_start}.."
+                f"{self.seed_start + self.seeds - 1} (handed over after {lo}-{hi} steps)")
+
+    def command(self, out: Path, export: Path, image_size: int, seed_start: int, seeds: int) -> list[str]:
+        """The command that records ``seeds`` of the rule's seeds from ``seed_start`` into ``out``."""
+        lo, hi = self.steps
+        return ["wayvla-sim-demos", "--task", self.task, "--episodes", str(seeds), "--seed-start", str(seed_start),
+                "--out", str(out), "--image-size", str(image_size), "--takeover", str(export),
+                "--takeover-steps", str(lo), str(hi)]
+
+
+@dataclass(frozen=True)
 class Layouts:
     """``count`` labelled layouts per task (``wayvla-sim-layouts``: one first-camera frame each) from seed
     ``seed_start`` (outside the demos' and every task's evaluation seeds)."""
@@ -112,6 +172,7 @@ class DataSpec:
 
     root: Path | None = None
     demos: tuple[Demos, ...] = ()
+    takeovers: tuple[Takeovers, ...] = ()
     layouts: Layouts | None = None
     pool: tuple[Path, ...] = ()
     image_size: int = 224  # the camera size the demos are recorded at (the model resizes to its own)
@@ -128,10 +189,12 @@ class DataSpec:
         return sorted(n for d in self.demos for n in d.names())
 
     def episode_dirs(self) -> list[Path] | None:
-        """The rules' episode directories under ``root``, or None (every episode under ``root``)."""
-        if not self.demos:
+        """The rules' episode directories under ``root`` (the demos', then the takeovers' read off the disk, in the
+        order of their own names), or None (every episode under ``root``)."""
+        if not self.demos and not self.takeovers:
             return None
-        return [self.root / n for n in self.episode_names()]
+        names = self.episode_names() + [n for t in self.takeovers for n in t.names(self.root)]
+        return [self.root / n for n in sorted(names, key=lambda n: (Path(n).name, n))]
 
     def pool_files(self, size: int) -> tuple[Path, ...]:
         """Every layout file, the rule's (for the model's image ``size``) first."""
@@ -140,23 +203,25 @@ class DataSpec:
 
     def describe(self) -> str:
         """One line: the demos by rule (or the directory) and the layouts."""
-        if not self.demos:
+        if not self.demos and not self.takeovers:
             text = f"every episode under {self.root}"
         else:
-            text = describe_demos(self.demos)
+            text = describe_demos(self.demos, self.takeovers)
         if self.layouts is not None:
             text += f" and {self.layouts.describe()}"
         return text + "".join(f" and layouts {p}" for p in self.pool)
 
 
-def describe_demos(demos: tuple[Demos, ...]) -> str:
+def describe_demos(demos: tuple[Demos, ...], takeovers: tuple[Takeovers, ...] = ()) -> str:
     """E.g. "512 demos per task of pepper_banana, pepper_swap (seeds 100..611)" where every rule has the same count
-    and seeds, else each rule's own description."""
+    and seeds, else each rule's own description; then the takeover rules'."""
     if len(demos) > 1 and len({(d.episodes, d.seed_start) for d in demos}) == 1:
         d = demos[0]
-        return (f"{d.episodes} demos per task of {', '.join(x.task for x in demos)} "
+        text = (f"{d.episodes} demos per task of {', '.join(x.task for x in demos)} "
                 f"(seeds {d.seed_start}..{d.seeds[-1]})")
-    return ", ".join(d.describe() for d in demos)
+    else:
+        text = ", ".join(d.describe() for d in demos)
+    return ", ".join([text] * bool(text) + [t.describe() for t in takeovers])
 
 
 # --- the other sections --------------------------------------------------------------------------------------
@@ -480,6 +545,9 @@ FLAGS: tuple[Flag, ...] = (
     Flag("--data", "data.root", Path, "directory of demonstration episode bags (with STAGE: where its demos are)"),
     Flag("--demos", "data.demos", list[Demos.parse], "the episodes of --data to train on, by rule (default: all)",
          metavar="TASK:N[:SEED]"),
+    Flag("--takeovers", "data.takeovers", list[Takeovers.parse],
+         "takeover episodes of --data to train on too, by rule (make policy records them)",
+         metavar="TASK:SEEDS:SEED:STAGE:LO:HI"),
     Flag("--out", "out", Path, "checkpoint directory to write (with STAGE: default RUNS/STAGE)"),
     Flag("--decoder", "model.decoder", str, "planner decoder: block_ar | token_ar"),
     Flag("--conditioning", "model.conditioning", str, "ngm | suffix | naive (default: the config's)"),

@@ -142,7 +142,8 @@ def train(cfg: TrainConfig, provenance: dict | None = None) -> Path:
         net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
                                                   find_unused_parameters=cfg.model.decoder == "token_ar")
     root = Path(cfg.data.root).resolve()
-    meta = default_metadata(data=f"{root}: {cfg.data.describe()}" if cfg.data.demos else str(root),
+    ruled = cfg.data.demos or cfg.data.takeovers
+    meta = default_metadata(data=f"{root}: {cfg.data.describe()}" if ruled else str(root),
                             data_seed=cfg.seed, config=mcfg.name, decoder=cfg.model.decoder,
                             conditioning=mcfg.conditioning, lora_rank=lora, episodes=data.episode_names,
                             val_episodes=[data.episode_names[k] for k in data.val_eps], world_size=world,

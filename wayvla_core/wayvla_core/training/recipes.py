@@ -30,6 +30,7 @@ from wayvla_core.training.config import (
     Optimizer,
     ReadOuts,
     Schedule,
+    Takeovers,
     Trainable,
     TrainConfig,
     describe_demos,
@@ -37,6 +38,8 @@ from wayvla_core.training.config import (
 
 TASKS = ("pepper_banana", "pepper_swap", "shelf_placement")
 BUNDLE = "visfz_mt2"  # make policy exports this stage as the bundled default
+MULTITASK2 = "visfz_mt2"  # the bundle committed at MULTITASK2_REV
+MULTITASK2_REV = "44c8f72"  # a git revision whose committed bundled default is MULTITASK2's fp16 export
 MULTITASK = "visfz_mt"  # the bundle before it (the first on the three tasks), which it starts from
 MULTITASK_REV = "05cae1a"  # a git revision whose committed bundled default is MULTITASK's fp16 export
 SPECIALIST = "visfz_pbonly"  # the bundle before that (pepper_banana alone), which MULTITASK starts from
@@ -179,6 +182,7 @@ def _bundle() -> tuple[Stage, ...]:
                       readouts=ReadOuts(object_weight=3, object_first_block=True, **yaw))
 
     focus = DataSpec(demos=(Demos("pepper_banana", 512), Demos("pepper_swap", 256)))
+    mt2_demos = DataSpec(demos=(Demos("pepper_banana", 256), Demos("pepper_swap", 512), Demos("shelf_placement", 128)))
     stages += [
         frozen("visfz", "1500", "vision", "the planner and expert on that encoder, frozen", self_feed=0.5),
         frozen("visfz_sf1", "1500", "visfz", "every planner window fed its own decoded blocks"),
@@ -194,10 +198,14 @@ def _bundle() -> tuple[Stage, ...]:
                data=demos256, seed=3, from_export=True, committed=SPECIALIST_REV),
         # tried because pepper_swap's second pepper seldom ended let go on its plate (the cause, measured after:
         # the planner's place waypoints, docs/experiments/multitask.md); shelf's blocks are not seen at 56 px
-        frozen(BUNDLE, "1500", MULTITASK, "visfz_mt on pepper_swap's 512 demos, 256 of pepper_banana's, 128 of "
-               "shelf_placement's", data=DataSpec(demos=(Demos("pepper_banana", 256), Demos("pepper_swap", 512),
-                                                        Demos("shelf_placement", 128))),
-               seed=4, from_export=True, committed=MULTITASK_REV),
+        frozen(MULTITASK2, "1500", MULTITASK, "visfz_mt on pepper_swap's 512 demos, 256 of pepper_banana's, 128 of "
+               "shelf_placement's", data=mt2_demos, seed=4, from_export=True, committed=MULTITASK_REV),
+        # pepper_swap's releases land where the arm is when their plan is decoded, off the demos' states
+        # (docs/experiments/multitask.md): DAgger's labels there, handed over mid-carry
+        frozen("visfz_mt2_dg", "1500", MULTITASK2, "visfz_mt2 on its demos and pepper_swap takeovers of its own "
+               "after 130-320 steps", data=replace(mt2_demos, takeovers=(
+                   Takeovers("pepper_swap", 400, 6000, MULTITASK2, (130, 320)),)),
+               seed=5, from_export=True, committed=MULTITASK2_REV),
     ]
     return tuple(stages)
 
@@ -288,7 +296,8 @@ def history(name: str, registry: dict[str, Stage] | None = None) -> str:
 
 def demo_seeds(stage: Stage) -> str:
     """The demos the stage trains on, by rule."""
-    return describe_demos(stage.config.data.demos) if stage.config is not None else ""
+    d = stage.config.data if stage.config is not None else None
+    return describe_demos(d.demos, d.takeovers) if d is not None else ""
 
 
 def provenance(stage: Stage, registry: dict[str, Stage] | None = None) -> dict:
@@ -319,6 +328,7 @@ def scaled(stage: Stage, steps: float = 1.0, demos: float = 1.0) -> Stage:
                  for s in stage.segments)
     d = stage.config.data
     data = replace(d, demos=tuple(replace(r, episodes=up(r.episodes, demos)) for r in d.demos),
+                   takeovers=tuple(replace(r, seeds=up(r.seeds, demos)) for r in d.takeovers),
                    layouts=None if d.layouts is None else replace(d.layouts, count=up(d.layouts.count, demos)))
     cfg = replace(stage.config, data=data).with_(**{"schedule.steps": segs[-1].steps,
                                                     "schedule.stop_at": segs[-1].stop_at})

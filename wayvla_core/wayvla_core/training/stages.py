@@ -121,6 +121,21 @@ def export_from_git(rev: str, parent: str, dst: Path, log=print) -> Path:
     return dst
 
 
+def parent_export(stage: Stage, runs: Path, log=print) -> Path:
+    """The fp16 export of the parent a stage starts from (``init.from_export``), written where it is not there yet:
+    from git where the parent is a committed bundle (``init.committed``), else from the parent's run."""
+    init = stage.config.init
+    src, dst = run_dir(runs, init.parent), export_dir(runs, init.parent)
+    if init.committed:
+        return export_from_git(init.committed, init.parent, dst, log)
+    if not (dst / "config.json").is_file():
+        if not (src / "config.json").is_file():
+            raise ConfigError(f"stage {stage.name} starts from {init.parent}'s export: {src} is not trained yet")
+        export_fp16(src, dst, {"exported_by": f"wayvla-train {stage.name}"})
+        log(f"wayvla-train: {init.parent}'s fp16 export written to {dst}")
+    return dst
+
+
 def run_stage(stage: Stage, runs: Path, data_root: Path | None, command: str | None = None,
               registry: dict[str, Stage] | None = None, log=print) -> Path:
     """Train (or average) ``stage`` (already ``resolve``d) into ``RUNS/<stage>``; what is done is skipped."""
@@ -149,15 +164,8 @@ def run_stage(stage: Stage, runs: Path, data_root: Path | None, command: str | N
         log(f"wayvla-train: {stage.name}: the mean of {', '.join(stage.average)} written to {out}")
         return out
     init = stage.config.init
-    if init.committed and init.checkpoint is None and rank == 0:
-        export_from_git(init.committed, init.parent, export_dir(runs, init.parent), log)
     if init.from_export and init.checkpoint is None:  # the parent's fp16 export, written once
-        src, dst = run_dir(runs, init.parent), export_dir(runs, init.parent)
-        if not (dst / "config.json").is_file() and not (src / "config.json").is_file():
-            raise ConfigError(f"stage {stage.name} starts from {init.parent}'s export: {src} is not trained yet")
-        if rank == 0 and not (dst / "config.json").is_file():
-            export_fp16(src, dst, {"exported_by": f"wayvla-train {stage.name}"})
-            log(f"wayvla-train: {init.parent}'s fp16 export written to {dst}")
+        dst = parent_export(stage, runs, log) if rank == 0 else export_dir(runs, init.parent)
         for _ in range(600):  # the other ranks wait for rank 0's export (config.json is written last)
             try:
                 json.loads((dst / "config.json").read_text())
