@@ -185,6 +185,24 @@ def test_takeover_demo_records_the_expert_from_where_the_policy_left_the_arms(tm
     assert (path / "objects.json").stat().st_mtime_ns == stamp
 
 
+def test_a_pepper_swap_takeover_is_handed_over_mid_carry(tmp_path: Path) -> None:
+    """pepper_swap's expert carries on from the peppers held (scripted.RESUMES_HELD), so its takeovers are handed
+    over after the grasps too, where the policy's placements go wrong; pepper_banana's stop at the first grasp."""
+    from wayvla_core.data.episode import load_episode
+    from wayvla_core.policy_spec import load_policy
+    from wayvla_sim.rollout import EpisodeRunner, RolloutConfig
+
+    planner, executor, _ = load_policy("random:tiny")
+    cfg = RolloutConfig(image_size=48, planner="scripted", executor="interpolate")
+    runner = EpisodeRunner(planner, executor, cfg, sim_cameras=CAMERAS)
+    rec, res = demos.record_takeover_episode(runner, "random:tiny", "pepper_swap", 3, 150, tmp_path, camera_hz=5)
+    assert res["handed_over"] and res["steps"] == 150, res
+    ep = load_episode(demos.takeover_dir(tmp_path, "pepper_swap", 3, 150))
+    assert ep.gripper_closed[0].all() and rec is not None and rec.success  # both held at the hand-over, then placed
+    _, res = demos.record_takeover_episode(runner, "random:tiny", "pepper_banana", 3, 150, tmp_path, camera_hz=5)
+    assert res["handed_over"] and res["steps"] < 150  # handed over as a gripper closes
+
+
 def test_takeover_cli_refuses_bad_step_ranges_and_eval_seeds(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     assert demos.main(["--task", "pepper_banana", "--episodes", "1", "--out", str(tmp_path), "--takeover",
                        "random:tiny", "--takeover-steps", "5", "50"]) == 2
