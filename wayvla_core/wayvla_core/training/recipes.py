@@ -201,7 +201,8 @@ def _bundle() -> tuple[Stage, ...]:
         frozen(MULTITASK2, "1500", MULTITASK, "visfz_mt on pepper_swap's 512 demos, 256 of pepper_banana's, 128 of "
                "shelf_placement's", data=mt2_demos, seed=4, from_export=True, committed=MULTITASK_REV),
         # pepper_swap's releases land where the arm is when their plan is decoded, off the demos' states
-        # (docs/experiments/multitask.md): DAgger's labels there, handed over mid-carry
+        # (docs/experiments/multitask.md): DAgger's labels there, handed over mid-carry. Measured: tuning seeds
+        # 38 + 32 / 50 against visfz_mt2's 43 + 30, not bundled (docs/experiments/dagger.md)
         frozen("visfz_mt2_dg", "1500", MULTITASK2, "visfz_mt2 on its demos and pepper_swap takeovers of its own "
                "after 130-320 steps", data=replace(mt2_demos, takeovers=(
                    Takeovers("pepper_swap", 400, 6000, MULTITASK2, (130, 320)),)),
