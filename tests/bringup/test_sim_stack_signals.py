@@ -42,12 +42,19 @@ def test_sim_stack_returns_with_every_process_gone_and_the_bag_closed(tmp_path: 
                                 start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
         try:
             deadline = time.monotonic() + 90
-            exe_log = tmp_path / "executor.log"
-            while time.monotonic() < deadline and proc.poll() is None:  # running: a plan executed, states recorded
-                if exe_log.exists() and "plan 1" in exe_log.read_text(errors="replace"):
-                    break
+            exe_log, rec_log = tmp_path / "executor.log", tmp_path / "record.log"
+            sensors = ("recording /joint_states ", "recording /camera/external/image_raw ")
+
+            def running() -> bool:  # a plan executed, and the recorder subscribed to the sensors (on a loaded
+                # machine their discovery has taken seconds longer than the executor's topics)
+                rec = rec_log.read_text(errors="replace") if rec_log.exists() else ""
+                return exe_log.exists() and "plan 1" in exe_log.read_text(errors="replace") and \
+                    all(s in rec for s in sensors)
+
+            while time.monotonic() < deadline and proc.poll() is None and not running():
                 time.sleep(0.2)
             assert proc.poll() is None, proc.stdout.read()
+            assert running(), rec_log.read_text(errors="replace") if rec_log.exists() else "no record.log"
             time.sleep(1.5)
             kids = child_pids(proc.pid, recursive=True)
             assert len(kids) >= 4, kids  # sim bridge, recorder, planner, executor

@@ -499,8 +499,12 @@ class TrainConfig:
         return replace(self, data=replace(self.data, layouts=None, pool=self.pool_files()))
 
     def to_dict(self) -> dict:
-        """Plain JSON types (paths as strings), for a checkpoint's metadata."""
-        return _plain(dataclasses.asdict(self))
+        """Plain JSON types (paths as strings), for a checkpoint's metadata. A config without takeover rules is
+        written as before they existed, as the committed bundles' metadata records it."""
+        d = _plain(dataclasses.asdict(self))
+        if not self.data.takeovers:
+            del d["data"]["takeovers"]
+        return d
 
     def with_(self, **paths: Any) -> TrainConfig:
         """A copy with dotted fields replaced: ``cfg.with_(**{"schedule.steps": 10, "seed": 1})`` (each section
