@@ -208,11 +208,13 @@ def test_the_executor_restarted_the_sim_holds_its_last_command_and_nothing_jumps
     s = stack
     s.settle()
     s.moving_mid_segment()
+    t_kill = time.monotonic()
     s.procs["executor"].kill()
-    s.rec.spin(0.3)  # commands in flight arrive
+    s.rec.spin(1.8)  # the commands in flight arrive, the robot settles
+    # every command so far is the old executor's (by count, not by receive time: a loaded test node drains its
+    # queue late, and an old command received after a fixed wait once passed for the new executor's first)
+    n_old = len(s.rec.commands)
     last = s.rec.commands[-1][1]
-    t_kill = s.rec.commands[-1][0]
-    s.rec.spin(1.5)
     # the sim holds the last command: the robot settles there and stays
     js = np.array([q for t, q in s.rec.joint_states if t >= t_kill + 0.7])
     assert len(js) > 20, len(js)
@@ -222,7 +224,7 @@ def test_the_executor_restarted_the_sim_holds_its_last_command_and_nothing_jumps
     t_restart = s.now()
     s.wait_first(t_restart, lambda m: m.phase == "moving", timeout=60)
     s.rec.spin(1.0)
-    new = [(t, q) for t, q in s.rec.commands if t > t_kill + 0.2]
+    new = s.rec.commands[n_old:]
     assert new, s.logs()
     # the new executor's first command is where the robot is (its last command), not a step away from it
     assert np.abs(new[0][1][:14] - last[:14]).max() < 0.05, np.abs(new[0][1][:14] - last[:14]).max()
