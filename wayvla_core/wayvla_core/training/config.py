@@ -221,7 +221,7 @@ def describe_demos(demos: tuple[Demos, ...], takeovers: tuple[Takeovers, ...] = 
                 f"(seeds {d.seed_start}..{d.seeds[-1]})")
     else:
         text = ", ".join(d.describe() for d in demos)
-    return ", ".join([text] * bool(text) + [t.describe() for t in takeovers])
+    return ", ".join(([text] if text else []) + [t.describe() for t in takeovers])
 
 
 # --- the other sections --------------------------------------------------------------------------------------
