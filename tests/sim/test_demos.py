@@ -212,3 +212,20 @@ def test_takeover_cli_refuses_bad_step_ranges_and_eval_seeds(tmp_path: Path, cap
                        "random:tiny", "--seed-start", str(first_eval)]) == 2
     assert "evaluation seeds" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
+
+
+def test_place_detours_are_drawn_per_seed_and_recorded(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """``--place-detours``: each episode's drawn offsets are in its episode.json (None for an arm that carried
+    straight), and a bad argument is refused by the parser with what it expects."""
+    from wayvla_sim.scripted import Detours
+
+    out = tmp_path / "d"
+    assert demos.main(["--task", "pepper_swap", "--episodes", "1", "--seed-start", "7001", "--out", str(out),
+                 "--image-size", "32", "--camera-rate", "2", "--place-detours", "0.5:0.02:0.06"]) == 0
+    info = json.loads((out / "pepper_swap_7001" / "episode.json").read_text())
+    assert info["success"]
+    want = [None if o is None else pytest.approx(o.tolist(), abs=1e-4) for o in Detours(0.5, 0.02, 0.06).draw(7001)]
+    assert info["detours"] == want
+    with pytest.raises(SystemExit):
+        demos.main(["--task", "pepper_swap", "--episodes", "1", "--out", str(out), "--place-detours", "0.5:0.2"])
+    assert "expected PROB:LO:HI" in capsys.readouterr().err

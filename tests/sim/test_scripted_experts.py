@@ -132,3 +132,49 @@ def test_a_swap_taken_over_mid_carry_is_finished_from_what_the_arms_hold(sim) ->
     with pytest.raises(PlanError, match="no recovery"):
         ScriptedExpert(sim, "pepper_swap")
     assert run_from_here(sim, "pepper_swap") == (False, 0)
+
+
+def test_detours_parse_draw_per_seed_and_refuse_bad_ranges() -> None:
+    """``--place-detours PROB:LO:HI``: offsets drawn per seed (the same seed, the same demo), LO..HI m long,
+    for about PROB of the arms; a bad range is an error that says what is expected."""
+    from wayvla_sim.scripted import Detours
+
+    d = Detours.parse("0.5:0.02:0.06")
+    assert str(d) == "0.5:0.02:0.06"
+    draws = [d.draw(s) for s in range(200)]
+    assert all(np.array_equal(a, b) for a, b in zip(d.draw(7), draws[7], strict=True) if a is not None)
+    offsets = [o for pair in draws for o in pair if o is not None]
+    assert 150 < len(offsets) < 250  # of 400 arms
+    r = np.linalg.norm(offsets, axis=1)
+    assert r.min() >= 0.02 and r.max() <= 0.06
+    assert abs(np.mean(offsets, axis=0)).max() < 0.006  # no direction preferred
+    for bad in ("0.5:0.06:0.02", "0:0.02:0.06", "1.5:0.02:0.06", "0.5:0.02:0.3"):
+        with pytest.raises(ValueError, match="0 < PROB <= 1"):
+            Detours.parse(bad)
+    with pytest.raises(ValueError, match="expected PROB:LO:HI"):
+        Detours.parse("0.5:0.02")
+
+
+@pytest.mark.parametrize("task", ["pepper_swap", "pepper_banana"])
+def test_a_detoured_demo_stops_off_its_place_then_places_there(sim, task) -> None:
+    """A perturbed demo's carry stops at its drawn offset over the place (at carry height), then corrects:
+    the episode still succeeds, so the correction is what the demo shows."""
+    from wayvla_sim.scripted import CARRY_Z, Detours
+
+    seed = TASKS[task]().eval_seeds[0]
+    offsets = Detours(1.0, 0.04, 0.05).draw(seed)
+    sim.reset(task, seed)
+    lay = sim.task.layout
+    places = (lay["right_plate"], lay["left_plate"]) if task == "pepper_swap" else (lay["left_box"], lay["right_box"])
+    stops = [np.asarray(p)[:2] + o for p, o in zip(places, offsets, strict=True)]
+    closest = [np.inf, np.inf]
+
+    def on_step(i, cmd):
+        for j, side in enumerate(robot.ARM_SIDES):
+            tcp = sim.tcp_pose(side)[0]
+            if abs(tcp[2] - CARRY_Z) < 0.02:
+                closest[j] = min(closest[j], float(np.linalg.norm(tcp[:2] - stops[j])))
+
+    ok, steps = run_episode(sim, task, seed, on_step=on_step, detours=offsets)
+    assert ok, f"{task} seed {seed} with detours {offsets} failed after {steps} steps"
+    assert max(closest) < 0.01, closest  # each arm passed over its off-centre stop

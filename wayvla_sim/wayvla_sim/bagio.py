@@ -71,6 +71,7 @@ class EpisodeInfo:
     control_hz: float
     steps: int
     takeover: dict | None = None  # a takeover demo: the policy that ran first and for how many control steps
+    detours: list | None = None  # a perturbed demo: each arm's place offset [dx, dy] m, or None (scripted.Detours)
 
 
 def _ns(t: float) -> int:
@@ -139,7 +140,8 @@ class EpisodeBagWriter:
 def write_episode_json(directory: Path | str, info: EpisodeInfo) -> Path:
     path = Path(directory) / "episode.json"
     d = asdict(info)
-    if d["takeover"] is None:  # a scripted demo from the reset: the original format
-        del d["takeover"]
+    for key in ("takeover", "detours"):  # absent from a plain scripted demo: the original format
+        if d[key] is None:
+            del d[key]
     path.write_text(json.dumps(d, indent=2) + "\n")
     return path

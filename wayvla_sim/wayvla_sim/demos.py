@@ -22,6 +22,7 @@ import shutil
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
@@ -29,6 +30,9 @@ from tqdm import tqdm
 from wayvla_core.data.episode import OBJECTS_FILE
 from wayvla_sim.bagio import CAMERAS, EpisodeBagWriter, EpisodeInfo, episode_dir, write_episode_json
 from wayvla_sim.realtime import CONTROL_HZ, Schedule
+
+if TYPE_CHECKING:
+    from wayvla_sim.scripted import Detours
 
 
 class RecordingSim:
@@ -130,17 +134,21 @@ def annotate_objects(sim: object, out: Path) -> int:
 
 
 def record_episode(sim: object, task: str, seed: int, out: Path, joint_hz: float = 100.0,
-                   camera_hz: float = 10.0, jpeg_quality: int = 90) -> EpisodeInfo:
-    """Run the scripted expert on (task, seed) and write `<out>/<task>_<seed:04d>/`; returns its metadata."""
-    from wayvla_sim.scripted import run_episode
+                   camera_hz: float = 10.0, jpeg_quality: int = 90, detours: Detours | None = None) -> EpisodeInfo:
+    """Run the scripted expert on (task, seed) and write `<out>/<task>_<seed:04d>/`; returns its metadata.
+    ``detours``: perturb the places as drawn for this seed (recorded in ``episode.json``)."""
+    from wayvla_sim.scripted import NO_DETOURS, run_episode
+
+    offsets = NO_DETOURS if detours is None else detours.draw(seed)
 
     path = episode_dir(out, task, seed)
     cameras = tuple(c for c in CAMERAS if c in tuple(getattr(sim, "cameras", CAMERAS)))
     with EpisodeBagWriter(path, sim.joint_names, jpeg_quality) as bag:
         rec = RecordingSim(sim, bag, joint_hz, camera_hz, cameras)
-        success, steps = run_episode(rec, task, seed, on_step=rec.record_command)
+        success, steps = run_episode(rec, task, seed, on_step=rec.record_command, detours=offsets)
+    drawn = None if detours is None else [None if o is None else [round(float(v), 4) for v in o] for o in offsets]
     info = EpisodeInfo(task=task, seed=seed, success=bool(success), instruction=rec.instruction,
-                       control_hz=CONTROL_HZ, steps=int(steps))
+                       control_hz=CONTROL_HZ, steps=int(steps), detours=drawn)
     write_episode_json(path, info)
     write_objects_json(path, rec.objects)
     return info
@@ -234,6 +242,15 @@ def record_takeovers(a: argparse.Namespace, seeds: list[int], fail: Callable[[st
     return 0
 
 
+def _detours(text: str) -> Detours:
+    from wayvla_sim.scripted import Detours  # imports ruckig and the kinematics: only when asked
+
+    try:
+        return Detours.parse(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="wayvla-sim-demos", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -252,6 +269,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help="DAgger: run this policy for --takeover-steps, then record the scripted expert from there")
     ap.add_argument("--takeover-steps", type=int, nargs=2, metavar=("LO", "HI"), default=(15, 60),
                     help="policy steps before the handover, drawn per seed in [LO, HI] (earlier at a grasp)")
+    ap.add_argument("--place-detours", metavar="PROB:LO:HI", type=_detours, default=None,
+                    help="perturbed demos: with probability PROB an arm's carry ends LO..HI m off its place, then "
+                         "corrects to it (what to do off-centre, which plain demos never show), e.g. 0.5:0.02:0.06")
     ap.add_argument("--overwrite", action="store_true", help="replace episode directories that exist")
     ap.add_argument("--skip-existing", action="store_true",
                     help="keep complete episodes that exist and record only the others")
@@ -309,7 +329,8 @@ def main(argv: list[str] | None = None) -> int:
     n_ok = 0
     bar = tqdm(seeds, desc=f"{a.task} demos", unit="episode")
     for i, seed in enumerate(bar):
-        info = record_episode(sim, a.task, seed, a.out, a.joint_rate, a.camera_rate, a.jpeg_quality)
+        info = record_episode(sim, a.task, seed, a.out, a.joint_rate, a.camera_rate, a.jpeg_quality,
+                              a.place_detours)
         n_ok += info.success
         bar.set_postfix(success=f"{n_ok}/{i + 1}", steps=info.steps)
     print(f"{a.task}: {n_ok}/{len(seeds)} episodes succeeded; bags in {a.out}")

@@ -72,14 +72,16 @@ def natural_yaw(side: str, pos) -> float:
 
 def pick_place(side: str, obj_pos, obj_yaw: float, sym: float, grasp_z: float, place_pos, place_yaw: float | None,
                place_sym: float, release_z: float, carry_z: float = CARRY_Z, park=None,
-               grasp_ref_yaw: float | None = None, tcp_z: float | None = None) -> list[ArmKey]:
+               grasp_ref_yaw: float | None = None, tcp_z: float | None = None,
+               detour: np.ndarray | None = None) -> list[ArmKey]:
     """Keyframes of one pick-and-place. ``sym``: the object's grasp symmetry period about z (pi for a bar, pi/2 for
     a cube, small for a cylinder); grasp closes across the object's local x axis rotated by pi/2.
     ``place_yaw`` None = any orientation (use the natural one). ``park``: (pos) to hold at before placing.
     ``grasp_ref_yaw``: preferred closing direction (default: the arm's natural one). ``tcp_z``: the TCP's height
     now; a pick that starts below the pre-grasp height (a takeover mid-descent) corrects its xy at that height, no
     lower than ``MIN_CLEARANCE`` above the grasp, instead of rising back first (what a policy would learn from the
-    recovery: to hover)."""
+    recovery: to hover). ``detour``: an xy offset from the place; the carry stops over that point first, then
+    corrects to the place (a demo of what to do when a carry ends off-centre, which unperturbed demos never show)."""
     obj_pos = np.asarray(obj_pos, float)
     ref = natural_yaw(side, obj_pos) if grasp_ref_yaw is None else grasp_ref_yaw
     g_yaw = _wrap_near(obj_yaw + np.pi / 2, ref, sym)
@@ -96,11 +98,55 @@ def pick_place(side: str, obj_pos, obj_yaw: float, sym: float, grasp_z: float, p
             ArmKey(lift, g_yaw, CLOSED)]
     if park is not None:
         keys.append(ArmKey(np.asarray(park, float), natural_yaw(side, park), CLOSED))
+    if detour is not None:
+        off = np.array([place_pos[0] + detour[0], place_pos[1] + detour[1], carry_z])
+        keys.append(ArmKey(off, p_yaw, CLOSED, hold=DETOUR_HOLD))
     keys += [ArmKey(np.array([place_pos[0], place_pos[1], carry_z]), p_yaw, CLOSED),
              ArmKey(np.array([place_pos[0], place_pos[1], release_z]), p_yaw, CLOSED, hold=4),
              ArmKey(np.array([place_pos[0], place_pos[1], release_z]), p_yaw, OPEN, hold=10),
              ArmKey(np.array([place_pos[0], place_pos[1], carry_z]), p_yaw, OPEN)]
     return keys
+
+
+DETOUR_HOLD = 3  # control steps a detour's off-centre stop is held (a replan happens there, as in closed loop)
+
+
+@dataclass(frozen=True)
+class Detours:
+    """Perturbed demos of the place (DART-style): each arm's carry ends, with probability ``prob``, at an xy offset
+    of ``lo``..``hi`` m in a random direction from its place, then corrects to it. Drawn per seed."""
+
+    prob: float
+    lo: float
+    hi: float
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.prob <= 1.0 and 0.0 < self.lo <= self.hi <= 0.15):
+            raise ValueError(f"detours {self}: need 0 < PROB <= 1 and 0 < LO <= HI <= 0.15 m")
+
+    @classmethod
+    def parse(cls, text: str) -> Detours:
+        """``PROB:LO:HI`` (the --place-detours argument), e.g. ``0.5:0.02:0.06``."""
+        try:
+            prob, lo, hi = (float(x) for x in text.split(":"))
+        except ValueError:
+            raise ValueError(f"--place-detours {text!r}: expected PROB:LO:HI, e.g. 0.5:0.02:0.06") from None
+        return cls(prob, lo, hi)
+
+    def __str__(self) -> str:
+        return f"{self.prob:g}:{self.lo:g}:{self.hi:g}"
+
+    def draw(self, seed: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The (left, right) xy offsets of episode ``seed``; None where that arm carries straight to its place."""
+        rng = np.random.default_rng([seed, 0xDE70])
+        out = []
+        for _ in robot.ARM_SIDES:
+            hit, r, a = rng.random() < self.prob, rng.uniform(self.lo, self.hi), rng.uniform(0, 2 * np.pi)
+            out.append(np.array([r * np.cos(a), r * np.sin(a)]) if hit else None)
+        return out[0], out[1]
+
+
+NO_DETOURS: tuple[None, None] = (None, None)
 
 
 class PlanError(RuntimeError):
@@ -162,12 +208,12 @@ def home_keys(side: str) -> list[ArmKey]:
 class ScriptedExpert:
     """Plans from the sim's current state; ``next_command(t_step)`` / iteration yields 30 Hz (16,) commands."""
 
-    def __init__(self, sim, task_name: str) -> None:
+    def __init__(self, sim, task_name: str, detours: tuple = NO_DETOURS) -> None:
         if task_name not in PLANNERS:
             raise ValueError(f"no scripted expert for task {task_name!r}; known: {', '.join(PLANNERS)}")
         self.sim = sim
         q0 = sim.command()
-        self.keys: list[Key] = PLANNERS[task_name](sim, q0[:14], q0[14:])
+        self.keys: list[Key] = PLANNERS[task_name](sim, q0[:14], q0[14:], detours)
         self._q0 = q0
         self._it = self._commands()
         self._t = 0
@@ -219,14 +265,14 @@ def tcp_height(sim, side: str) -> float:
     return float(sim.tcp_pose(side)[0][2])
 
 
-def _plan_pepper_banana(sim, q0, g0) -> list[Key]:
+def _plan_pepper_banana(sim, q0, g0, detours=NO_DETOURS) -> list[Key]:
     t, d = sim.task, sim.data
     pep, ban = t.body_pos(d, "pepper"), t.body_pos(d, "banana")
     lb, rb = t.layout["left_box"], t.layout["right_box"]
     left = pick_place("left", pep, 0.0, grasp_period(t, "pepper"), 0.038, lb, None, np.pi,
-                      release_z=0.008 + 0.035 + 0.03, tcp_z=tcp_height(sim, "left"))
+                      release_z=0.008 + 0.035 + 0.03, tcp_z=tcp_height(sim, "left"), detour=detours[0])
     right = pick_place("right", ban, t.body_yaw(d, "banana"), grasp_period(t, "banana"), 0.035, rb, 0.0, np.pi,
-                       release_z=0.008 + 0.017 + 0.03, tcp_z=tcp_height(sim, "right"))
+                       release_z=0.008 + 0.017 + 0.03, tcp_z=tcp_height(sim, "right"), detour=detours[1])
     L = solve_arm("left", left + home_keys("left"), q0)
     R = solve_arm("right", right + home_keys("right"), q0)
     return merge(q0, g0, L, R) + [Key(np.concatenate([L[-1][0], R[-1][0]]), np.full(2, OPEN), hold=10)]
@@ -243,7 +289,7 @@ def holding(sim, side: str, obj: str, g0: np.ndarray) -> bool:
     return bool(closed and np.linalg.norm(sim.task.body_pos(sim.data, obj) - sim.tcp_pose(side)[0]) < HOLD_RADIUS)
 
 
-def _plan_pepper_swap(sim, q0, g0) -> list[Key]:
+def _plan_pepper_swap(sim, q0, g0, detours=NO_DETOURS) -> list[Key]:
     t, d = sim.task, sim.data
     lay = t.layout
     left_obj = "red_pepper" if lay["red_start"] == "left_plate" else "green_pepper"
@@ -252,9 +298,9 @@ def _plan_pepper_swap(sim, q0, g0) -> list[Key]:
     lp, rp = lay["left_plate"], lay["right_plate"]
     rz = 0.008 + 0.035 + 0.025
     lk = pick_place("left", pl, 0.0, grasp_period(t, left_obj), 0.046, rp, None, np.pi, rz,
-                    tcp_z=tcp_height(sim, "left"))
+                    tcp_z=tcp_height(sim, "left"), detour=detours[0])
     rk = pick_place("right", pr, 0.0, grasp_period(t, right_obj), 0.046, lp, None, np.pi, rz,
-                    tcp_z=tcp_height(sim, "right"))
+                    tcp_z=tcp_height(sim, "right"), detour=detours[1])
     park_l, park_r = np.array([-0.17, 0.36, CARRY_Z]), np.array([-0.17, -0.36, CARRY_Z])
     if np.any(g0 < OPEN / 2):  # a takeover after a grasp: carry on from what each arm holds
         return _swap_from_held(sim, q0, g0, (left_obj, right_obj), (rp, lp), (lk[4:], rk[4:]), (park_l, park_r))
@@ -304,7 +350,7 @@ def _swap_from_held(sim, q0, g0, objs, targets, place_keys, parks) -> list[Key]:
     return keys + [Key(keys[-1].q, np.full(2, OPEN), hold=10)]
 
 
-def _plan_shelf(sim, q0, g0) -> list[Key]:
+def _plan_shelf(sim, q0, g0, detours=NO_DETOURS) -> list[Key]:
     t, d = sim.task, sim.data
     lay = t.layout
     a, b = lay["active"]
@@ -313,11 +359,12 @@ def _plan_shelf(sim, q0, g0) -> list[Key]:
     plans = {}
     release = t.shelf_height + 0.022 + 0.032 + 0.013  # block bottom ~3 cm above the board
     carry = 0.21
-    for side, c in (("left", lc), ("right", rc)):
+    for i, (side, c) in enumerate((("left", lc), ("right", rc))):
         p = t.body_pos(d, f"{c}_block")
         # close along y (sideways) so the open pads do not reach towards the shelf in front of the blocks
         plans[side] = pick_place(side, p, t.body_yaw(d, f"{c}_block"), grasp_period(t, f"{c}_block"), 0.035,
-                                 lay["cells"][c], None, np.pi / 2, release, carry_z=carry, grasp_ref_yaw=np.pi / 2)
+                                 lay["cells"][c], None, np.pi / 2, release, carry_z=carry, grasp_ref_yaw=np.pi / 2,
+                                 detour=detours[i])
     pl, pr = t.body_pos(d, f"{lc}_block"), t.body_pos(d, f"{rc}_block")
     if pl[1] > pr[1] - 0.02:  # no crossing: both arms work at once
         L = solve_arm("left", plans["left"] + home_keys("left"), q0)
@@ -335,22 +382,23 @@ PLANNERS: dict[str, Callable] = {"pepper_banana": _plan_pepper_banana, "pepper_s
                                  "shelf_placement": _plan_shelf}
 
 
-def run_episode(sim, task: str, seed: int, on_step: Callable[[int, np.ndarray], None] | None = None
-                ) -> tuple[bool, int]:
+def run_episode(sim, task: str, seed: int, on_step: Callable[[int, np.ndarray], None] | None = None,
+                detours: tuple = NO_DETOURS) -> tuple[bool, int]:
     """Reset ``sim`` to (task, seed), run the scripted expert at 30 Hz until it is done or the task's step budget
     is spent. ``on_step(step_index, command)`` is called each control step before the command is applied
-    (so a recorder sees the state the command was computed from). Returns (success, control steps)."""
+    (so a recorder sees the state the command was computed from). ``detours``: per-arm place offsets
+    (``Detours.draw``). Returns (success, control steps)."""
     sim.reset(task, seed)
-    return run_from_here(sim, task, on_step)
+    return run_from_here(sim, task, on_step, detours=detours)
 
 
 def run_from_here(sim, task: str, on_step: Callable[[int, np.ndarray], None] | None = None,
-                  budget: int | None = None) -> tuple[bool, int]:
+                  budget: int | None = None, detours: tuple = NO_DETOURS) -> tuple[bool, int]:
     """The scripted expert from the sim's current state (objects where they are now, arms at their last command),
     for at most ``budget`` control steps (default: the task's step budget); as ``run_episode`` otherwise. A plan
     that cannot be made from here (an unreachable pose) is a failed episode of 0 steps."""
     try:
-        expert = ScriptedExpert(sim, task)
+        expert = ScriptedExpert(sim, task, detours)
     except PlanError:
         return False, 0
     budget = sim.task.step_budget if budget is None else budget
