@@ -9,15 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.support.ros_helpers import node_names, ros_test_node
+from tests.support.ros_helpers import NodeProcess, node_names, ros_test_node
 from tests.support.stack import Recorder, call_set_bool, fake_sim, node, stop_all
 from wayvla_msgs.msg import PlanRequest, WaypointPlan
 from wayvla_ros.qos import RELIABLE
 
 
-def _ask(rec: Recorder, pub, rid: int) -> WaypointPlan:
+def _ask(rec: Recorder, pub, rid: int, proc: NodeProcess) -> WaypointPlan:
     """The first non-empty plan: the node may still be loading its model, and a planner without an
-    observation yet answers with an empty plan."""
+    observation yet answers with an empty plan. If none comes, the message holds the node's thread stacks."""
     for attempt in range(30):
         request_id = rid + attempt
         pub.publish(PlanRequest(request_id=request_id))
@@ -25,7 +25,10 @@ def _ask(rec: Recorder, pub, rid: int) -> WaypointPlan:
             plan = next(m for _, m in rec.plans if m.request_id == request_id)
             if plan.waypoints:
                 return plan
-    raise AssertionError(f"no non-empty plan for requests {rid}..{rid + 29}")
+    answered = sorted({m.request_id for _, m in rec.plans if rid <= m.request_id < rid + 30})
+    raise AssertionError(f"no non-empty plan for requests {rid}..{rid + 29} (answered: {answered}); "
+                         f"joint states seen here: {len(rec.joint_states)}; the node's threads:\n"
+                         f"{proc.dump_stacks()[-6000:]}")
 
 
 @pytest.mark.integration
@@ -48,14 +51,14 @@ def test_colocated_plans_equal_separate_process_plans(tmp_path: Path) -> None:
             procs.append(planner)
             assert rec.wait_for(lambda: len(rec.joint_states) > 10, timeout=30)
             rec.spin(0.5)  # the planner has images and joint states
-            separate = _ask(rec, pub, 1000)
+            separate = _ask(rec, pub, 1000, planner)
             planner.stop()
             colo = node("wayvla_bringup", "colocated", params, env, tmp_path / "colocated.log")
             procs.append(colo)
             assert rec.wait_for(lambda: {"planner", "executor"} <= node_names(n), timeout=60), colo.output()
             call_set_bool(rec, "/executor/enable", False)  # no requests of its own while we compare
             rec.spin(0.5)
-            together = _ask(rec, pub, 2000)
+            together = _ask(rec, pub, 2000, colo)
             # the co-located executor runs plans too, reusing the planner's prefix for their first segment
             call_set_bool(rec, "/executor/enable", True)
             t_on = rec.states[-1][0] if rec.states else 0.0

@@ -102,3 +102,17 @@ def test_node_exits_cleanly_on_sigterm(tmp_path: Path, package: str, executable:
         rc, seconds = proc.stop(signal.SIGTERM)
     assert rc == 0, proc.output()
     assert seconds < 2.0, f"shutdown took {seconds:.2f} s"
+
+
+@pytest.mark.integration
+def test_sigusr1_prints_every_thread_and_the_node_goes_on(tmp_path: Path) -> None:
+    """A node that seems stuck is asked where it is (`kill -USR1 PID`): its threads' stacks go to its log, and
+    it keeps serving."""
+    with _started(tmp_path, "wayvla_planner_node", "planner", "planner") as (node, proc):
+        assert _delivers_a_message(node, "planner"), proc.output()
+        stacks = proc.dump_stacks()
+        assert "most recent call first" in stacks and stacks.lower().count("thread 0x") >= 2, stacks[-2000:]
+        assert "spin" in stacks  # the main thread is in the executor's spin
+        assert _delivers_a_message(node, "planner"), proc.output()
+        rc, _ = proc.stop()
+    assert rc == 0, proc.output()

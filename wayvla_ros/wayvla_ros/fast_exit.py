@@ -5,11 +5,14 @@ clean SIGINT stop look hung. Once `run_node` has destroyed the nodes and shut rc
 left to release, so the process exits at once with the node's code. An RCLError raised because the
 signal handler shut the context down while the executor was building a wait set is a clean stop too.
 `load_interruptibly` keeps a node that is stopped while its model loads from finishing the load first.
+A node that seems stuck prints every thread's stack to its stderr on SIGUSR1 (`kill -USR1 PID`), and goes on.
 """
 
 from __future__ import annotations
 
+import faulthandler
 import os
+import signal
 import sys
 import threading
 from collections.abc import Callable
@@ -26,6 +29,7 @@ T = TypeVar("T")
 
 
 def exit_after(run: Callable[[], int]) -> None:
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # where a stuck node is: kill -USR1 PID
     try:
         rc = run()
     except rclpy._rclpy_pybind11.RCLError:

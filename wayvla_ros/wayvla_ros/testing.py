@@ -77,6 +77,16 @@ class NodeProcess:
         self._log.close()
         return rc, time.monotonic() - t0
 
+    def dump_stacks(self, wait: float = 1.0) -> str:
+        """Every thread's stack of the running node (its SIGUSR1 handler, `fast_exit.exit_after`), read from the
+        end of its log: for the message of a test that finds a node stuck."""
+        if self.proc.poll() is not None:
+            return f"(exited with {self.proc.returncode})"
+        n = len(self.output())
+        self.proc.send_signal(signal.SIGUSR1)
+        time.sleep(wait)
+        return self.output()[n:]
+
     def kill(self) -> None:
         if self.proc.poll() is None:
             os.killpg(self.proc.pid, signal.SIGKILL)
