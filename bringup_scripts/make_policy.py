@@ -20,12 +20,13 @@ import shutil
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from tqdm import tqdm
 
 from wayvla_core.training import recipes
-from wayvla_core.training.config import ConfigError, Demos, Takeovers, add_flags, given_fields
+from wayvla_core.training.config import ConfigError, Takeovers, add_flags, given_fields
 from wayvla_core.training.model import model_config
 from wayvla_core.training.stages import export_fp16, is_done, parent_export, progress, resolve, run_dir
 
@@ -119,7 +120,7 @@ def recording_jobs(stage: recipes.Stage, store: Path, runs: Path, parallel: int)
             say(f"recording {len(seeds)} of the {rule.describe()} for {stage.name}")
         for part in (seeds[i:i + share] for i in range(0, len(seeds), share)):
             # the seed range from the part's first to its last missing seed; the recorder skips those present
-            chunk = Demos(rule.task, part[-1] - part[0] + 1, part[0])
+            chunk = replace(rule, episodes=part[-1] - part[0] + 1, seed_start=part[0])
             jobs.append((len(part), f"recording {rule.task} {part[0]}..{part[-1]}",
                          chunk.command(store, d.image_size), runs / f"record_{rule.task}_{part[0]}.log"))
     return [job for _, *job in sorted(jobs, key=lambda j: -j[0])]  # the largest first: they end together

@@ -41,44 +41,68 @@ def _prob(v: float) -> bool:
 @dataclass(frozen=True)
 class Demos:
     """``episodes`` scripted demonstrations of ``task`` on consecutive seeds from ``seed_start``, as
-    ``wayvla-sim-demos`` names them (``<task>_<seed:04d>``)."""
+    ``wayvla-sim-demos`` names them (``<task>_<seed:04d>``). With ``detours`` (PROB, LO, HI) their places are
+    perturbed (``wayvla-sim-demos --place-detours``), recorded in a directory of the store of their own."""
 
     task: str
     episodes: int
     seed_start: int = DEMO_SEED_START
+    detours: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
         _check(bool(self.task) and self.episodes >= 1 and self.seed_start >= 0,
                f"Demos({self.task!r}, {self.episodes}, {self.seed_start}): a task, >= 1 episodes, a seed >= 0")
+        if self.detours is not None:
+            prob, lo, hi = self.detours
+            _check(0 < prob <= 1 and 0 < lo <= hi <= 0.15,
+                   f"Demos({self.task!r}) detours {self.detours}: need 0 < PROB <= 1 and 0 < LO <= HI <= 0.15 m")
+
+    @property
+    def subdir(self) -> str:
+        """Where in the store the demos lie: the store itself, or a directory named by their detours."""
+        return "" if self.detours is None else "detours_{:g}_{:g}_{:g}".format(*self.detours)
 
     @property
     def seeds(self) -> range:
         return range(self.seed_start, self.seed_start + self.episodes)
 
     def names(self) -> list[str]:
-        return [f"{self.task}_{s:04d}" for s in self.seeds]
+        prefix = f"{self.subdir}/" if self.subdir else ""
+        return [f"{prefix}{self.task}_{s:04d}" for s in self.seeds]
+
+    def _detours_arg(self) -> str:
+        return "{:g}:{:g}:{:g}".format(*self.detours)
 
     def __str__(self) -> str:  # the --demos argument
-        return f"{self.task}:{self.episodes}:{self.seed_start}"
+        text = f"{self.task}:{self.episodes}:{self.seed_start}"
+        return text if self.detours is None else f"{text}:{self._detours_arg()}"
 
     @classmethod
     def parse(cls, text: str) -> Demos:
-        """``TASK:N[:SEED_START]`` (the --demos argument)."""
+        """``TASK:N[:SEED_START[:PROB:LO:HI]]`` (the --demos argument; the last three: place detours)."""
         parts = text.split(":")
         try:
-            if len(parts) not in (2, 3):
+            if len(parts) not in (2, 3, 6):
                 raise ValueError
-            return cls(parts[0], int(parts[1]), int(parts[2]) if len(parts) == 3 else DEMO_SEED_START)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r}: TASK:N[:SEED_START], e.g. pepper_banana:512:100") from None
+            detours = tuple(float(x) for x in parts[3:]) or None
+            return cls(parts[0], int(parts[1]), int(parts[2]) if len(parts) >= 3 else DEMO_SEED_START, detours)
+        except (ValueError, ConfigError):
+            raise argparse.ArgumentTypeError(f"{text!r}: TASK:N[:SEED_START[:PROB:LO:HI]], e.g. pepper_banana:512:100 "
+                                             "or pepper_swap:384:7000:0.5:0.02:0.06") from None
 
     def describe(self) -> str:
-        return f"{self.episodes} {self.task} demos (seeds {self.seed_start}..{self.seeds[-1]})"
+        text = f"{self.episodes} {self.task} demos (seeds {self.seed_start}..{self.seeds[-1]})"
+        if self.detours is None:
+            return text
+        prob, lo, hi = self.detours
+        return f"{text} with {prob:g} of their places detoured by {lo * 100:g}-{hi * 100:g} cm"
 
     def command(self, out: Path, image_size: int) -> list[str]:
-        """The command that records (only the missing of) these demos into ``out``."""
-        return ["wayvla-sim-demos", "--task", self.task, "--episodes", str(self.episodes), "--seed-start",
-                str(self.seed_start), "--out", str(out), "--image-size", str(image_size), "--skip-existing"]
+        """The command that records (only the missing of) these demos into the store ``out``."""
+        cmd = ["wayvla-sim-demos", "--task", self.task, "--episodes", str(self.episodes), "--seed-start",
+               str(self.seed_start), "--out", str(Path(out) / self.subdir), "--image-size", str(image_size),
+               "--skip-existing"]
+        return cmd if self.detours is None else [*cmd, "--place-detours", self._detours_arg()]
 
 
 @dataclass(frozen=True)
@@ -215,7 +239,7 @@ class DataSpec:
 def describe_demos(demos: tuple[Demos, ...], takeovers: tuple[Takeovers, ...] = ()) -> str:
     """E.g. "512 demos per task of pepper_banana, pepper_swap (seeds 100..611)" where every rule has the same count
     and seeds, else each rule's own description; then the takeover rules'."""
-    if len(demos) > 1 and len({(d.episodes, d.seed_start) for d in demos}) == 1:
+    if len(demos) > 1 and len({(d.episodes, d.seed_start, d.detours) for d in demos}) == 1 and not demos[0].detours:
         d = demos[0]
         text = (f"{d.episodes} demos per task of {', '.join(x.task for x in demos)} "
                 f"(seeds {d.seed_start}..{d.seeds[-1]})")
@@ -499,11 +523,14 @@ class TrainConfig:
         return replace(self, data=replace(self.data, layouts=None, pool=self.pool_files()))
 
     def to_dict(self) -> dict:
-        """Plain JSON types (paths as strings), for a checkpoint's metadata. A config without takeover rules is
-        written as before they existed, as the committed bundles' metadata records it."""
+        """Plain JSON types (paths as strings), for a checkpoint's metadata. A config without takeover rules or
+        detours is written as before they existed, as the committed bundles' metadata records it."""
         d = _plain(dataclasses.asdict(self))
         if not self.data.takeovers:
             del d["data"]["takeovers"]
+        for rule in d["data"]["demos"]:
+            if rule["detours"] is None:
+                del rule["detours"]
         return d
 
     def with_(self, **paths: Any) -> TrainConfig:
@@ -548,7 +575,7 @@ FLAGS: tuple[Flag, ...] = (
     Flag("--profile", "model.profile", str, "robot profile"),
     Flag("--data", "data.root", Path, "directory of demonstration episode bags (with STAGE: where its demos are)"),
     Flag("--demos", "data.demos", list[Demos.parse], "the episodes of --data to train on, by rule (default: all)",
-         metavar="TASK:N[:SEED]"),
+         metavar="TASK:N[:SEED[:PROB:LO:HI]]"),
     Flag("--takeovers", "data.takeovers", list[Takeovers.parse],
          "takeover episodes of --data to train on too, by rule (make policy records them)",
          metavar="TASK:SEEDS:SEED:STAGE:LO:HI"),

@@ -40,6 +40,7 @@ TASKS = ("pepper_banana", "pepper_swap", "shelf_placement")
 BUNDLE = "visfz_mt2"  # make policy exports this stage as the bundled default
 MULTITASK2 = "visfz_mt2"  # the bundle committed at MULTITASK2_REV
 MULTITASK2_REV = "44c8f72"  # a git revision whose committed bundled default is MULTITASK2's fp16 export
+DETOURS = (0.5, 0.02, 0.06)  # pepper_swap demos: half the carries stop 2-6 cm off the place, then correct
 MULTITASK = "visfz_mt"  # the bundle before it (the first on the three tasks), which it starts from
 MULTITASK_REV = "05cae1a"  # a git revision whose committed bundled default is MULTITASK's fp16 export
 SPECIALIST = "visfz_pbonly"  # the bundle before that (pepper_banana alone), which MULTITASK starts from
@@ -207,6 +208,11 @@ def _bundle() -> tuple[Stage, ...]:
                "after 130-320 steps", data=replace(mt2_demos, takeovers=(
                    Takeovers("pepper_swap", 400, 6000, MULTITASK2, (130, 320)),)),
                seed=5, from_export=True, committed=MULTITASK2_REV),
+        # the same states by construction, cheaper than takeovers: half the demos' carries stop 2-6 cm off the
+        # plate, then correct (DART-style; wayvla-sim-demos --place-detours)
+        frozen("visfz_mt2_dt", "1500", MULTITASK2, "visfz_mt2 on its demos and 384 pepper_swap demos whose "
+               "places are detoured", data=replace(mt2_demos, demos=(*mt2_demos.demos, Demos(
+                   "pepper_swap", 384, 7000, DETOURS))), seed=6, from_export=True, committed=MULTITASK2_REV),
     ]
     return tuple(stages)
 
