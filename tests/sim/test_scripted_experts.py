@@ -178,3 +178,17 @@ def test_a_detoured_demo_stops_off_its_place_then_places_there(sim, task) -> Non
     ok, steps = run_episode(sim, task, seed, on_step=on_step, detours=offsets)
     assert ok, f"{task} seed {seed} with detours {offsets} failed after {steps} steps"
     assert max(closest) < 0.01, closest  # each arm passed over its off-centre stop
+
+
+def test_a_detour_out_of_reach_is_dropped_so_the_demo_still_succeeds(sim) -> None:
+    """Seed 7025's drawn right-arm stop lies past the right arm's reach over the left plate (IK error 2.4 mm):
+    the recorder plans without detours there rather than write a failed demo; a reachable one is kept."""
+    from wayvla_sim.scripted import NO_DETOURS, PlanError, feasible_detours
+
+    far = (None, np.array([0.037, 0.0181]))
+    sim.reset("pepper_swap", 7025)
+    with pytest.raises(PlanError, match="right arm cannot reach"):
+        ScriptedExpert(sim, "pepper_swap", far)
+    assert feasible_detours(sim, "pepper_swap", 7025, far) is NO_DETOURS
+    near = (np.array([0.02, 0.0]), None)
+    assert feasible_detours(sim, "pepper_swap", 7025, near) is near

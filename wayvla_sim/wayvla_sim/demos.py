@@ -137,9 +137,9 @@ def record_episode(sim: object, task: str, seed: int, out: Path, joint_hz: float
                    camera_hz: float = 10.0, jpeg_quality: int = 90, detours: Detours | None = None) -> EpisodeInfo:
     """Run the scripted expert on (task, seed) and write `<out>/<task>_<seed:04d>/`; returns its metadata.
     ``detours``: perturb the places as drawn for this seed (recorded in ``episode.json``)."""
-    from wayvla_sim.scripted import NO_DETOURS, run_episode
+    from wayvla_sim.scripted import NO_DETOURS, feasible_detours, run_episode
 
-    offsets = NO_DETOURS if detours is None else detours.draw(seed)
+    offsets = NO_DETOURS if detours is None else feasible_detours(sim, task, seed, detours.draw(seed))
 
     path = episode_dir(out, task, seed)
     cameras = tuple(c for c in CAMERAS if c in tuple(getattr(sim, "cameras", CAMERAS)))
