@@ -184,6 +184,7 @@ def _bundle() -> tuple[Stage, ...]:
 
     focus = DataSpec(demos=(Demos("pepper_banana", 512), Demos("pepper_swap", 256)))
     mt2_demos = DataSpec(demos=(Demos("pepper_banana", 256), Demos("pepper_swap", 512), Demos("shelf_placement", 128)))
+    dt_demos = replace(mt2_demos, demos=(*mt2_demos.demos, Demos("pepper_swap", 384, 7000, DETOURS)))
     stages += [
         frozen("visfz", "1500", "vision", "the planner and expert on that encoder, frozen", self_feed=0.5),
         frozen("visfz_sf1", "1500", "visfz", "every planner window fed its own decoded blocks"),
@@ -209,10 +210,15 @@ def _bundle() -> tuple[Stage, ...]:
                    Takeovers("pepper_swap", 400, 6000, MULTITASK2, (130, 320)),)),
                seed=5, from_export=True, committed=MULTITASK2_REV),
         # the same states by construction, cheaper than takeovers: half the demos' carries stop 2-6 cm off the
-        # plate, then correct (DART-style; wayvla-sim-demos --place-detours)
+        # plate, then correct (DART-style; wayvla-sim-demos --place-detours). Measured: tuning seeds 36 + 41 / 50
+        # against visfz_mt2's 43 + 30 (docs/experiments/multitask.md)
         frozen("visfz_mt2_dt", "1500", MULTITASK2, "visfz_mt2 on its demos and 384 pepper_swap demos whose "
-               "places are detoured", data=replace(mt2_demos, demos=(*mt2_demos.demos, Demos(
-                   "pepper_swap", 384, 7000, DETOURS))), seed=6, from_export=True, committed=MULTITASK2_REV),
+               "places are detoured", data=dt_demos, seed=6, from_export=True, committed=MULTITASK2_REV),
+        # pepper_banana lost what pepper_swap gained (a smaller share of the data, and its banana placed off its
+        # box): its own detoured demos too
+        frozen("visfz_mt2_dt2", "1500", "visfz_mt2_dt", "visfz_mt2_dt on its demos and 256 pepper_banana demos "
+               "whose places are detoured", data=replace(dt_demos, demos=(*dt_demos.demos, Demos(
+                   "pepper_banana", 256, 7000, DETOURS))), seed=7, from_export=True),
     ]
     return tuple(stages)
 
