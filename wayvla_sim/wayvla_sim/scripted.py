@@ -108,7 +108,7 @@ def pick_place(side: str, obj_pos, obj_yaw: float, sym: float, grasp_z: float, p
     return keys
 
 
-DETOUR_HOLD = 3  # control steps a detour's off-centre stop is held (a replan happens there, as in closed loop)
+DETOUR_HOLD = 3  # control steps the off-centre stop is held: the arm rests there, as while a plan is decoded
 
 
 @dataclass(frozen=True)
