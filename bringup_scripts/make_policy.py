@@ -31,6 +31,7 @@ from wayvla_core.training.model import model_config
 from wayvla_core.training.stages import export_fp16, is_done, parent_export, progress, resolve, run_dir
 
 ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_EXPORT = ROOT / "wayvla_core" / "wayvla_core" / "checkpoints" / "default"
 
 
 def say(msg: str) -> None:
@@ -175,7 +176,7 @@ def parse(argv: list[str] | None):
                                         "(wayvla-train --help lists them and the stages).")
     ap.add_argument("--data", type=Path, default=ROOT / "data" / "demos", help="the demos store the rules pick from")
     ap.add_argument("--runs", type=Path, default=ROOT / "runs" / "policy", help="where the stages' runs go")
-    ap.add_argument("--export-to", type=Path, default=ROOT / "wayvla_core" / "wayvla_core" / "checkpoints" / "default",
+    ap.add_argument("--export-to", type=Path, default=DEFAULT_EXPORT,
                     help="where the last stage is exported (fp16)")
     ap.add_argument("--until", metavar="STAGE", default=None, help="run STAGE and what it needs, and export it")
     ap.add_argument("--all", action="store_true", help="run every stage of the registry (the ablation variants and "
@@ -270,7 +271,8 @@ def export(stage: recipes.Stage, runs: Path, dst: Path, registry: dict) -> None:
         extra.pop(k, None)
     export_fp16(src, dst, extra, root=ROOT)
     meta = json.loads((dst / "config.json").read_text())["metadata"]
-    say(f"bundled default checkpoint written to {dst} (fp16, from {src}, step {meta.get('step')})")
+    what = "bundled default checkpoint" if dst.resolve() == DEFAULT_EXPORT.resolve() else "checkpoint"
+    say(f"{what} written to {dst} (fp16, from {src}, step {meta.get('step')})")
 
 
 if __name__ == "__main__":
