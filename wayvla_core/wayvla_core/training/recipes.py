@@ -219,6 +219,10 @@ def _bundle() -> tuple[Stage, ...]:
         frozen("visfz_mt2_dt2", "1500", "visfz_mt2_dt", "visfz_mt2_dt on its demos and 256 pepper_banana demos "
                "whose places are detoured", data=replace(dt_demos, demos=(*dt_demos.demos, Demos(
                    "pepper_banana", 256, 7000, DETOURS))), seed=7, from_export=True),
+        # measured: 34 + 44 / 50, the banana lost again. Weights of one lineage averaged keep much of each (the
+        # focus runs' mean above): the bundle's and the detoured run's
+        Stage("visfz_mt2_soup", average=(MULTITASK2, "visfz_mt2_dt2"),
+              why="the mean of visfz_mt2's weights (pepper_banana) and visfz_mt2_dt2's (pepper_swap)"),
     ]
     return tuple(stages)
 
