@@ -41,13 +41,14 @@ def meta(tmp: Path, run: str) -> dict:
 
 
 @pytest.mark.integration
-@pytest.mark.timeout(900)  # nineteen tiny training runs and their data, then all of it again (kept)
+@pytest.mark.timeout(900)  # twenty-one tiny training runs and their data, then all of it again (kept)
 def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -> None:
     r = make_policy(tmp_path)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     store = tmp_path / "demos"  # every stage's demos by rule in one store: real directories, no links
     takeovers = "takeovers_visfz_mt2_pepper_swap_6000_2_130-320"  # 400 seeds scaled; their own directory
-    assert names(store) == [f"{t}_{s:04d}" for t in recipes.TASKS for s in (100, 101, 102)] + [takeovers]
+    detours = "detours_0.5_0.02_0.06"  # the detoured demos' own directory
+    assert names(store) == [detours] + [f"{t}_{s:04d}" for t in recipes.TASKS for s in (100, 101, 102)] + [takeovers]
     done = json.loads((store / takeovers / "takeovers_done.json").read_text())
     assert done["rule"] == "pepper_swap:2:6000:visfz_mt2:130:320" and done["policy_export"].endswith("visfz_mt2_fp16")
     assert not any(p.is_symlink() for p in store.iterdir())
@@ -107,6 +108,15 @@ def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -
     assert dg["train_config"]["init"]["checkpoint"].endswith("visfz_mt2_fp16") and dg["data_seed"] == 5
     assert "pepper_swap takeovers of visfz_mt2's export on seeds 6000..6001" in dg["data"]
     assert len(dg["episodes"]) == 6 + done["kept"]
+    # the detoured demos' stages: recorded with their drawn offsets, on the previous stage's export; the 2:1 mean
+    # names visfz_mt2 twice
+    dt2 = meta(tmp_path, "visfz_mt2_dt2")
+    assert dt2["train_config"]["init"]["checkpoint"].endswith("visfz_mt2_dt_fp16") and dt2["data_seed"] == 7
+    detoured = names(store / detours)  # episodes are known by their directories' names
+    assert {"pepper_banana_7000", "pepper_swap_7000"} <= set(detoured) and set(detoured) <= set(dt2["episodes"])
+    info = json.loads((store / detours / "pepper_swap_7000" / "episode.json").read_text())
+    assert info["success"] and len(info["detours"]) == 2
+    assert meta(tmp_path, "visfz_mt2_soup21")["average_of"] == ["visfz_mt2", "visfz_mt2", "visfz_mt2_dt2"]
     # the multi-task recipe: the encoder alone, then the three variants on it, frozen (the suffix ones take the
     # encoder alone: an NGM route has no place in them)
     from safetensors.torch import load_file

@@ -92,19 +92,21 @@ def test_detoured_demos_lie_in_their_own_directory_and_record_with_their_detours
     """Demos with perturbed places (``--demos TASK:N:SEED:PROB:LO:HI``) are other episodes than the plain ones of
     the same seeds: they lie in a directory of the store named by their detours, train in the order of their own
     names, are recorded with ``--place-detours``, and leave the metadata of a config without them as it was."""
-    cfg = config_from_flags(["--data", str(tmp_path), "--demos", "pepper_swap:1:7000",
+    cfg = config_from_flags(["--data", str(tmp_path), "--demos", "pepper_swap:1:7002",
                              "pepper_swap:2:7000:0.5:0.02:0.06"])
     rule = Demos("pepper_swap", 2, 7000, (0.5, 0.02, 0.06))
     assert cfg.data.demos[1] == rule and Demos.parse(str(rule)) == rule
     sub = "detours_0.5_0.02_0.06"
-    assert cfg.data.episode_names() == [f"{sub}/pepper_swap_7000", f"{sub}/pepper_swap_7001", "pepper_swap_7000"]
-    assert [p.name for p in cfg.data.episode_dirs()] == ["pepper_swap_7000", "pepper_swap_7000", "pepper_swap_7001"]
+    assert cfg.data.episode_names() == [f"{sub}/pepper_swap_7000", f"{sub}/pepper_swap_7001", "pepper_swap_7002"]
+    assert [p.name for p in cfg.data.episode_dirs()] == ["pepper_swap_7000", "pepper_swap_7001", "pepper_swap_7002"]
+    with pytest.raises(ConfigError, match="named both as plain and as detoured"):  # one name, two episodes
+        config_from_flags(["--demos", "pepper_swap:1:7001", "pepper_swap:2:7000:0.5:0.02:0.06"])
     assert "2 pepper_swap demos (seeds 7000..7001) with 0.5 of their places detoured by 2-6 cm" in cfg.data.describe()
     cmd = rule.command(tmp_path, 224)
     assert cmd[cmd.index("--out") + 1] == str(tmp_path / sub)
     assert cmd[-2:] == ["--place-detours", "0.5:0.02:0.06"]
-    (tmp_path / "pepper_swap_7000").mkdir()
-    (tmp_path / "pepper_swap_7000" / "metadata.yaml").write_text("")  # the plain demo is there, the detoured not
+    (tmp_path / "pepper_swap_7002").mkdir()
+    (tmp_path / "pepper_swap_7002" / "metadata.yaml").write_text("")  # the plain demo is there, the detoured not
     with pytest.raises(ConfigError, match="are not under .* record them with .*--place-detours 0.5:0.02:0.06"):
         cfg.with_(out=tmp_path / "run").check_paths()
     assert "detours" in json.dumps(cfg.to_dict()["data"]["demos"][1])

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import re
+from collections import Counter
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -205,6 +206,12 @@ class DataSpec:
     def __post_init__(self) -> None:
         names = self.episode_names()
         _check(len(set(names)) == len(names), f"data: rules {self.demos} name some episodes twice")
+        # an episode is known by its directory's name (caches, metadata): a detoured demo and a plain one of the
+        # same task and seed would be two episodes of one name
+        counts = Counter(Path(n).name for n in names)
+        twice = sorted(n for n, k in counts.items() if k > 1)
+        _check(not twice, f"data: {twice[:3]} are named both as plain and as detoured demos; give the detoured "
+                          "rule seeds of their own")
         _check(self.val_episodes is None or self.val_episodes >= 0, "--val-episodes must be >= 0")
         _check(16 <= self.image_size <= 1024, "--image-size must lie in [16, 1024]")
 
