@@ -27,13 +27,15 @@ def _ask(rec: Recorder, pub, rid: int, proc: NodeProcess) -> WaypointPlan:
                 return plan
     answered = sorted({m.request_id for _, m in rec.plans if rid <= m.request_id < rid + 30})
     raise AssertionError(f"no non-empty plan for requests {rid}..{rid + 29} (answered: {answered}); "
-                         f"joint states seen here: {len(rec.joint_states)}; the node's threads:\n"
+                         f"joint states seen here: {len(rec.joint_states)}; subscriptions matched to our request "
+                         f"publisher: {pub.get_subscription_count()}; the node's threads:\n"
                          f"{proc.dump_stacks()[-6000:]}")
 
 
 @pytest.mark.integration
-# once (CI, 2026-12-22) the co-located process answered its first request (no joint states yet) and then no
-# other in 60 s, its log silent; not reproduced or found yet (issue #22's note): one rerun until it is
+# twice in CI (2026-12-22) the co-located process answered its first request (no joint states yet) and then no
+# other in 60 s; its stacks (in the failure message) show it spinning, not stuck: no request and no joint state
+# reached a callback. Message delivery, not found yet (issue #22's note): one rerun until it is
 @pytest.mark.flaky(reruns=1)
 def test_colocated_plans_equal_separate_process_plans(tmp_path: Path) -> None:
     # The planner's observation includes the commanded gripper state (from the executor's commands). Here the
