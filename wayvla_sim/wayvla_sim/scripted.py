@@ -153,7 +153,7 @@ def feasible_detours(sim, task: str, seed: int, detours: tuple) -> tuple:
     """``detours`` if the expert can plan them from (task, seed)'s reset, else none (an off-centre stop out of an
     arm's reach): a perturbed demo is still a demo that succeeds. Leaves the sim reset to (task, seed)."""
     sim.reset(task, seed)
-    if detours is NO_DETOURS or all(o is None for o in detours):
+    if all(o is None for o in detours):
         return NO_DETOURS
     try:
         ScriptedExpert(sim, task, detours)

@@ -223,8 +223,8 @@ def _bundle() -> tuple[Stage, ...]:
         # focus runs' mean above): the bundle's and the detoured run's
         Stage("visfz_mt2_soup", average=(MULTITASK2, "visfz_mt2_dt2"),
               why="the mean of visfz_mt2's weights (pepper_banana) and visfz_mt2_dt2's (pepper_swap)"),
-        # measured: 38 + 41 / 50; two parts of visfz_mt2's weights to one of visfz_mt2_dt2's (an input named twice)
-        # (measured: 44 + 34 / 50; neither mean bundled, docs/experiments/multitask.md)
+        # measured: 38 + 41 / 50. Then two parts of visfz_mt2's weights to one of visfz_mt2_dt2's (an input named
+        # twice), measured: 44 + 34 / 50. Neither mean bundled (docs/experiments/multitask.md)
         Stage("visfz_mt2_soup21", average=(MULTITASK2, MULTITASK2, "visfz_mt2_dt2"),
               why="two parts visfz_mt2's weights, one part visfz_mt2_dt2's"),
     ]
