@@ -26,10 +26,15 @@ def _ask(rec: Recorder, pub, rid: int, proc: NodeProcess) -> WaypointPlan:
             if plan.waypoints:
                 return plan
     answered = sorted({m.request_id for _, m in rec.plans if rid <= m.request_id < rid + 30})
-    raise AssertionError(f"no non-empty plan for requests {rid}..{rid + 29} (answered: {answered}); "
-                         f"joint states seen here: {len(rec.joint_states)}; subscriptions matched to our request "
-                         f"publisher: {pub.get_subscription_count()}; the node's threads:\n"
-                         f"{proc.dump_stacks()[-6000:]}")
+    looped = sorted({m.request_id for _, m in rec.requests if rid <= m.request_id < rid + 30})
+    # the node's own account (its planner logs at debug here): which requests it took, which it answered
+    taken = [ln for ln in proc.output().splitlines() if re.search(r"plan (request )?\d+[: ]", ln)][-12:]
+    raise AssertionError(f"no non-empty plan for requests {rid}..{rid + 29} (answered: {answered}; our requests "
+                         f"seen by our own subscription: {looped}); joint states seen here: "
+                         f"{len(rec.joint_states)}; subscriptions matched to our request publisher: "
+                         f"{pub.get_subscription_count()}, publishers of /wayvla/plan in the graph: "
+                         f"{rec.node.count_publishers('/wayvla/plan')}; the node's log of requests:\n"
+                         + "\n".join(taken) + f"\nits threads:\n{proc.dump_stacks()[-6000:]}")
 
 
 @pytest.mark.integration
@@ -55,7 +60,8 @@ def test_colocated_plans_equal_separate_process_plans(tmp_path: Path) -> None:
             rec.spin(0.5)  # the planner has images and joint states
             separate = _ask(rec, pub, 1000, planner)
             planner.stop()
-            colo = node("wayvla_bringup", "colocated", params, env, tmp_path / "colocated.log")
+            colo = node("wayvla_bringup", "colocated", params, env, tmp_path / "colocated.log",
+                        debug_loggers=("planner",))  # its log says which requests it took and answered
             procs.append(colo)
             assert rec.wait_for(lambda: {"planner", "executor"} <= node_names(n), timeout=60), colo.output()
             call_set_bool(rec, "/executor/enable", False)  # no requests of its own while we compare

@@ -40,8 +40,11 @@ class ScriptProcess(NodeProcess):
                                      stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True)
 
 
-def node(package: str, exe: str, params: list[str], env: dict[str, str], log: Path) -> NodeProcess:
-    args = ["--ros-args", *[x for p in params for x in ("-p", p)]] if params else []
+def node(package: str, exe: str, params: list[str], env: dict[str, str], log: Path,
+         debug_loggers: tuple[str, ...] = ()) -> NodeProcess:
+    """``debug_loggers``: loggers (node names) whose debug lines go to the log too."""
+    levels = [x for name in debug_loggers for x in ("--log-level", f"{name}:=debug")]
+    args = ["--ros-args", *[x for p in params for x in ("-p", p)], *levels] if params or levels else []
     return NodeProcess(package, exe, args, child_env(env), log)
 
 

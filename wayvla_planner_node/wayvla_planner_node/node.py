@@ -105,6 +105,7 @@ class PlannerNode(Node):
                 self.requests_coalesced += 1  # an older request waiting behind the running decode is dropped
             self._pending = (msg, now)
             self._lock.notify()
+        self.get_logger().debug(f"plan request {msg.request_id} received")
 
     # ------------------------------------------------------------------ worker
     def _work(self) -> None:

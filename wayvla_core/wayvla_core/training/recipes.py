@@ -185,6 +185,7 @@ def _bundle() -> tuple[Stage, ...]:
     focus = DataSpec(demos=(Demos("pepper_banana", 512), Demos("pepper_swap", 256)))
     mt2_demos = DataSpec(demos=(Demos("pepper_banana", 256), Demos("pepper_swap", 512), Demos("shelf_placement", 128)))
     dt_demos = replace(mt2_demos, demos=(*mt2_demos.demos, Demos("pepper_swap", 384, 7000, DETOURS)))
+    dt2_demos = replace(dt_demos, demos=(*dt_demos.demos, Demos("pepper_banana", 256, 7000, DETOURS)))
     stages += [
         frozen("visfz", "1500", "vision", "the planner and expert on that encoder, frozen", self_feed=0.5),
         frozen("visfz_sf1", "1500", "visfz", "every planner window fed its own decoded blocks"),
@@ -217,8 +218,7 @@ def _bundle() -> tuple[Stage, ...]:
         # pepper_banana lost what pepper_swap gained (a smaller share of the data, and its banana placed off its
         # box): its own detoured demos too
         frozen("visfz_mt2_dt2", "1500", "visfz_mt2_dt", "visfz_mt2_dt on its demos and 256 pepper_banana demos "
-               "whose places are detoured", data=replace(dt_demos, demos=(*dt_demos.demos, Demos(
-                   "pepper_banana", 256, 7000, DETOURS))), seed=7, from_export=True),
+               "whose places are detoured", data=dt2_demos, seed=7, from_export=True),
         # measured: 34 + 44 / 50, the banana lost again. Weights of one lineage averaged keep much of each (the
         # focus runs' mean above): the bundle's and the detoured run's
         Stage("visfz_mt2_soup", average=(MULTITASK2, "visfz_mt2_dt2"),
@@ -227,6 +227,14 @@ def _bundle() -> tuple[Stage, ...]:
         # twice), measured: 44 + 34 / 50. Neither mean bundled (docs/experiments/multitask.md)
         Stage("visfz_mt2_soup21", average=(MULTITASK2, MULTITASK2, "visfz_mt2_dt2"),
               why="two parts visfz_mt2's weights, one part visfz_mt2_dt2's"),
+        # between the two (the trade was near linear): three parts to two, rule fixed before it ran (tuning
+        # seeds 9000-9049: pepper_swap >= 35 and pepper_banana >= 40 / 50)
+        Stage("visfz_mt2_soup32", average=(MULTITASK2, MULTITASK2, MULTITASK2, "visfz_mt2_dt2", "visfz_mt2_dt2"),
+              why="three parts visfz_mt2's weights, two parts visfz_mt2_dt2's"),
+        # both tasks' detoured demos in one run from visfz_mt2's export, not from a run that already lost pepper_banana
+        # episodes (visfz_mt2_dt2 came from visfz_mt2_dt); the same rule
+        frozen("visfz_mt2_dtb", "1500", MULTITASK2, "visfz_mt2 on its demos and both pepper tasks' detoured demos",
+               data=dt2_demos, seed=8, from_export=True, committed=MULTITASK2_REV),
     ]
     return tuple(stages)
 
