@@ -212,6 +212,33 @@ def test_cameras_choose_what_feeds_the_model_and_init_weights_load_into_another_
     assert "--cameras external top" in capsys.readouterr().err
 
 
+def test_a_suffix_run_starts_from_an_ngm_checkpoint_with_its_ngm_route_left_out(demo_root: Path, tmp_path: Path,
+                                                                                 capsys):
+    ngm = tmp_path / "ngm"
+    assert run(demo_root, ngm, "--steps", "2", "--conditioning", "ngm") == 0
+    capsys.readouterr()
+    # without the flag the NGM route does not fit a suffix expert: refused, naming the keys
+    assert run(demo_root, tmp_path / "bad", "--steps", "1", "--conditioning", "suffix", "--init", str(ngm)) == 2
+    assert "unexpected" in (err := capsys.readouterr().err) and "expert.ngm" in err
+    assert run(demo_root, tmp_path / "bad2", "--steps", "1", "--conditioning", "ngm", "--init", str(ngm),
+               "--init-drop-ngm") == 2
+    assert "it is for --conditioning suffix" in capsys.readouterr().err
+    assert run(demo_root, tmp_path / "bad3", "--steps", "1", "--init-drop-ngm") == 2
+    assert "--init-drop-ngm leaves the NGM route of --init out" in capsys.readouterr().err
+    suffix = tmp_path / "suffix"
+    assert run(demo_root, suffix, "--steps", "1", "--conditioning", "suffix", "--init", str(ngm),
+               "--init-drop-ngm") == 0
+    a, b = load_checkpoint(ngm), load_checkpoint(suffix)
+    assert b.cfg.conditioning == "suffix" and not any(k.startswith("expert.ngm.") for k in b.state_dict())
+    # everything else came from the NGM run: one warm-up step away from it, not a fresh init
+    wa, wb = a.state_dict(), b.state_dict()
+    assert set(wb) == {k for k in wa if not k.startswith(("expert.ngm.", "expert.null_"))}
+    for k in ("expert.action_out.weight", "expert.blocks.0.self_attn.q_proj.weight"):
+        assert torch.allclose(wa[k], wb[k], atol=1e-3), k
+    fresh = random_init("tiny", "dual_arm", conditioning="suffix", seed=3)
+    assert not torch.allclose(fresh.expert.action_out.weight, b.expert.action_out.weight, atol=1e-2)
+
+
 def test_lora_trains_a_small_share_and_saves_merged_weights(demo_root: Path, tmp_path: Path, capsys):
     m = random_init("tiny", "dual_arm", conditioning="ngm")
     apply_lora(m, 4)

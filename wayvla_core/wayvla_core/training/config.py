@@ -303,6 +303,7 @@ class InitSpec:
     pi05: Path | None = None
     pi05_asset: str | None = None
     encoder_only: bool = False  # take only the vision encoder from the checkpoint (the rest: a fresh init)
+    drop_ngm: bool = False  # leave the checkpoint's NGM route out: a suffix variant started from an NGM checkpoint
     committed: str | None = None  # git revision whose bundled default is the parent's fp16 export
 
     def __post_init__(self) -> None:
@@ -311,6 +312,9 @@ class InitSpec:
                "init: committed names the git revision (hex) of a bundled parent export; it needs from_export")
         _check(not self.encoder_only or self.given,
                "--init-encoder-only takes the vision encoder of --init: pass --init CHECKPOINT")
+        _check(not self.drop_ngm or (self.given and not self.encoder_only),
+               "--init-drop-ngm leaves the NGM route of --init out: pass --init CHECKPOINT (without "
+               "--init-encoder-only, which takes no expert anyway)")
         _check(self.pi05_asset is None or (self.pi05 is not None and bool(self.pi05_asset)),
                "--init-pi05-asset picks the statistics of the --init-pi05 directory: pass --init-pi05 DIR")
 
@@ -530,11 +534,14 @@ class TrainConfig:
         return replace(self, data=replace(self.data, layouts=None, pool=self.pool_files()))
 
     def to_dict(self) -> dict:
-        """Plain JSON types (paths as strings), for a checkpoint's metadata. A config without takeover rules or
-        detours is written as before they existed, as the committed bundles' metadata records it."""
+        """Plain JSON types (paths as strings), for a checkpoint's metadata. A config without takeover rules,
+        detours or ``init.drop_ngm`` is written as before they existed, as the committed bundles' metadata records
+        it."""
         d = _plain(dataclasses.asdict(self))
         if not self.data.takeovers:
             del d["data"]["takeovers"]
+        if not self.init.drop_ngm:
+            del d["init"]["drop_ngm"]
         for rule in d["data"]["demos"]:
             if rule["detours"] is None:
                 del rule["detours"]
@@ -610,6 +617,8 @@ FLAGS: tuple[Flag, ...] = (
     Flag("--init", "init.checkpoint", Path, "start from this wayvla checkpoint's weights"),
     Flag("--init-encoder-only", "init.encoder_only", bool,
          "take only the vision encoder from --init (e.g. another conditioning mode's); the rest starts fresh"),
+    Flag("--init-drop-ngm", "init.drop_ngm", bool,
+         "leave out --init's NGM route (a --conditioning suffix run from an NGM checkpoint); the rest is loaded"),
     Flag("--init-stats", "init.keep_stats", bool,
          "keep the --init (or --init-pi05) checkpoint's normalization (token bins, σ_Δ)"),
     Flag("--init-pi05", "init.pi05", Path,

@@ -104,7 +104,13 @@ def build_model(cfg: TrainConfig, mcfg: WayvlaConfig, data, world: int = 1, log=
             enc = {k[len("planner.vision."):]: v for k, v in weights.items() if k.startswith("planner.vision.")}
             load_into(model.planner.vision, enc, source=f"{cfg.init.checkpoint}'s vision encoder")
         else:
-            load_into(model, weights, source=str(cfg.init.checkpoint), may_lack=("expert.ngm.", "expert.null_"))
+            ngm = ("expert.ngm.", "expert.null_")  # the NGM route and its null goal; a suffix expert has neither
+            if cfg.init.drop_ngm:
+                if mcfg.conditioning != "suffix":
+                    raise ConfigError(f"--init-drop-ngm: this run's conditioning is {mcfg.conditioning!r}, which has "
+                                      "an NGM route to load; it is for --conditioning suffix")
+                weights = {k: v for k, v in weights.items() if not k.startswith(ngm)}
+            load_into(model, weights, source=str(cfg.init.checkpoint), may_lack=ngm)
             model.set_sigma_delta(data.sigma_delta)
     r = cfg.readouts
     if r.any:

@@ -174,10 +174,13 @@ def _bundle() -> tuple[Stage, ...]:
         optim=Optimizer(lr=1e-3, warmup=50, **b16), schedule=Schedule(val_every=500), threads=2))
 
     def frozen(name: str, schedule: str, parent: str, why: str, data: DataSpec = demos512, seed: int = 0,
-               self_feed: float = 1.0, from_export: bool = False, committed: str | None = None) -> Stage:
-        """The planner and expert on the vision stage's encoder, kept frozen."""
-        return _train(name, schedule, why, data=data, seed=seed, threads=2,
-                      init=InitSpec(parent=parent, keep_stats=True, from_export=from_export, committed=committed),
+               self_feed: float = 1.0, from_export: bool = False, committed: str | None = None,
+               model: ModelSpec = ModelSpec("small", decoder="block_ar", conditioning="ngm")) -> Stage:
+        """The planner and expert on the vision stage's encoder, kept frozen (a suffix ``model``: the parent's
+        NGM route left out)."""
+        return _train(name, schedule, why, data=data, seed=seed, threads=2, model=model,
+                      init=InitSpec(parent=parent, keep_stats=True, from_export=from_export, committed=committed,
+                                    drop_ngm=model.conditioning == "suffix"),
                       trainable=Trainable(freeze_vision=True), optim=Optimizer(lr=3e-4, warmup=20, **b16),
                       augment=Augmentation(**noise, first_window_frac=0.5, self_feed_prob=self_feed),
                       readouts=ReadOuts(object_weight=3, object_first_block=True, **yaw))
@@ -235,6 +238,15 @@ def _bundle() -> tuple[Stage, ...]:
         # episodes (visfz_mt2_dt2 came from visfz_mt2_dt); the same rule
         frozen("visfz_mt2_dtb", "1500", MULTITASK2, "visfz_mt2 on its demos and both pepper tasks' detoured demos",
                data=dt2_demos, seed=8, from_export=True, committed=MULTITASK2_REV),
+    ]
+    # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
+    # route left out, the expert trained on with its suffix alone) and the planner's decoder, nothing else (init,
+    # data, seed, steps)
+    stages += [
+        frozen(f"visfz_mt2_dtb_{dec}_suffix", "1500", MULTITASK2, f"visfz_mt2_dtb's run as {dec} + suffix",
+               data=dt2_demos, seed=8, from_export=True, committed=MULTITASK2_REV,
+               model=ModelSpec("small", decoder=dec, conditioning="suffix"))
+        for dec in ("block_ar", "token_ar")
     ]
     return tuple(stages)
 
