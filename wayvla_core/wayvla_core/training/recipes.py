@@ -230,8 +230,8 @@ def _bundle() -> tuple[Stage, ...]:
         # twice), measured: 44 + 34 / 50. Neither mean bundled (docs/experiments/multitask.md)
         Stage("visfz_mt2_soup21", average=(MULTITASK2, MULTITASK2, "visfz_mt2_dt2"),
               why="two parts visfz_mt2's weights, one part visfz_mt2_dt2's"),
-        # between the two (the trade was near linear): three parts to two, rule fixed before it ran (tuning
-        # seeds 9000-9049: pepper_swap >= 35 and pepper_banana >= 40 / 50)
+        # between the two: three parts to two, the same rule fixed before it ran; measured: 40 + 34 / 50, not
+        # bundled
         Stage("visfz_mt2_soup32", average=(MULTITASK2, MULTITASK2, MULTITASK2, "visfz_mt2_dt2", "visfz_mt2_dt2"),
               why="three parts visfz_mt2's weights, two parts visfz_mt2_dt2's"),
         # both tasks' detoured demos in one run from visfz_mt2's export, not from a run that already lost pepper_banana
