@@ -235,7 +235,7 @@ def _bundle() -> tuple[Stage, ...]:
         Stage("visfz_mt2_soup32", average=(MULTITASK2, MULTITASK2, MULTITASK2, "visfz_mt2_dt2", "visfz_mt2_dt2"),
               why="three parts visfz_mt2's weights, two parts visfz_mt2_dt2's"),
         # both tasks' detoured demos in one run from visfz_mt2's export, not from a run that already lost pepper_banana
-        # episodes (visfz_mt2_dt2 came from visfz_mt2_dt); the same rule
+        # episodes (visfz_mt2_dt2 came from visfz_mt2_dt); the same rule. Measured: 35 + 38 / 50, not bundled
         frozen("visfz_mt2_dtb", "1500", MULTITASK2, "visfz_mt2 on its demos and both pepper tasks' detoured demos",
                data=dt2_demos, seed=8, from_export=True, committed=MULTITASK2_REV),
     ]
