@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from safetensors.torch import load_file
 
 from wayvla_core.checkpoint import read_config
 from wayvla_core.training import recipes
@@ -117,10 +118,17 @@ def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -
     info = json.loads((store / detours / "pepper_swap_7000" / "episode.json").read_text())
     assert info["success"] and len(info["detours"]) == 2
     assert meta(tmp_path, "visfz_mt2_soup21")["average_of"] == ["visfz_mt2", "visfz_mt2", "visfz_mt2_dt2"]
+    # Table 4's twins of visfz_mt2_dtb: its init and data, suffix conditioning with the NGM route left out
+    dtb = meta(tmp_path, "visfz_mt2_dtb")
+    for dec in ("block_ar", "token_ar"):
+        twin = meta(tmp_path, f"visfz_mt2_dtb_{dec}_suffix")
+        tc = twin["train_config"]
+        assert (tc["model"]["decoder"], tc["model"]["conditioning"], tc["init"]["drop_ngm"]) == (dec, "suffix", True)
+        assert twin["episodes"] == dtb["episodes"] and tc["init"]["checkpoint"].endswith("visfz_mt2_fp16")
+        assert not any(k.startswith("expert.ngm.") for k in load_file(
+            tmp_path / "runs" / f"visfz_mt2_dtb_{dec}_suffix" / "model.safetensors"))
     # the multi-task recipe: the encoder alone, then the three variants on it, frozen (the suffix ones take the
     # encoder alone: an NGM route has no place in them)
-    from safetensors.torch import load_file
-
     enc = {k: v for k, v in load_file(tmp_path / "runs" / "mt_vision" / "model.safetensors").items()
            if k.startswith("planner.vision.")}
     assert meta(tmp_path, "mt_vision")["train_config"]["trainable"]["vision_only"]
