@@ -67,8 +67,10 @@ class LiveRig:
         self.d = d
         self.ticks: list[tuple[float, float, str, str]] = []  # (start, duration, phase, hold reason)
         self.log: list[str] = []
+        self.submitted_at = -1.0  # perf_counter of the last job handed to the worker
 
     def _submit(self, job):
+        self.submitted_at = time.perf_counter()
         return self.worker.submit(WorkerJob(IMAGES, "test", job.state, job.waypoint))
 
     def plan(self) -> object:
@@ -145,7 +147,9 @@ def test_a_stalled_worker_is_a_hold_with_a_reason_and_a_restart(worker):
 def test_a_killed_worker_is_a_hold_and_a_restart(worker):
     rig = LiveRig(worker)
     assert rig.run(20, until=lambda: "moving" in rig.phases_since(0)), rig.log
-    assert rig.run(5, until=lambda: _in_flight(rig))
+    # killed early in a job's SLOW_S of compute: a job near its end may have its answer in the pipe already, and a
+    # death seen while idle is a restart with nothing lost, no hold (CI saw that once)
+    assert rig.run(5, until=lambda: _in_flight(rig) and time.perf_counter() - rig.submitted_at < SLOW_S / 3)
     pid = worker.pid
     t_kill = time.perf_counter()
     os.kill(pid, signal.SIGKILL)
