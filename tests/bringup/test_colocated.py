@@ -4,6 +4,7 @@ separate planner process for the same observation, and reuses the planner's pref
 from __future__ import annotations
 
 import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -15,33 +16,34 @@ from wayvla_msgs.msg import PlanRequest, WaypointPlan
 from wayvla_ros.qos import RELIABLE
 
 
-def _ask(rec: Recorder, pub, rid: int, proc: NodeProcess) -> WaypointPlan:
+def _ask(rec: Recorder, pub, rid: int, proc: NodeProcess, timeout: float = 60.0) -> WaypointPlan:
     """The first non-empty plan: the node may still be loading its model, and a planner without an
-    observation yet answers with an empty plan. If none comes, the message holds the node's thread stacks."""
-    for attempt in range(30):
-        request_id = rid + attempt
+    observation yet answers at once with an empty plan, so empty answers are retried for ``timeout`` s (not a
+    number of times: 30 tries took 0.13 s in CI, before the node's first joint state). If none comes, the
+    message holds the node's account of the requests and its thread stacks."""
+    end, request_id = time.monotonic() + timeout, rid
+    while time.monotonic() < end:
         pub.publish(PlanRequest(request_id=request_id))
         if rec.wait_for(lambda r=request_id: any(m.request_id == r for _, m in rec.plans), timeout=2.0):
             plan = next(m for _, m in rec.plans if m.request_id == request_id)
             if plan.waypoints:
                 return plan
-    answered = sorted({m.request_id for _, m in rec.plans if rid <= m.request_id < rid + 30})
-    looped = sorted({m.request_id for _, m in rec.requests if rid <= m.request_id < rid + 30})
+            rec.spin(0.2)  # an empty plan: the node has no observation yet
+        request_id += 1
+    asked = range(rid, request_id)
+    answered = sorted({m.request_id for _, m in rec.plans if m.request_id in asked})
+    looped = sorted({m.request_id for _, m in rec.requests if m.request_id in asked})
     # the node's own account (its planner logs at debug here): which requests it took, which it answered
     taken = [ln for ln in proc.output().splitlines() if re.search(r"plan (request )?\d+[: ]", ln)][-12:]
-    raise AssertionError(f"no non-empty plan for requests {rid}..{rid + 29} (answered: {answered}; our requests "
-                         f"seen by our own subscription: {looped}); joint states seen here: "
-                         f"{len(rec.joint_states)}; subscriptions matched to our request publisher: "
+    raise AssertionError(f"no non-empty plan in {timeout:.0f} s for requests {rid}..{request_id - 1} (answered: "
+                         f"{answered}; our requests seen by our own subscription: {looped}); joint states seen "
+                         f"here: {len(rec.joint_states)}; subscriptions matched to our request publisher: "
                          f"{pub.get_subscription_count()}, publishers of /wayvla/plan in the graph: "
                          f"{rec.node.count_publishers('/wayvla/plan')}; the node's log of requests:\n"
                          + "\n".join(taken) + f"\nits threads:\n{proc.dump_stacks()[-6000:]}")
 
 
 @pytest.mark.integration
-# twice in CI (2026-12-22) the co-located process answered its first request (no joint states yet) and then no
-# other in 60 s; its stacks (in the failure message) show it spinning, not stuck: no request and no joint state
-# reached a callback. Message delivery, not found yet (issue #22's note): one rerun until it is
-@pytest.mark.flaky(reruns=1)
 def test_colocated_plans_equal_separate_process_plans(tmp_path: Path) -> None:
     # The planner's observation includes the commanded gripper state (from the executor's commands). Here the
     # two planners must see the same observation, but only the co-located one has an executor that commands
