@@ -24,7 +24,8 @@ from wayvla_core.models.configs import WayvlaConfig, get_config, with_cameras
 from wayvla_core.models.vla import WayvlaModel
 from wayvla_core.training.config import ConfigError, TrainConfig
 
-FULLY_TRAINED = ("expert.ngm.", "expert.null_", "planner.first_query")  # new parts: no pretrained weights to adapt
+NGM_KEYS = ("expert.ngm.", "expert.null_")  # the NGM route and its null goal: a suffix expert has neither
+FULLY_TRAINED = (*NGM_KEYS, "planner.first_query")  # new parts: no pretrained weights to adapt
 
 
 def pi05_start(cfg: TrainConfig) -> Pi05Start | None:
@@ -104,13 +105,12 @@ def build_model(cfg: TrainConfig, mcfg: WayvlaConfig, data, world: int = 1, log=
             enc = {k[len("planner.vision."):]: v for k, v in weights.items() if k.startswith("planner.vision.")}
             load_into(model.planner.vision, enc, source=f"{cfg.init.checkpoint}'s vision encoder")
         else:
-            ngm = ("expert.ngm.", "expert.null_")  # the NGM route and its null goal; a suffix expert has neither
             if cfg.init.drop_ngm:
                 if mcfg.conditioning != "suffix":
                     raise ConfigError(f"--init-drop-ngm: this run's conditioning is {mcfg.conditioning!r}, which has "
                                       "an NGM route to load; it is for --conditioning suffix")
-                weights = {k: v for k, v in weights.items() if not k.startswith(ngm)}
-            load_into(model, weights, source=str(cfg.init.checkpoint), may_lack=ngm)
+                weights = {k: v for k, v in weights.items() if not k.startswith(NGM_KEYS)}
+            load_into(model, weights, source=str(cfg.init.checkpoint), may_lack=NGM_KEYS)
             model.set_sigma_delta(data.sigma_delta)
     r = cfg.readouts
     if r.any:
