@@ -49,7 +49,9 @@ def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -
     store = tmp_path / "demos"  # every stage's demos by rule in one store: real directories, no links
     takeovers = "takeovers_visfz_mt2_pepper_swap_6000_2_130-320"  # 400 seeds scaled; their own directory
     detours = "detours_0.5_0.02_0.06"  # the detoured demos' own directory
-    assert names(store) == [detours] + [f"{t}_{s:04d}" for t in recipes.TASKS for s in (100, 101, 102)] + [takeovers]
+    grasp_detours = "grasp_detours_0.5_0.02_0.06"  # the demos whose approaches are detoured: another
+    assert names(store) == [detours, grasp_detours] + [f"{t}_{s:04d}" for t in recipes.TASKS
+                                                       for s in (100, 101, 102)] + [takeovers]
     done = json.loads((store / takeovers / "takeovers_done.json").read_text())
     assert done["rule"] == "pepper_swap:2:6000:visfz_mt2:130:320" and done["policy_export"].endswith("visfz_mt2_fp16")
     assert not any(p.is_symlink() for p in store.iterdir())
@@ -118,6 +120,12 @@ def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -
     info = json.loads((store / detours / "pepper_swap_7000" / "episode.json").read_text())
     assert info["success"] and len(info["detours"]) == 2
     assert meta(tmp_path, "visfz_mt2_soup21")["average_of"] == ["visfz_mt2", "visfz_mt2", "visfz_mt2_dt2"]
+    # shelf_placement's approach detours: recorded with --grasp-detours into their own directory
+    sg = meta(tmp_path, "visfz_mt2_sg")
+    assert names(store / grasp_detours) == ["shelf_placement_7000"] and "shelf_placement_7000" in sg["episodes"]
+    assert sg["train_config"]["data"]["demos"][-1]["detour_at"] == "grasp"
+    info = json.loads((store / grasp_detours / "shelf_placement_7000" / "episode.json").read_text())
+    assert info["success"] and len(info["grasp_detours"]) == 2 and "detours" not in info
     # Table 4's twins of visfz_mt2_dtb: its init and data, suffix conditioning with the NGM route left out
     dtb = meta(tmp_path, "visfz_mt2_dtb")
     for dec in ("block_ar", "token_ar"):

@@ -229,3 +229,21 @@ def test_place_detours_are_drawn_per_seed_and_recorded(tmp_path: Path, capsys: p
     with pytest.raises(SystemExit):
         demos.main(["--task", "pepper_swap", "--episodes", "1", "--out", str(out), "--place-detours", "0.5:0.2"])
     assert "expected PROB:LO:HI" in capsys.readouterr().err
+
+
+def test_grasp_detours_are_recorded_apart_from_place_detours(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """``--grasp-detours``: the approaches' drawn offsets are in episode.json under their own key (no place
+    detours written), and a bad argument names the flag."""
+    from wayvla_sim.scripted import Detours
+
+    out = tmp_path / "g"
+    assert demos.main(["--task", "shelf_placement", "--episodes", "1", "--seed-start", "7000", "--out", str(out),
+                       "--image-size", "32", "--camera-rate", "2", "--grasp-detours", "0.5:0.02:0.06"]) == 0
+    info = json.loads((out / "shelf_placement_7000" / "episode.json").read_text())
+    assert info["success"] and "detours" not in info
+    want = Detours(0.5, 0.02, 0.06, "grasp").draw(7000)
+    assert info["grasp_detours"] == [None if o is None else pytest.approx(o.tolist(), abs=1e-4) for o in want]
+    assert any(o is not None for o in want)  # seed 7000 detours at least one arm: the test sees a detour
+    with pytest.raises(SystemExit):
+        demos.main(["--task", "shelf_placement", "--episodes", "1", "--out", str(out), "--grasp-detours", "1"])
+    assert "--grasp-detours '1': expected PROB:LO:HI" in capsys.readouterr().err

@@ -180,6 +180,40 @@ def test_a_detoured_demo_stops_off_its_place_then_places_there(sim, task) -> Non
     assert max(closest) < 0.01, closest  # each arm passed over its off-centre stop
 
 
+@pytest.mark.parametrize("task", ["shelf_placement", "pepper_swap"])
+def test_a_grasp_detour_stops_off_the_object_then_grasps_it(sim, task) -> None:
+    """``--grasp-detours``: each arm's approach stops at pre-grasp height over its drawn offset from the object,
+    open, then corrects to over the object and grasps it: the episode still succeeds. Drawn from a stream of their
+    own: the same PROB:LO:HI gives other offsets than for the places."""
+    from wayvla_sim.scripted import Detours
+
+    seed = TASKS[task]().eval_seeds[0]
+    rule = Detours(1.0, 0.04, 0.05, "grasp")
+    offsets = rule.draw(seed)
+    assert not np.allclose(offsets[0], Detours(1.0, 0.04, 0.05).draw(seed)[0])
+    sim.reset(task, seed)
+    if task == "shelf_placement":
+        lay = sim.task.layout
+        a, b = lay["active"]
+        objs = (a, b) if lay["cells"][a][1] > lay["cells"][b][1] else (b, a)
+        objs = tuple(f"{c}_block" for c in objs)
+    else:
+        left = "red_pepper" if sim.task.layout["red_start"] == "left_plate" else "green_pepper"
+        objs = (left, "green_pepper" if left == "red_pepper" else "red_pepper")
+    stops = [sim.task.body_pos(sim.data, o)[:2] + off for o, off in zip(objs, offsets, strict=True)]
+    closest = [np.inf, np.inf]
+
+    def on_step(i, cmd):
+        for j, side in enumerate(robot.ARM_SIDES):
+            tcp = sim.tcp_pose(side)[0]
+            if cmd[14 + j] > robot.GRIPPER_STROKE_M / 2:  # open: on the way to the grasp
+                closest[j] = min(closest[j], float(np.linalg.norm(tcp[:2] - stops[j])))
+
+    ok, steps = run_episode(sim, task, seed, on_step=on_step, grasp_detours=offsets)
+    assert ok, f"{task} seed {seed} with grasp detours {offsets} failed after {steps} steps"
+    assert max(closest) < 0.01, closest  # each arm passed over its off-object stop
+
+
 def test_a_detour_out_of_reach_is_dropped_so_the_demo_still_succeeds(sim) -> None:
     """Seed 7025's drawn right-arm stop lies past the right arm's reach over the left plate (IK error 2.4 mm):
     the recorder plans without detours there rather than write a failed demo; a reachable one is kept."""
@@ -189,6 +223,6 @@ def test_a_detour_out_of_reach_is_dropped_so_the_demo_still_succeeds(sim) -> Non
     sim.reset("pepper_swap", 7025)
     with pytest.raises(PlanError, match="right arm cannot reach"):
         ScriptedExpert(sim, "pepper_swap", far)
-    assert feasible_detours(sim, "pepper_swap", 7025, far) is NO_DETOURS
+    assert feasible_detours(sim, "pepper_swap", 7025, far) == (NO_DETOURS, NO_DETOURS)
     near = (np.array([0.02, 0.0]), None)
-    assert feasible_detours(sim, "pepper_swap", 7025, near) is near
+    assert feasible_detours(sim, "pepper_swap", 7025, near)[0] is near

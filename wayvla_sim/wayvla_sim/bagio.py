@@ -72,6 +72,7 @@ class EpisodeInfo:
     steps: int
     takeover: dict | None = None  # a takeover demo: the policy that ran first and for how many control steps
     detours: list | None = None  # a perturbed demo: each arm's place offset [dx, dy] m, or None (scripted.Detours)
+    grasp_detours: list | None = None  # the same for each arm's approach to its object
 
 
 def _ns(t: float) -> int:
@@ -140,7 +141,7 @@ class EpisodeBagWriter:
 def write_episode_json(directory: Path | str, info: EpisodeInfo) -> Path:
     path = Path(directory) / "episode.json"
     d = asdict(info)
-    for key in ("takeover", "detours"):  # absent from a plain scripted demo: the original format
+    for key in ("takeover", "detours", "grasp_detours"):  # absent from a plain scripted demo: the original format
         if d[key] is None:
             del d[key]
     path.write_text(json.dumps(d, indent=2) + "\n")

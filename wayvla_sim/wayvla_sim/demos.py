@@ -134,21 +134,30 @@ def annotate_objects(sim: object, out: Path) -> int:
 
 
 def record_episode(sim: object, task: str, seed: int, out: Path, joint_hz: float = 100.0,
-                   camera_hz: float = 10.0, jpeg_quality: int = 90, detours: Detours | None = None) -> EpisodeInfo:
+                   camera_hz: float = 10.0, jpeg_quality: int = 90, detours: Detours | None = None,
+                   grasp_detours: Detours | None = None) -> EpisodeInfo:
     """Run the scripted expert on (task, seed) and write `<out>/<task>_<seed:04d>/`; returns its metadata.
-    ``detours``: perturb the places as drawn for this seed (recorded in ``episode.json``)."""
+    ``detours`` / ``grasp_detours``: perturb the places / the approaches as drawn for this seed (recorded in
+    ``episode.json``)."""
     from wayvla_sim.scripted import NO_DETOURS, feasible_detours, run_episode
 
-    offsets = NO_DETOURS if detours is None else feasible_detours(sim, task, seed, detours.draw(seed))
+    drawn_place = NO_DETOURS if detours is None else detours.draw(seed)
+    drawn_grasp = NO_DETOURS if grasp_detours is None else grasp_detours.draw(seed)
+    offsets, grasp_offsets = feasible_detours(sim, task, seed, drawn_place, drawn_grasp)
 
     path = episode_dir(out, task, seed)
     cameras = tuple(c for c in CAMERAS if c in tuple(getattr(sim, "cameras", CAMERAS)))
     with EpisodeBagWriter(path, sim.joint_names, jpeg_quality) as bag:
         rec = RecordingSim(sim, bag, joint_hz, camera_hz, cameras)
-        success, steps = run_episode(rec, task, seed, on_step=rec.record_command, detours=offsets)
-    drawn = None if detours is None else [None if o is None else [round(float(v), 4) for v in o] for o in offsets]
+        success, steps = run_episode(rec, task, seed, on_step=rec.record_command, detours=offsets,
+                                     grasp_detours=grasp_offsets)
+
+    def recorded(rule: Detours | None, drawn: tuple) -> list | None:
+        return None if rule is None else [None if o is None else [round(float(v), 4) for v in o] for o in drawn]
+
     info = EpisodeInfo(task=task, seed=seed, success=bool(success), instruction=rec.instruction,
-                       control_hz=CONTROL_HZ, steps=int(steps), detours=drawn)
+                       control_hz=CONTROL_HZ, steps=int(steps), detours=recorded(detours, offsets),
+                       grasp_detours=recorded(grasp_detours, grasp_offsets))
     write_episode_json(path, info)
     write_objects_json(path, rec.objects)
     return info
@@ -242,13 +251,17 @@ def record_takeovers(a: argparse.Namespace, seeds: list[int], fail: Callable[[st
     return 0
 
 
-def _detours(text: str) -> Detours:
+def _detours(text: str, at: str = "place") -> Detours:
     from wayvla_sim.scripted import Detours  # imports ruckig and the kinematics: only when asked
 
     try:
-        return Detours.parse(text)
+        return Detours.parse(text, at)
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _grasp_detours(text: str) -> Detours:
+    return _detours(text, "grasp")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -272,6 +285,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--place-detours", metavar="PROB:LO:HI", type=_detours, default=None,
                     help="perturbed demos: with probability PROB an arm's carry ends LO..HI m off its place, then "
                          "corrects to it (what to do off-centre, which plain demos never show), e.g. 0.5:0.02:0.06")
+    ap.add_argument("--grasp-detours", metavar="PROB:LO:HI", type=_grasp_detours, default=None,
+                    help="perturbed demos: with probability PROB an arm's approach stops LO..HI m off its object "
+                         "at pre-grasp height, then corrects to over it, e.g. 0.5:0.02:0.05")
     ap.add_argument("--overwrite", action="store_true", help="replace episode directories that exist")
     ap.add_argument("--skip-existing", action="store_true",
                     help="keep complete episodes that exist and record only the others")
@@ -330,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
     bar = tqdm(seeds, desc=f"{a.task} demos", unit="episode")
     for i, seed in enumerate(bar):
         info = record_episode(sim, a.task, seed, a.out, a.joint_rate, a.camera_rate, a.jpeg_quality,
-                              a.place_detours)
+                              a.place_detours, a.grasp_detours)
         n_ok += info.success
         bar.set_postfix(success=f"{n_ok}/{i + 1}", steps=info.steps)
     print(f"{a.task}: {n_ok}/{len(seeds)} episodes succeeded; bags in {a.out}")

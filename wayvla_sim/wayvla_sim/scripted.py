@@ -73,7 +73,7 @@ def natural_yaw(side: str, pos) -> float:
 def pick_place(side: str, obj_pos, obj_yaw: float, sym: float, grasp_z: float, place_pos, place_yaw: float | None,
                place_sym: float, release_z: float, carry_z: float = CARRY_Z, park=None,
                grasp_ref_yaw: float | None = None, tcp_z: float | None = None,
-               detour: np.ndarray | None = None) -> list[ArmKey]:
+               detour: np.ndarray | None = None, grasp_detour: np.ndarray | None = None) -> list[ArmKey]:
     """Keyframes of one pick-and-place. ``sym``: the object's grasp symmetry period about z (pi for a bar, pi/2 for
     a cube, small for a cylinder); grasp closes across the object's local x axis rotated by pi/2.
     ``place_yaw`` None = any orientation (use the natural one). ``park``: (pos) to hold at before placing.
@@ -81,7 +81,9 @@ def pick_place(side: str, obj_pos, obj_yaw: float, sym: float, grasp_z: float, p
     now; a pick that starts below the pre-grasp height (a takeover mid-descent) corrects its xy at that height, no
     lower than ``MIN_CLEARANCE`` above the grasp, instead of rising back first (what a policy would learn from the
     recovery: to hover). ``detour``: an xy offset from the place; the carry stops over that point first, then
-    corrects to the place (a demo of what to do when a carry ends off-centre, which unperturbed demos never show)."""
+    corrects to the place (a demo of what to do when a carry ends off-centre, which unperturbed demos never show).
+    ``grasp_detour``: the same for the approach: an xy offset from the object; the arm stops at pre-grasp height
+    over that point first, then corrects to over the object (a demo of an approach that ends off the object)."""
     obj_pos = np.asarray(obj_pos, float)
     ref = natural_yaw(side, obj_pos) if grasp_ref_yaw is None else grasp_ref_yaw
     g_yaw = _wrap_near(obj_yaw + np.pi / 2, ref, sym)
@@ -94,8 +96,11 @@ def pick_place(side: str, obj_pos, obj_yaw: float, sym: float, grasp_z: float, p
     p_nat = natural_yaw(side, place_pos)
     # the object turns with the gripper: object yaw at place = obj_yaw + (p_yaw - g_yaw)
     p_yaw = p_nat if place_yaw is None else _wrap_near(place_yaw + np.pi / 2, p_nat, place_sym)
-    keys = [ArmKey(above, g_yaw, OPEN), ArmKey(grasp, g_yaw, OPEN, hold=4), ArmKey(grasp, g_yaw, CLOSED, hold=12),
-            ArmKey(lift, g_yaw, CLOSED)]
+    keys = [] if grasp_detour is None else [
+        ArmKey(np.array([obj_pos[0] + grasp_detour[0], obj_pos[1] + grasp_detour[1], above_z]), g_yaw, OPEN,
+               hold=DETOUR_HOLD)]
+    keys += [ArmKey(above, g_yaw, OPEN), ArmKey(grasp, g_yaw, OPEN, hold=4), ArmKey(grasp, g_yaw, CLOSED, hold=12),
+             ArmKey(lift, g_yaw, CLOSED)]
     if park is not None:
         keys.append(ArmKey(np.asarray(park, float), natural_yaw(side, park), CLOSED))
     if detour is not None:
@@ -109,36 +114,42 @@ def pick_place(side: str, obj_pos, obj_yaw: float, sym: float, grasp_z: float, p
 
 
 DETOUR_HOLD = 3  # control steps the off-centre stop is held: the arm rests there, as while a plan is decoded
+DETOUR_KINDS = {"place": 0xDE70, "grasp": 0x6A5D}  # what a detour perturbs -> its random stream's key
 
 
 @dataclass(frozen=True)
 class Detours:
-    """Perturbed demos of the place (DART-style): each arm's carry ends, with probability ``prob``, at an xy offset
-    of ``lo``..``hi`` m in a random direction from its place, then corrects to it. Drawn per seed."""
+    """Perturbed demos (DART-style): each arm's carry ends, with probability ``prob``, at an xy offset of
+    ``lo``..``hi`` m in a random direction from its place, then corrects to it (``at="place"``); or its approach
+    ends so far off its object, then corrects to over it (``at="grasp"``). Drawn per seed, each kind from a
+    stream of its own."""
 
     prob: float
     lo: float
     hi: float
+    at: str = "place"
 
     def __post_init__(self) -> None:
         if not (0.0 < self.prob <= 1.0 and 0.0 < self.lo <= self.hi <= 0.15):
             raise ValueError(f"detours {self}: need 0 < PROB <= 1 and 0 < LO <= HI <= 0.15 m")
+        if self.at not in DETOUR_KINDS:
+            raise ValueError(f"detours at {self.at!r}: one of {', '.join(DETOUR_KINDS)}")
 
     @classmethod
-    def parse(cls, text: str) -> Detours:
-        """``PROB:LO:HI`` (the --place-detours argument), e.g. ``0.5:0.02:0.06``."""
+    def parse(cls, text: str, at: str = "place") -> Detours:
+        """``PROB:LO:HI`` (the --place-detours / --grasp-detours argument), e.g. ``0.5:0.02:0.06``."""
         try:
             prob, lo, hi = (float(x) for x in text.split(":"))
         except ValueError:
-            raise ValueError(f"--place-detours {text!r}: expected PROB:LO:HI, e.g. 0.5:0.02:0.06") from None
-        return cls(prob, lo, hi)
+            raise ValueError(f"--{at}-detours {text!r}: expected PROB:LO:HI, e.g. 0.5:0.02:0.06") from None
+        return cls(prob, lo, hi, at)
 
     def __str__(self) -> str:
         return f"{self.prob:g}:{self.lo:g}:{self.hi:g}"
 
     def draw(self, seed: int) -> tuple[np.ndarray | None, np.ndarray | None]:
         """The (left, right) xy offsets of episode ``seed``; None where that arm carries straight to its place."""
-        rng = np.random.default_rng([seed, 0xDE70])
+        rng = np.random.default_rng([seed, DETOUR_KINDS[self.at]])
         out = []
         for _ in robot.ARM_SIDES:
             hit, r, a = rng.random() < self.prob, rng.uniform(self.lo, self.hi), rng.uniform(0, 2 * np.pi)
@@ -149,17 +160,19 @@ class Detours:
 NO_DETOURS: tuple[None, None] = (None, None)
 
 
-def feasible_detours(sim, task: str, seed: int, detours: tuple) -> tuple:
-    """``detours`` if the expert can plan them from (task, seed)'s reset, else none (an off-centre stop out of an
-    arm's reach): a perturbed demo is still a demo that succeeds. Leaves the sim reset to (task, seed)."""
+def feasible_detours(sim, task: str, seed: int, detours: tuple, grasp_detours: tuple = NO_DETOURS
+                     ) -> tuple[tuple, tuple]:
+    """(place, grasp) offsets as given if the expert can plan them from (task, seed)'s reset, else none (an
+    off-centre stop out of an arm's reach): a perturbed demo is still a demo that succeeds. Leaves the sim reset
+    to (task, seed)."""
     sim.reset(task, seed)
-    if all(o is None for o in detours):
-        return NO_DETOURS
+    if all(o is None for o in (*detours, *grasp_detours)):
+        return NO_DETOURS, NO_DETOURS
     try:
-        ScriptedExpert(sim, task, detours)
+        ScriptedExpert(sim, task, detours, grasp_detours)
     except PlanError:
-        return NO_DETOURS
-    return detours
+        return NO_DETOURS, NO_DETOURS
+    return detours, grasp_detours
 
 
 class PlanError(RuntimeError):
@@ -221,12 +234,12 @@ def home_keys(side: str) -> list[ArmKey]:
 class ScriptedExpert:
     """Plans from the sim's current state; ``next_command(t_step)`` / iteration yields 30 Hz (16,) commands."""
 
-    def __init__(self, sim, task_name: str, detours: tuple = NO_DETOURS) -> None:
+    def __init__(self, sim, task_name: str, detours: tuple = NO_DETOURS, grasp_detours: tuple = NO_DETOURS) -> None:
         if task_name not in PLANNERS:
             raise ValueError(f"no scripted expert for task {task_name!r}; known: {', '.join(PLANNERS)}")
         self.sim = sim
         q0 = sim.command()
-        self.keys: list[Key] = PLANNERS[task_name](sim, q0[:14], q0[14:], detours)
+        self.keys: list[Key] = PLANNERS[task_name](sim, q0[:14], q0[14:], detours, grasp_detours)
         self._q0 = q0
         self._it = self._commands()
         self._t = 0
@@ -278,14 +291,16 @@ def tcp_height(sim, side: str) -> float:
     return float(sim.tcp_pose(side)[0][2])
 
 
-def _plan_pepper_banana(sim, q0, g0, detours=NO_DETOURS) -> list[Key]:
+def _plan_pepper_banana(sim, q0, g0, detours=NO_DETOURS, grasp_detours=NO_DETOURS) -> list[Key]:
     t, d = sim.task, sim.data
     pep, ban = t.body_pos(d, "pepper"), t.body_pos(d, "banana")
     lb, rb = t.layout["left_box"], t.layout["right_box"]
     left = pick_place("left", pep, 0.0, grasp_period(t, "pepper"), 0.038, lb, None, np.pi,
-                      release_z=0.008 + 0.035 + 0.03, tcp_z=tcp_height(sim, "left"), detour=detours[0])
+                      release_z=0.008 + 0.035 + 0.03, tcp_z=tcp_height(sim, "left"), detour=detours[0],
+                      grasp_detour=grasp_detours[0])
     right = pick_place("right", ban, t.body_yaw(d, "banana"), grasp_period(t, "banana"), 0.035, rb, 0.0, np.pi,
-                       release_z=0.008 + 0.017 + 0.03, tcp_z=tcp_height(sim, "right"), detour=detours[1])
+                       release_z=0.008 + 0.017 + 0.03, tcp_z=tcp_height(sim, "right"), detour=detours[1],
+                       grasp_detour=grasp_detours[1])
     L = solve_arm("left", left + home_keys("left"), q0)
     R = solve_arm("right", right + home_keys("right"), q0)
     return merge(q0, g0, L, R) + [Key(np.concatenate([L[-1][0], R[-1][0]]), np.full(2, OPEN), hold=10)]
@@ -302,7 +317,7 @@ def holding(sim, side: str, obj: str, g0: np.ndarray) -> bool:
     return bool(closed and np.linalg.norm(sim.task.body_pos(sim.data, obj) - sim.tcp_pose(side)[0]) < HOLD_RADIUS)
 
 
-def _plan_pepper_swap(sim, q0, g0, detours=NO_DETOURS) -> list[Key]:
+def _plan_pepper_swap(sim, q0, g0, detours=NO_DETOURS, grasp_detours=NO_DETOURS) -> list[Key]:
     t, d = sim.task, sim.data
     lay = t.layout
     left_obj = "red_pepper" if lay["red_start"] == "left_plate" else "green_pepper"
@@ -310,24 +325,27 @@ def _plan_pepper_swap(sim, q0, g0, detours=NO_DETOURS) -> list[Key]:
     pl, pr = t.body_pos(d, left_obj), t.body_pos(d, right_obj)
     lp, rp = lay["left_plate"], lay["right_plate"]
     rz = 0.008 + 0.035 + 0.025
+    held = bool(np.any(g0 < OPEN / 2))  # a takeover after a grasp: no approach to perturb
+    gd = NO_DETOURS if held else grasp_detours
     lk = pick_place("left", pl, 0.0, grasp_period(t, left_obj), 0.046, rp, None, np.pi, rz,
-                    tcp_z=tcp_height(sim, "left"), detour=detours[0])
+                    tcp_z=tcp_height(sim, "left"), detour=detours[0], grasp_detour=gd[0])
     rk = pick_place("right", pr, 0.0, grasp_period(t, right_obj), 0.046, lp, None, np.pi, rz,
-                    tcp_z=tcp_height(sim, "right"), detour=detours[1])
+                    tcp_z=tcp_height(sim, "right"), detour=detours[1], grasp_detour=gd[1])
+    nl, nr = (4 + (o is not None) for o in gd)  # each pick's keys up to its lift
     park_l, park_r = np.array([-0.17, 0.36, CARRY_Z]), np.array([-0.17, -0.36, CARRY_Z])
-    if np.any(g0 < OPEN / 2):  # a takeover after a grasp: carry on from what each arm holds
+    if held:  # carry on from what each arm holds
         return _swap_from_held(sim, q0, g0, (left_obj, right_obj), (rp, lp), (lk[4:], rk[4:]), (park_l, park_r))
     # phase 1 (parallel): both arms pick and carry to their parking spots
-    ln = [k for k in lk[:4]] + [ArmKey(park_l, natural_yaw("left", park_l), CLOSED)]
-    rn = [k for k in rk[:4]] + [ArmKey(park_r, natural_yaw("right", park_r), CLOSED)]
+    ln = [k for k in lk[:nl]] + [ArmKey(park_l, natural_yaw("left", park_l), CLOSED)]
+    rn = [k for k in rk[:nr]] + [ArmKey(park_r, natural_yaw("right", park_r), CLOSED)]
     L1, R1 = solve_arm("left", ln, q0), solve_arm("right", rn, q0)
     keys = merge(q0, g0, L1, R1)
     q, g = keys[-1].q, keys[-1].grip
     # phase 2: left places onto the right plate and goes home; phase 3: right places onto the left plate
-    L2 = solve_arm("left", lk[4:] + home_keys("left"), q)
+    L2 = solve_arm("left", lk[nl:] + home_keys("left"), q)
     keys += merge(q, g, L2, None)
     q, g = keys[-1].q, keys[-1].grip
-    R2 = solve_arm("right", rk[4:] + home_keys("right"), q)
+    R2 = solve_arm("right", rk[nr:] + home_keys("right"), q)
     keys += merge(q, g, None, R2)
     return keys + [Key(keys[-1].q, np.full(2, OPEN), hold=10)]
 
@@ -363,7 +381,7 @@ def _swap_from_held(sim, q0, g0, objs, targets, place_keys, parks) -> list[Key]:
     return keys + [Key(keys[-1].q, np.full(2, OPEN), hold=10)]
 
 
-def _plan_shelf(sim, q0, g0, detours=NO_DETOURS) -> list[Key]:
+def _plan_shelf(sim, q0, g0, detours=NO_DETOURS, grasp_detours=NO_DETOURS) -> list[Key]:
     t, d = sim.task, sim.data
     lay = t.layout
     a, b = lay["active"]
@@ -377,7 +395,7 @@ def _plan_shelf(sim, q0, g0, detours=NO_DETOURS) -> list[Key]:
         # close along y (sideways) so the open pads do not reach towards the shelf in front of the blocks
         plans[side] = pick_place(side, p, t.body_yaw(d, f"{c}_block"), grasp_period(t, f"{c}_block"), 0.035,
                                  lay["cells"][c], None, np.pi / 2, release, carry_z=carry, grasp_ref_yaw=np.pi / 2,
-                                 detour=detours[i])
+                                 detour=detours[i], grasp_detour=grasp_detours[i])
     pl, pr = t.body_pos(d, f"{lc}_block"), t.body_pos(d, f"{rc}_block")
     if pl[1] > pr[1] - 0.02:  # no crossing: both arms work at once
         L = solve_arm("left", plans["left"] + home_keys("left"), q0)
@@ -396,22 +414,24 @@ PLANNERS: dict[str, Callable] = {"pepper_banana": _plan_pepper_banana, "pepper_s
 
 
 def run_episode(sim, task: str, seed: int, on_step: Callable[[int, np.ndarray], None] | None = None,
-                detours: tuple = NO_DETOURS) -> tuple[bool, int]:
+                detours: tuple = NO_DETOURS, grasp_detours: tuple = NO_DETOURS) -> tuple[bool, int]:
     """Reset ``sim`` to (task, seed), run the scripted expert at 30 Hz until it is done or the task's step budget
     is spent. ``on_step(step_index, command)`` is called each control step before the command is applied
-    (so a recorder sees the state the command was computed from). ``detours``: per-arm place offsets
+    (so a recorder sees the state the command was computed from). ``detours`` / ``grasp_detours``: per-arm
+    place / approach offsets
     (``Detours.draw``). Returns (success, control steps)."""
     sim.reset(task, seed)
-    return run_from_here(sim, task, on_step, detours=detours)
+    return run_from_here(sim, task, on_step, detours=detours, grasp_detours=grasp_detours)
 
 
 def run_from_here(sim, task: str, on_step: Callable[[int, np.ndarray], None] | None = None,
-                  budget: int | None = None, detours: tuple = NO_DETOURS) -> tuple[bool, int]:
+                  budget: int | None = None, detours: tuple = NO_DETOURS, grasp_detours: tuple = NO_DETOURS
+                  ) -> tuple[bool, int]:
     """The scripted expert from the sim's current state (objects where they are now, arms at their last command),
     for at most ``budget`` control steps (default: the task's step budget); as ``run_episode`` otherwise. A plan
     that cannot be made from here (an unreachable pose) is a failed episode of 0 steps."""
     try:
-        expert = ScriptedExpert(sim, task, detours)
+        expert = ScriptedExpert(sim, task, detours, grasp_detours)
     except PlanError:
         return False, 0
     budget = sim.task.step_budget if budget is None else budget

@@ -116,6 +116,28 @@ def test_detoured_demos_lie_in_their_own_directory_and_record_with_their_detours
             config_from_flags(["--demos", bad])
 
 
+def test_grasp_detoured_demos_are_a_rule_of_their_own(tmp_path: Path) -> None:
+    """``--demos TASK:N:SEED:grasp:PROB:LO:HI``: demos whose approaches are detoured lie in a directory of their
+    own (not the place detours'), are recorded with ``--grasp-detours``, and say so in their description and
+    metadata; a rule of place detours keeps its metadata as before."""
+    cfg = config_from_flags(["--data", str(tmp_path), "--demos", "shelf_placement:2:7100:0.5:0.02:0.06",
+                             "shelf_placement:2:7000:grasp:0.5:0.02:0.06"])
+    place, grasp = cfg.data.demos
+    assert cfg.data.episode_names()[0] == "detours_0.5_0.02_0.06/shelf_placement_7100"
+    assert grasp == Demos("shelf_placement", 2, 7000, (0.5, 0.02, 0.06), "grasp") and place.detour_at == "place"
+    assert Demos.parse(str(grasp)) == grasp and str(grasp) == "shelf_placement:2:7000:grasp:0.5:0.02:0.06"
+    assert grasp.names() == ["grasp_detours_0.5_0.02_0.06/shelf_placement_7000",
+                             "grasp_detours_0.5_0.02_0.06/shelf_placement_7001"]
+    assert "with 0.5 of their approaches detoured by 2-6 cm" in grasp.describe()
+    assert grasp.command(tmp_path, 56)[-2:] == ["--grasp-detours", "0.5:0.02:0.06"]
+    rules = cfg.to_dict()["data"]["demos"]
+    assert rules[1]["detour_at"] == "grasp" and "detour_at" not in rules[0]
+    with pytest.raises(ConfigError, match="grasp:"):
+        config_from_flags(["--demos", "shelf_placement:2:7000:reach:0.5:0.02:0.06"])
+    with pytest.raises(ConfigError, match="detour_at 'reach'"):
+        Demos("shelf_placement", 2, 7000, (0.5, 0.02, 0.06), "reach")
+
+
 def test_the_registry_is_a_chain_of_stages_each_after_its_parents() -> None:
     names = list(recipes.STAGES)
     for k, s in enumerate(recipes.STAGES.values()):

@@ -23,6 +23,7 @@ from typing import Any
 from wayvla_core.models.vla import FM_WEIGHT
 
 DEMO_SEED_START = 100  # training demos' first seed (the tasks' evaluation seeds are 1000+, tuning seeds 9000+)
+DETOUR_AT = ("place", "grasp")  # what a rule's detours perturb (wayvla-sim-demos --place-detours, --grasp-detours)
 
 
 class ConfigError(ValueError):
@@ -42,13 +43,15 @@ def _prob(v: float) -> bool:
 @dataclass(frozen=True)
 class Demos:
     """``episodes`` scripted demonstrations of ``task`` on consecutive seeds from ``seed_start``, as
-    ``wayvla-sim-demos`` names them (``<task>_<seed:04d>``). With ``detours`` (PROB, LO, HI) their places are
-    perturbed (``wayvla-sim-demos --place-detours``), recorded in a directory of the store of their own."""
+    ``wayvla-sim-demos`` names them (``<task>_<seed:04d>``). With ``detours`` (PROB, LO, HI) their places
+    (``detour_at="place"``, ``wayvla-sim-demos --place-detours``) or their approaches to the objects
+    (``"grasp"``, ``--grasp-detours``) are perturbed, recorded in a directory of the store of their own."""
 
     task: str
     episodes: int
     seed_start: int = DEMO_SEED_START
     detours: tuple[float, float, float] | None = None
+    detour_at: str = "place"
 
     def __post_init__(self) -> None:
         _check(bool(self.task) and self.episodes >= 1 and self.seed_start >= 0,
@@ -57,11 +60,16 @@ class Demos:
             prob, lo, hi = self.detours
             _check(0 < prob <= 1 and 0 < lo <= hi <= 0.15,
                    f"Demos({self.task!r}) detours {self.detours}: need 0 < PROB <= 1 and 0 < LO <= HI <= 0.15 m")
+        _check(self.detour_at in DETOUR_AT, f"Demos({self.task!r}) detour_at {self.detour_at!r}: one of "
+                                            f"{', '.join(DETOUR_AT)}")
 
     @property
     def subdir(self) -> str:
         """Where in the store the demos lie: the store itself, or a directory named by their detours."""
-        return "" if self.detours is None else "detours_{:g}_{:g}_{:g}".format(*self.detours)
+        if self.detours is None:
+            return ""
+        return ("" if self.detour_at == "place" else f"{self.detour_at}_") + "detours_{:g}_{:g}_{:g}".format(
+            *self.detours)
 
     @property
     def seeds(self) -> range:
@@ -76,34 +84,42 @@ class Demos:
 
     def __str__(self) -> str:  # the --demos argument
         text = f"{self.task}:{self.episodes}:{self.seed_start}"
-        return text if self.detours is None else f"{text}:{self._detours_arg()}"
+        if self.detours is None:
+            return text
+        return f"{text}:{'' if self.detour_at == 'place' else self.detour_at + ':'}{self._detours_arg()}"
 
     @classmethod
     def parse(cls, text: str) -> Demos:
-        """``TASK:N[:SEED_START[:PROB:LO:HI]]`` (the --demos argument; the last three: place detours)."""
+        """``TASK:N[:SEED_START[:[grasp:]PROB:LO:HI]]`` (the --demos argument; the last three: place detours, or
+        approach detours after ``grasp:``)."""
         parts = text.split(":")
         try:
+            at = "place"
+            if len(parts) == 7 and parts[3] in DETOUR_AT:
+                at = parts.pop(3)
             if len(parts) not in (2, 3, 6):
                 raise ValueError
             detours = tuple(float(x) for x in parts[3:]) or None
-            return cls(parts[0], int(parts[1]), int(parts[2]) if len(parts) >= 3 else DEMO_SEED_START, detours)
+            return cls(parts[0], int(parts[1]), int(parts[2]) if len(parts) >= 3 else DEMO_SEED_START, detours, at)
         except (ValueError, ConfigError):
-            raise argparse.ArgumentTypeError(f"{text!r}: TASK:N[:SEED_START[:PROB:LO:HI]], e.g. pepper_banana:512:100 "
-                                             "or pepper_swap:384:7000:0.5:0.02:0.06") from None
+            raise argparse.ArgumentTypeError(f"{text!r}: TASK:N[:SEED_START[:[grasp:]PROB:LO:HI]], e.g. "
+                                             "pepper_banana:512:100, pepper_swap:384:7000:0.5:0.02:0.06 or "
+                                             "shelf_placement:384:7000:grasp:0.5:0.02:0.06") from None
 
     def describe(self) -> str:
         text = f"{self.episodes} {self.task} demos (seeds {self.seed_start}..{self.seeds[-1]})"
         if self.detours is None:
             return text
         prob, lo, hi = self.detours
-        return f"{text} with {prob:g} of their places detoured by {lo * 100:g}-{hi * 100:g} cm"
+        what = "places" if self.detour_at == "place" else "approaches"
+        return f"{text} with {prob:g} of their {what} detoured by {lo * 100:g}-{hi * 100:g} cm"
 
     def command(self, out: Path, image_size: int) -> list[str]:
         """The command that records (only the missing of) these demos into the store ``out``."""
         cmd = ["wayvla-sim-demos", "--task", self.task, "--episodes", str(self.episodes), "--seed-start",
                str(self.seed_start), "--out", str(Path(out) / self.subdir), "--image-size", str(image_size),
                "--skip-existing"]
-        return cmd if self.detours is None else [*cmd, "--place-detours", self._detours_arg()]
+        return cmd if self.detours is None else [*cmd, f"--{self.detour_at}-detours", self._detours_arg()]
 
 
 @dataclass(frozen=True)
@@ -545,6 +561,8 @@ class TrainConfig:
         for rule in d["data"]["demos"]:
             if rule["detours"] is None:
                 del rule["detours"]
+            if rule["detour_at"] == "place":
+                del rule["detour_at"]
         return d
 
     def with_(self, **paths: Any) -> TrainConfig:

@@ -189,6 +189,7 @@ def _bundle() -> tuple[Stage, ...]:
     mt2_demos = DataSpec(demos=(Demos("pepper_banana", 256), Demos("pepper_swap", 512), Demos("shelf_placement", 128)))
     dt_demos = replace(mt2_demos, demos=(*mt2_demos.demos, Demos("pepper_swap", 384, 7000, DETOURS)))
     dt2_demos = replace(dt_demos, demos=(*dt_demos.demos, Demos("pepper_banana", 256, 7000, DETOURS)))
+    sg_demos = replace(mt2_demos, demos=(*mt2_demos.demos, Demos("shelf_placement", 384, 7000, DETOURS, "grasp")))
     stages += [
         frozen("visfz", "1500", "vision", "the planner and expert on that encoder, frozen", self_feed=0.5),
         frozen("visfz_sf1", "1500", "visfz", "every planner window fed its own decoded blocks"),
@@ -239,6 +240,11 @@ def _bundle() -> tuple[Stage, ...]:
         frozen("visfz_mt2_dtb", "1500", MULTITASK2, "visfz_mt2 on its demos and both pepper tasks' detoured demos",
                data=dt2_demos, seed=8, from_export=True, committed=MULTITASK2_REV),
     ]
+    # shelf_placement fails at the grasp (the policy's approach ends ~5 cm off a block; with oracle plans this
+    # expert solves 7 / 10 tuning seeds): the approach's recovery shown on purpose, as the detours did for the place
+    stages.append(frozen("visfz_mt2_sg", "1500", MULTITASK2, "visfz_mt2 on its demos and 384 shelf_placement demos "
+                         "whose approaches are detoured", data=sg_demos, seed=9, from_export=True,
+                         committed=MULTITASK2_REV))
     # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
     # route left out, the expert trained on with its suffix alone) and the planner's decoder, nothing else (init,
     # data, seed, steps)
