@@ -42,7 +42,7 @@ def meta(tmp: Path, run: str) -> dict:
 
 
 @pytest.mark.integration
-@pytest.mark.timeout(900)  # twenty-one tiny training runs and their data, then all of it again (kept)
+@pytest.mark.timeout(900)  # every stage of the registry as a tiny run, with its data, then all of it again (kept)
 def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -> None:
     r = make_policy(tmp_path)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
@@ -122,7 +122,8 @@ def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -
     assert meta(tmp_path, "visfz_mt2_soup21")["average_of"] == ["visfz_mt2", "visfz_mt2", "visfz_mt2_dt2"]
     # shelf_placement's approach detours: recorded with --grasp-detours into their own directory
     sg = meta(tmp_path, "visfz_mt2_sg")
-    assert names(store / grasp_detours) == ["shelf_placement_7000"] and "shelf_placement_7000" in sg["episodes"]
+    assert names(store / grasp_detours) == ["shelf_placement_7000", "shelf_placement_7001"]  # 384 scaled
+    assert {"shelf_placement_7000", "shelf_placement_7001"} <= set(sg["episodes"])
     assert sg["train_config"]["data"]["demos"][-1]["detour_at"] == "grasp"
     info = json.loads((store / grasp_detours / "shelf_placement_7000" / "episode.json").read_text())
     assert info["success"] and len(info["grasp_detours"]) == 2 and "detours" not in info
