@@ -231,6 +231,29 @@ def test_place_detours_are_drawn_per_seed_and_recorded(tmp_path: Path, capsys: p
     assert "expected PROB:LO:HI" in capsys.readouterr().err
 
 
+def test_a_detoured_demo_that_fails_is_recorded_plain(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A perturbed demo that ends in failure would teach the failure: its seed is recorded again without
+    detours, and its episode.json says so (no offsets drawn for either arm)."""
+    from wayvla_sim import scripted
+
+    real = scripted.run_episode
+    tries = []
+
+    def failing_when_detoured(sim, task, seed, **kw):
+        ok, steps = real(sim, task, seed, **kw)
+        detoured = any(o is not None for o in (*kw["detours"], *kw["grasp_detours"]))
+        tries.append(detoured)
+        return ok and not detoured, steps
+
+    monkeypatch.setattr(scripted, "run_episode", failing_when_detoured)
+    out = tmp_path / "g"
+    assert demos.main(["--task", "shelf_placement", "--episodes", "1", "--seed-start", "7000", "--out", str(out),
+                       "--image-size", "32", "--camera-rate", "2", "--grasp-detours", "1:0.02:0.06"]) == 0
+    info = json.loads((out / "shelf_placement_7000" / "episode.json").read_text())
+    assert tries == [True, False] and info["success"] and info["grasp_detours"] == [None, None]
+    assert sorted(p.name for p in out.iterdir()) == ["shelf_placement_7000"]
+
+
 def test_grasp_detours_are_recorded_apart_from_place_detours(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     """``--grasp-detours``: the approaches' drawn offsets are in episode.json under their own key (no place
     detours written), and a bad argument names the flag."""

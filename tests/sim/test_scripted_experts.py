@@ -214,6 +214,23 @@ def test_a_grasp_detour_stops_off_the_object_then_grasps_it(sim, task) -> None:
     assert max(closest) < 0.01, closest  # each arm passed over its off-object stop
 
 
+def test_one_arm_s_grasp_detour_keeps_both_grippers_closing_together(sim) -> None:
+    """Seed 7027 detours the right arm's approach alone: the left rests over its block as long, so both grippers
+    close at the same control step as in the plain demo (before, the left closed first and the right's pads,
+    closing beside it, knocked the left's block out: the demo failed)."""
+    offsets = (None, np.array([0.0418, -0.0374]))
+    first_closed = {}
+
+    def on_step(i, cmd):
+        for j in range(2):
+            if cmd[14 + j] < robot.GRIPPER_STROKE_M / 2:
+                first_closed.setdefault(j, i)
+
+    ok, steps = run_episode(sim, "shelf_placement", 7027, on_step=on_step, grasp_detours=offsets)
+    assert ok, f"shelf_placement 7027 with grasp detours {offsets} failed after {steps} steps"
+    assert first_closed[0] == first_closed[1], first_closed
+
+
 def test_a_detour_out_of_reach_is_dropped_so_the_demo_still_succeeds(sim) -> None:
     """Seed 7025's drawn right-arm stop lies past the right arm's reach over the left plate (IK error 2.4 mm):
     the recorder plans without detours there rather than write a failed demo; a reachable one is kept."""

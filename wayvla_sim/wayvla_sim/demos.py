@@ -147,10 +147,16 @@ def record_episode(sim: object, task: str, seed: int, out: Path, joint_hz: float
 
     path = episode_dir(out, task, seed)
     cameras = tuple(c for c in CAMERAS if c in tuple(getattr(sim, "cameras", CAMERAS)))
-    with EpisodeBagWriter(path, sim.joint_names, jpeg_quality) as bag:
-        rec = RecordingSim(sim, bag, joint_hz, camera_hz, cameras)
-        success, steps = run_episode(rec, task, seed, on_step=rec.record_command, detours=offsets,
-                                     grasp_detours=grasp_offsets)
+    while True:
+        with EpisodeBagWriter(path, sim.joint_names, jpeg_quality) as bag:
+            rec = RecordingSim(sim, bag, joint_hz, camera_hz, cameras)
+            success, steps = run_episode(rec, task, seed, on_step=rec.record_command, detours=offsets,
+                                         grasp_detours=grasp_offsets)
+        if success or all(o is None for o in (*offsets, *grasp_offsets)):
+            break
+        # a perturbed demo that fails teaches the failure: this seed is recorded again as a plain demo
+        shutil.rmtree(path)
+        offsets, grasp_offsets = NO_DETOURS, NO_DETOURS
 
     def recorded(rule: Detours | None, drawn: tuple) -> list | None:
         return None if rule is None else [None if o is None else [round(float(v), 4) for v in o] for o in drawn]

@@ -160,6 +160,15 @@ class Detours:
 NO_DETOURS: tuple[None, None] = (None, None)
 
 
+def in_step(grasp_detours: tuple) -> tuple:
+    """Grasp offsets for two arms that pick side by side: where one arm's approach is detoured, the other rests
+    over its own object as long (a zero offset), so that their keyframes stay paired and both grippers close at
+    once (one arm's pads closing next to the other's closed ones knocked its block out)."""
+    if all(o is None for o in grasp_detours) or all(o is not None for o in grasp_detours):
+        return grasp_detours
+    return tuple(np.zeros(2) if o is None else o for o in grasp_detours)
+
+
 def feasible_detours(sim, task: str, seed: int, detours: tuple, grasp_detours: tuple = NO_DETOURS
                      ) -> tuple[tuple, tuple]:
     """(place, grasp) offsets as given if the expert can plan them from (task, seed)'s reset, else none (an
@@ -293,6 +302,7 @@ def tcp_height(sim, side: str) -> float:
 
 def _plan_pepper_banana(sim, q0, g0, detours=NO_DETOURS, grasp_detours=NO_DETOURS) -> list[Key]:
     t, d = sim.task, sim.data
+    grasp_detours = in_step(grasp_detours)
     pep, ban = t.body_pos(d, "pepper"), t.body_pos(d, "banana")
     lb, rb = t.layout["left_box"], t.layout["right_box"]
     left = pick_place("left", pep, 0.0, grasp_period(t, "pepper"), 0.038, lb, None, np.pi,
@@ -326,12 +336,12 @@ def _plan_pepper_swap(sim, q0, g0, detours=NO_DETOURS, grasp_detours=NO_DETOURS)
     lp, rp = lay["left_plate"], lay["right_plate"]
     rz = 0.008 + 0.035 + 0.025
     held = bool(np.any(g0 < OPEN / 2))  # a takeover after a grasp: no approach to perturb
-    gd = NO_DETOURS if held else grasp_detours
+    gd = NO_DETOURS if held else in_step(grasp_detours)
     lk = pick_place("left", pl, 0.0, grasp_period(t, left_obj), 0.046, rp, None, np.pi, rz,
                     tcp_z=tcp_height(sim, "left"), detour=detours[0], grasp_detour=gd[0])
     rk = pick_place("right", pr, 0.0, grasp_period(t, right_obj), 0.046, lp, None, np.pi, rz,
                     tcp_z=tcp_height(sim, "right"), detour=detours[1], grasp_detour=gd[1])
-    nl, nr = (4 + (o is not None) for o in gd)  # each pick's keys up to its lift
+    nl = nr = 4 + (gd[0] is not None)  # each pick's keys up to its lift
     park_l, park_r = np.array([-0.17, 0.36, CARRY_Z]), np.array([-0.17, -0.36, CARRY_Z])
     if held:  # carry on from what each arm holds
         return _swap_from_held(sim, q0, g0, (left_obj, right_obj), (rp, lp), (lk[4:], rk[4:]), (park_l, park_r))
@@ -383,6 +393,7 @@ def _swap_from_held(sim, q0, g0, objs, targets, place_keys, parks) -> list[Key]:
 
 def _plan_shelf(sim, q0, g0, detours=NO_DETOURS, grasp_detours=NO_DETOURS) -> list[Key]:
     t, d = sim.task, sim.data
+    grasp_detours = in_step(grasp_detours)
     lay = t.layout
     a, b = lay["active"]
     # the block whose compartment is further left (+y) goes to the left arm
