@@ -241,7 +241,8 @@ def _bundle() -> tuple[Stage, ...]:
                data=dt2_demos, seed=8, from_export=True, committed=MULTITASK2_REV),
     ]
     # shelf_placement fails at the grasp (the policy's approach ends ~5 cm off a block; with oracle plans this
-    # expert solves 7 / 10 tuning seeds): the approach's recovery shown on purpose, as the detours did for the place
+    # expert solves 7 / 10 tuning seeds): the approach's recovery shown on purpose, as the detours did for the place.
+    # Measured: 36 + 31 + 0 / 50 against visfz_mt2's 43 + 30 + 0, not bundled (docs/experiments/multitask.md)
     stages.append(frozen("visfz_mt2_sg", "1500", MULTITASK2, "visfz_mt2 on its demos and 384 shelf_placement demos "
                          "whose approaches are detoured", data=sg_demos, seed=9, from_export=True,
                          committed=MULTITASK2_REV))
