@@ -248,7 +248,7 @@ class ScriptedExpert:
             raise ValueError(f"no scripted expert for task {task_name!r}; known: {', '.join(PLANNERS)}")
         self.sim = sim
         q0 = sim.command()
-        self.keys: list[Key] = PLANNERS[task_name](sim, q0[:14], q0[14:], detours, grasp_detours)
+        self.keys: list[Key] = PLANNERS[task_name](sim, q0[:14], q0[14:], detours, in_step(grasp_detours))
         self._q0 = q0
         self._it = self._commands()
         self._t = 0
@@ -302,7 +302,6 @@ def tcp_height(sim, side: str) -> float:
 
 def _plan_pepper_banana(sim, q0, g0, detours=NO_DETOURS, grasp_detours=NO_DETOURS) -> list[Key]:
     t, d = sim.task, sim.data
-    grasp_detours = in_step(grasp_detours)
     pep, ban = t.body_pos(d, "pepper"), t.body_pos(d, "banana")
     lb, rb = t.layout["left_box"], t.layout["right_box"]
     left = pick_place("left", pep, 0.0, grasp_period(t, "pepper"), 0.038, lb, None, np.pi,
@@ -336,26 +335,26 @@ def _plan_pepper_swap(sim, q0, g0, detours=NO_DETOURS, grasp_detours=NO_DETOURS)
     lp, rp = lay["left_plate"], lay["right_plate"]
     rz = 0.008 + 0.035 + 0.025
     held = bool(np.any(g0 < OPEN / 2))  # a takeover after a grasp: no approach to perturb
-    gd = NO_DETOURS if held else in_step(grasp_detours)
+    gd = NO_DETOURS if held else grasp_detours
     lk = pick_place("left", pl, 0.0, grasp_period(t, left_obj), 0.046, rp, None, np.pi, rz,
                     tcp_z=tcp_height(sim, "left"), detour=detours[0], grasp_detour=gd[0])
     rk = pick_place("right", pr, 0.0, grasp_period(t, right_obj), 0.046, lp, None, np.pi, rz,
                     tcp_z=tcp_height(sim, "right"), detour=detours[1], grasp_detour=gd[1])
-    nl = nr = 4 + (gd[0] is not None)  # each pick's keys up to its lift
+    n_pick = 4 + (gd[0] is not None)  # each pick's keys up to its lift (in_step: both arms detoured or neither)
     park_l, park_r = np.array([-0.17, 0.36, CARRY_Z]), np.array([-0.17, -0.36, CARRY_Z])
     if held:  # carry on from what each arm holds
         return _swap_from_held(sim, q0, g0, (left_obj, right_obj), (rp, lp), (lk[4:], rk[4:]), (park_l, park_r))
     # phase 1 (parallel): both arms pick and carry to their parking spots
-    ln = [k for k in lk[:nl]] + [ArmKey(park_l, natural_yaw("left", park_l), CLOSED)]
-    rn = [k for k in rk[:nr]] + [ArmKey(park_r, natural_yaw("right", park_r), CLOSED)]
+    ln = [k for k in lk[:n_pick]] + [ArmKey(park_l, natural_yaw("left", park_l), CLOSED)]
+    rn = [k for k in rk[:n_pick]] + [ArmKey(park_r, natural_yaw("right", park_r), CLOSED)]
     L1, R1 = solve_arm("left", ln, q0), solve_arm("right", rn, q0)
     keys = merge(q0, g0, L1, R1)
     q, g = keys[-1].q, keys[-1].grip
     # phase 2: left places onto the right plate and goes home; phase 3: right places onto the left plate
-    L2 = solve_arm("left", lk[nl:] + home_keys("left"), q)
+    L2 = solve_arm("left", lk[n_pick:] + home_keys("left"), q)
     keys += merge(q, g, L2, None)
     q, g = keys[-1].q, keys[-1].grip
-    R2 = solve_arm("right", rk[nr:] + home_keys("right"), q)
+    R2 = solve_arm("right", rk[n_pick:] + home_keys("right"), q)
     keys += merge(q, g, None, R2)
     return keys + [Key(keys[-1].q, np.full(2, OPEN), hold=10)]
 
@@ -393,7 +392,6 @@ def _swap_from_held(sim, q0, g0, objs, targets, place_keys, parks) -> list[Key]:
 
 def _plan_shelf(sim, q0, g0, detours=NO_DETOURS, grasp_detours=NO_DETOURS) -> list[Key]:
     t, d = sim.task, sim.data
-    grasp_detours = in_step(grasp_detours)
     lay = t.layout
     a, b = lay["active"]
     # the block whose compartment is further left (+y) goes to the left arm
