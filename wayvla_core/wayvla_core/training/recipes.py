@@ -246,6 +246,14 @@ def _bundle() -> tuple[Stage, ...]:
     stages.append(frozen("visfz_mt2_sg", "1500", MULTITASK2, "visfz_mt2 on its demos and 384 shelf_placement demos "
                          "whose approaches are detoured", data=sg_demos, seed=9, from_export=True,
                          committed=MULTITASK2_REV))
+    # the same data with the right wrist camera fed too: `small` reads the external and left wrist cameras, so the
+    # right arm's approach is seen at ~2 px a block; its wrist camera shows the block at 8-20 px as it nears it
+    # (the frozen encoder's tokens read the blocks to 3.5 cm from the external camera alone, 2.8 from all three)
+    three = ModelSpec("small", decoder="block_ar", conditioning="ngm",
+                      cameras=("external", "left_wrist", "right_wrist"))
+    stages.append(frozen("visfz_mt2_rw", "1500", MULTITASK2, "visfz_mt2_sg's run with the right wrist camera fed "
+                         "as well", data=sg_demos, seed=10, from_export=True, committed=MULTITASK2_REV,
+                         model=three))
     # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
     # route left out, the expert trained on with its suffix alone) and the planner's decoder, nothing else (init,
     # data, seed, steps)
