@@ -1,14 +1,18 @@
 """`wayvla-vision-probe`: renders labelled layouts, trains each config's encoder with a linear read-out, and prints
-the held-out position and yaw errors beside the layout-blind guess, per task; bad arguments are refused."""
+the held-out position and yaw errors beside the layout-blind guess, per task; with ``--checkpoint``, reads every
+camera through a saved policy's frozen encoder; bad arguments are refused."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from wayvla_eval.vision_probe import main
+from tests.core.expert.test_policy_checkpoint import trained_like
+from wayvla_core.checkpoint import load_checkpoint, save_checkpoint
+from wayvla_eval.vision_probe import main, ridge_error
 
 
 def test_probe_prints_each_configs_figures_per_task(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
@@ -30,3 +34,34 @@ def test_probe_refuses_pi05_and_unknown_configs(capsys: pytest.CaptureFixture) -
     assert main(["--config", "pi05"]) == 2
     assert main(["--config", "huge"]) == 2
     assert "one of" in capsys.readouterr().err
+
+
+def test_ridge_read_out_finds_a_linear_code_and_not_noise() -> None:
+    rng = np.random.default_rng(0)
+    y = rng.uniform(-0.15, 0.15, (200, 3, 2))  # three objects' x, y (m)
+    code = y.reshape(200, -1) @ rng.normal(size=(6, 64)) + 0.001 * rng.normal(size=(200, 64))
+    test = np.arange(200) % 5 == 0
+    err, _ = ridge_error(code, y, test)
+    noise, _ = ridge_error(rng.normal(size=(200, 64)), y, test)
+    blind = np.sqrt(((y[test] - y[~test].mean(0)) ** 2).sum(-1).mean()) * 100
+    assert err < 0.1 * blind and noise > 0.9 * blind
+
+
+def test_checkpoint_probe_reads_every_camera_of_a_saved_policy(tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture) -> None:
+    save_checkpoint(tmp_path / "ckpt", trained_like(seed=0))
+    out = tmp_path / "probe.json"
+    assert main(["--checkpoint", str(tmp_path / "ckpt"), "--task", "shelf_placement", "--per-task", "15",
+                 "--json", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    for cam in ("external", "left_wrist", "right_wrist", "all"):
+        assert any(ln.startswith(f"shelf_placement {cam} objects position error: ") for ln in lines), lines
+    fed = [ln.split()[1] for ln in lines if ln.endswith("fed to the model")]
+    assert fed == list(load_checkpoint(tmp_path / "ckpt").cfg.cameras)
+    res = json.loads(out.read_text())["results"]["shelf_placement"]
+    assert res["blind"] > 0 and all(res[c][0] > 0 for c in ("external", "all"))
+
+
+def test_checkpoint_probe_refuses_a_missing_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    assert main(["--checkpoint", str(tmp_path / "none"), "--task", "shelf_placement", "--per-task", "10"]) == 2
+    assert "none" in capsys.readouterr().err

@@ -10,6 +10,13 @@ steps, batch and seed. Prints, per config and task, on the held-out layouts: the
 error (cm, RMS) beside a layout-blind guess (the training mean), and the yaw error (squared error of the (cos,
 sin) pair over the blind guess's: 0 exact, 1 blind). The goals of shelf_placement are its compartments by colour,
 so their figure is also the colour probe; pepper_swap's objects are the red and the green pepper by name.
+
+    wayvla-vision-probe --checkpoint wayvla_core/wayvla_core/checkpoints/default --per-task 600
+
+With ``--checkpoint``, nothing is trained: the checkpoint's own encoder, frozen, encodes every camera of the robot
+at the reset pose, and a ridge read-out of its flattened tokens (its strength chosen by 5-fold cross-validation on
+the training layouts alone) finds the objects' positions, per camera and from all cameras together: which view a
+trained policy could read a scene from, and whether feeding it another camera would help.
 """
 
 from __future__ import annotations
@@ -49,6 +56,84 @@ def render(tasks: tuple[str, ...], per_task: int, seed_start: int) -> dict[str, 
         if objects:
             assert len(json.loads(objects[0])["initial_positions_m"]) <= MAX_OBJECTS
     sim.close()
+    return out
+
+
+def render_cameras(task: str, seeds: list[int], size: int, jpeg_quality: int = 90) -> tuple[dict, np.ndarray,
+                                                                                          np.ndarray]:
+    """({camera: [N, size, size, 3] uint8}, labels [N, MAX_OBJECTS, 4], valid [N, MAX_OBJECTS, 2]) of every camera
+    at the reset pose, JPEG and resized as the demos' images are."""
+    from wayvla_core.data.dataset import decode_resize
+    from wayvla_sim.bagio import CAMERAS
+    from wayvla_sim.demos import scene_layout
+    from wayvla_sim.sim import DualArmSim
+
+    sim = DualArmSim(image_size=224, cameras=CAMERAS)
+    images = {c: np.zeros((len(seeds), size, size, 3), np.uint8) for c in CAMERAS}
+    labels, valid = [], []
+    for i, seed in enumerate(tqdm(seeds, desc=f"{task} layouts", unit="layout")):
+        sim.reset(task, seed)
+        for c in CAMERAS:
+            ok, jpeg = cv2.imencode(".jpg", np.ascontiguousarray(sim.render(c)[..., ::-1]),
+                                    [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+            if not ok:
+                raise RuntimeError(f"JPEG encoding of {task} seed {seed} failed")
+            images[c][i] = decode_resize(jpeg.tobytes(), (size, size))
+        lab, val = object_labels(scene_layout(sim))
+        labels.append(lab)
+        valid.append(val)
+    n_objects = len(sim.task.scene_objects())
+    sim.close()
+    return images, np.stack(labels)[:, :n_objects], np.stack(valid)[:, :n_objects]
+
+
+def ridge_error(x: np.ndarray, y: np.ndarray, test: np.ndarray, lams=(1e0, 1e1, 1e2, 1e3, 1e4)) -> tuple[float,
+                                                                                                             float]:
+    """Held-out position RMS (cm) of a ridge read-out x -> y [N, K, 2] (m), its strength chosen by 5-fold
+    cross-validation on the training rows; and the lambda chosen."""
+    tr = np.flatnonzero(~test)
+    mu, sd = x[tr].mean(0), x[tr].std(0) + 1e-6
+    z = (x - mu) / sd
+    flat = y.reshape(len(y), -1)
+
+    def fit(rows: np.ndarray, lam: float) -> tuple[np.ndarray, np.ndarray]:  # dual form: fewer layouts than features
+        a, ym = z[rows], flat[rows].mean(0)
+        w = a.T @ np.linalg.solve(a @ a.T + lam * np.eye(len(rows)), flat[rows] - ym)
+        return w, ym
+
+    def rms(rows: np.ndarray, w: np.ndarray, ym: np.ndarray) -> float:
+        p = (z[rows] @ w + ym).reshape(len(rows), -1, 2)
+        return float(np.sqrt(((p - y[rows]) ** 2).sum(-1).mean()) * 100)
+
+    folds = np.arange(len(tr)) % 5
+    cv = {lam: np.mean([rms(tr[folds == k], *fit(tr[folds != k], lam)) for k in range(5)]) for lam in lams}
+    lam = min(cv, key=cv.get)
+    return rms(np.flatnonzero(test), *fit(tr, lam)), lam
+
+
+def probe_checkpoint(path: str, tasks: tuple[str, ...], per_task: int, seed_start: int, held: int = 5) -> dict:
+    """{task: {"blind": cm, camera or "all": (cm, lambda)}}: a frozen-token ridge probe of each camera."""
+    from wayvla_core.checkpoint import load_checkpoint
+
+    model = load_checkpoint(path)
+    enc, size = model.planner.vision, model.cfg.image_size
+    out = {}
+    seeds = list(range(seed_start, seed_start + per_task))
+    for t in tasks:
+        images, y, v = render_cameras(t, seeds, size)
+        if not v[..., 0].all():
+            raise ValueError(f"{t}: a layout lacks an object's position")
+        y = y[..., :2]
+        test = np.arange(per_task) % held == 0
+        feats = {}
+        with torch.inference_mode():
+            for c, ims in images.items():
+                x = torch.stack([preprocess_image(im, size) for im in ims])
+                feats[c] = torch.cat([enc(x[i:i + 64]).flatten(1) for i in range(0, len(x), 64)]).float().numpy()
+        feats["all"] = np.concatenate(list(feats.values()), 1)
+        blind = float(np.sqrt(((y[test] - y[~test].mean(0)) ** 2).sum(-1).mean()) * 100)
+        out[t] = {"blind": blind, "fed": list(model.cfg.cameras),
+                  **{c: ridge_error(f, y, test) for c, f in feats.items()}}
     return out
 
 
@@ -129,8 +214,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=400, help="training steps of each encoder")
     ap.add_argument("--batch", type=int, default=32, help="layouts per step")
     ap.add_argument("--seed", type=int, default=0, help="seed of the weights and the batch order")
+    ap.add_argument("--checkpoint", help="probe this checkpoint's frozen encoder on every camera instead (no training)")
     ap.add_argument("--json", help="also write the figures to this file")
     a = ap.parse_args(argv)
+    if a.checkpoint:
+        if a.per_task < 10:
+            print("wayvla-vision-probe: error: --per-task >= 10 with --checkpoint", file=sys.stderr)
+            return 2
+        try:
+            res = probe_checkpoint(a.checkpoint, tuple(a.task), a.per_task, a.seed_start)
+        except (OSError, ValueError) as e:
+            print(f"wayvla-vision-probe: error: {a.checkpoint}: {e}", file=sys.stderr)
+            return 2
+        for t, r in res.items():
+            for c, v in r.items():
+                if c not in ("blind", "fed"):
+                    note = " fed to the model" if c in r["fed"] else ""
+                    print(f"{t} {c} objects position error: {v[0]:.2f} cm (blind {r['blind']:.2f}, ridge "
+                          f"lambda {v[1]:g}){note}")
+        if a.json:
+            with open(a.json, "w") as f:
+                json.dump({"args": vars(a), "results": res}, f, indent=1)
+        return 0
     bad = [c for c in a.config if c not in config_names() or c == "pi05"]
     if bad:
         print(f"wayvla-vision-probe: error: configs {bad}: one of {[c for c in config_names() if c != 'pi05']}",
