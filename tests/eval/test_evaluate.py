@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from tests.support.ros_helpers import child_pids
-from wayvla_eval.evaluate import EpisodeRunner, RolloutConfig, load_policy, main
+from wayvla_eval.evaluate import EpisodeRunner, RolloutConfig, approach_summary, load_policy, main
 
 torch.set_num_threads(1)
 TASK, BUDGET = "pepper_banana", 70
@@ -94,6 +94,10 @@ def test_the_oracle_plan_executed_by_interpolation_solves_the_task(policy, task)
     assert calls == [] and r["plans_rejected"] == 0 and r["holds"] == 0  # no expert, no hold, every plan valid
     assert r["commands_out_of_limits"] == 0 and r["max_command_step_ratio"] <= 1.01
     assert r["mean_backbone_passes"] == 0.0 and r["waypoints"] >= 30
+    # each arm came closest to the object the expert's plan gives it (shelf_placement: not the distractor)
+    wanted = [a["expert"] for a in r["approach"].values()]
+    assert all(wanted) and len(set(wanted)) == 2, r["approach"]
+    assert all(a["closest"] == a["expert"] and a["closest_m"] < 0.03 for a in r["approach"].values()), r["approach"]
 
 
 def test_the_oracle_goes_on_from_the_first_waypoint_not_executed(policy):
@@ -227,6 +231,17 @@ def test_sub_goals_that_differ_by_seed_are_counted_over_the_episodes_that_have_t
     assert sum(s["stages_of"][k] for k in s["stages_of"] if k.endswith(" grasped")) == 2 * 6
     assert all(s["stages"][k] <= s["stages_of"][k] for k in s["stages"])
     assert set(s["closest_tcp_m_median"]) == {k.removesuffix(" grasped") for k in asked}
+
+
+def test_approaches_are_counted_by_the_object_each_arm_came_closest_to() -> None:
+    def ep(*pairs):
+        return {"approach": {side: {"expert": e, "closest": c, "closest_m": 0.01}
+                             for side, (e, c) in zip(("left", "right"), pairs, strict=True)}}
+
+    results = [ep(("red_block", "red_block"), ("blue_block", "red_block")),  # own; the left arm's
+               ep(("green_block", "blue_block"), ("red_block", "red_block")),  # the distractor; own
+               ep((None, "blue_block"), ("red_block", "green_block"))]  # nothing asked of the left; a distractor
+    assert approach_summary(results) == {"own": 2, "other": 1, "distractor": 2}
 
 
 def _alive(pid: int) -> bool:

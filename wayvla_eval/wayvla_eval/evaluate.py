@@ -126,6 +126,20 @@ def evaluate(spec: str, episodes: list[tuple[str, int]], cfg: RolloutConfig, wor
     return [results[i] for i in range(len(episodes))]
 
 
+def approach_summary(results: list[dict]) -> dict[str, int]:
+    """Over the arms the expert sends to an object: how many came closest to that object ("own"), to the object
+    of the other arm ("other"), or to one no arm should take ("distractor"); a wrong object is a failed grasp
+    that no grasp correction mends."""
+    out = {"own": 0, "other": 0, "distractor": 0}
+    for r in results:
+        app = r.get("approach", {})
+        wanted = {a["expert"] for a in app.values() if a["expert"] is not None}
+        for a in app.values():
+            if a["expert"] is not None:
+                out["own" if a["closest"] == a["expert"] else "other" if a["closest"] in wanted else "distractor"] += 1
+    return out
+
+
 def summarize(results: list[dict]) -> dict:
     out = {"all": success_summary(results)}
     for t in dict.fromkeys(r["task"] for r in results):
@@ -139,6 +153,7 @@ def summarize(results: list[dict]) -> dict:
         objs = list(dict.fromkeys(k for r in rs for k in r["closest_tcp_m"]))
         out[t]["closest_tcp_m_median"] = {k: float(np.median([r["closest_tcp_m"][k] for r in rs
                                                               if k in r["closest_tcp_m"]])) for k in objs}
+        out[t]["approach"] = approach_summary(rs)
     wall = [r["wall_s"] / max(r["steps"], 1) for r in results]
     out["timing"] = {"wall_s_per_episode_median": float(np.median([r["wall_s"] for r in results])),
                      "wall_ms_per_step_median": 1000 * float(np.median(wall)),
@@ -163,6 +178,10 @@ def format_report(info: PolicyInfo, cfg: RolloutConfig, results: list[dict], sum
         lines.append(f"  {t} sub-goals reached: {reached}"
                      + "; closest TCP (median): " + ", ".join(f"{k} {100 * v:.1f} cm"
                                                              for k, v in s["closest_tcp_m_median"].items()))
+        a = s["approach"]
+        if sum(a.values()):
+            lines.append(f"  {t} arms' closest object: their own {a['own']}, the other arm's {a['other']}, "
+                         f"a distractor {a['distractor']} (of {sum(a.values())} arms the expert sends to one)")
     ev = {k: sum(r[k] for r in results) for k in ("plans", "plans_rejected", "segments", "nan_actions",
                                                   "expert_errors", "clamped_commands", "commands_out_of_limits")}
     lines.append("events: " + ", ".join(f"{k} {v}" for k, v in ev.items())

@@ -26,6 +26,7 @@ import numpy as np
 from wayvla_core.control.controller import Controller, ControllerConfig, ExpertJob, ExpertResult
 from wayvla_core.control.validation import PlanLimits
 from wayvla_core.metrics import erase_endpoint
+from wayvla_core.robots import dual_ar5_5 as robot
 from wayvla_core.types import Observation, Plan
 
 REPLAN = ("plan", "receding")
@@ -91,6 +92,26 @@ def oracle_waypoints(sim, task: str, profile) -> list:
     closed = profile.gripper_closed(cmds[:, n:])
     grip = np.concatenate([closed[:1], closed])
     return waypoints_from_episode(traj, grip, profile.eta, profile.max_duration)
+
+
+def expert_objects(sim, task: str, profile) -> dict[str, str | None]:
+    """Per arm, the scene object the scripted expert's plan from the sim's current (just reset) state grasps: the
+    one nearest the arm's TCP where its gripper first closes (None: the arm grasps nothing, or no plan)."""
+    from wayvla_sim.scripted import PlanError, ScriptedExpert, kinematics
+
+    n = profile.n_config
+    try:
+        cmds = np.asarray(list(ScriptedExpert(sim, task)), dtype=np.float64)
+    except PlanError:
+        return dict.fromkeys(robot.ARM_SIDES)
+    closed, kin = profile.gripper_closed(cmds[:, n:]), kinematics()
+    objs = {o: sim.data.body(o).xpos[:2].copy() for o in sim.task.scene_objects()}
+    out: dict[str, str | None] = {}
+    for i, side in enumerate(robot.ARM_SIDES):
+        hit = np.flatnonzero(closed[:, i])
+        tcp = kin.fk(cmds[hit[0], :n], side).translation[:2] if len(hit) else None
+        out[side] = None if tcp is None else min(objs, key=lambda o: float(np.linalg.norm(objs[o] - tcp)))
+    return out
 
 
 class EpisodeRunner:
@@ -190,6 +211,7 @@ class EpisodeRunner:
         self.instruction = sim.reset(task, seed)
         self._oracle = oracle_waypoints(sim, task, self.profile) if cfg.planner == "scripted" else []
         self._oracle_start, self._oracle_done, self._oracle_rid = 0, 0, None
+        expert = expert_objects(sim, task, self.profile)  # which object each arm should go for
         budget = cfg.step_budget or sim.task.step_budget
         self.executor.generator.manual_seed(int(seed))  # the same flow noise for intact and erased runs of a seed
         if hasattr(self.planner, "generator"):
@@ -213,6 +235,7 @@ class EpisodeRunner:
         max_step_ratio, out_of_limits, moving_ticks, steps = 0.0, 0, 0, 0
         reached = dict.fromkeys(sim.stages(), False)  # sub-goals met at any tick: where a failed episode got to
         closest = dict.fromkeys(sim.tcp_distances(), math.inf)
+        by_arm = {a: dict.fromkeys(d, math.inf) for a, d in sim.arm_object_distances().items()}
         try:
             for steps in range(1, budget + 1):
                 clock[0] = (steps - 1) * dt
@@ -252,6 +275,9 @@ class EpisodeRunner:
                     reached[k] |= v
                 for k, v in sim.tcp_distances().items():
                     closest[k] = min(closest[k], v)
+                for a, d in sim.arm_object_distances().items():
+                    for k, v in d.items():
+                        by_arm[a][k] = min(by_arm[a][k], v)
                 if sim.success():
                     success = True
                     break
@@ -273,4 +299,6 @@ class EpisodeRunner:
                 "holds": ctl.status.holds, "wall_s": round(time.perf_counter() - t_start, 3),
                 "policy_s": round(self.policy_s, 3), "stages": reached,
                 "closest_tcp_m": {k: round(v, 4) for k, v in closest.items()}, "errors": self.errors[:5],
+                "approach": {a: {"expert": expert[a], "closest": min(d, key=d.get),
+                                 "closest_m": round(min(d.values()), 4)} for a, d in by_arm.items()},
                 "handed_over": handed_over}

@@ -151,6 +151,11 @@ class DualArmSim:
         return {obj: float(min(np.linalg.norm(self.data.body(obj).xpos - t) for t in tcps))
                 for obj in self.task.targets()}
 
+    def arm_object_distances(self) -> dict[str, dict[str, float]]:
+        """Per arm, the distance from its TCP to each scene object's centre, m (targets and distractors alike)."""
+        return {s: {obj: float(np.linalg.norm(self.data.body(obj).xpos - self.data.site(f"{s}_tcp").xpos))
+                    for obj in self.task.scene_objects()} for s in robot.ARM_SIDES}
+
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()
