@@ -248,7 +248,9 @@ def _bundle() -> tuple[Stage, ...]:
                          committed=MULTITASK2_REV))
     # the same data with the right wrist camera fed too: `small` reads the external and left wrist cameras, so the
     # right arm's approach is seen at ~2 px a block; its wrist camera shows the block at 8-20 px as it nears it
-    # (the frozen encoder's tokens read the blocks to 3.5 cm from the external camera alone, 2.8 from all three)
+    # (the frozen encoder's tokens read the blocks to 3.5 cm from the external camera alone, 2.8 from all three).
+    # Measured: 34 + 29 + 0 / 50 against visfz_mt2's 43 + 30 + 0, not bundled; 55 of 100 arms go for another
+    # block than the expert's (docs/experiments/multitask.md)
     three = ModelSpec("small", decoder="block_ar", conditioning="ngm",
                       cameras=("external", "left_wrist", "right_wrist"))
     stages.append(frozen("visfz_mt2_rw", "1500", MULTITASK2, "visfz_mt2_sg's run with the right wrist camera fed "
