@@ -256,6 +256,15 @@ def _bundle() -> tuple[Stage, ...]:
     stages.append(frozen("visfz_mt2_rw", "1500", MULTITASK2, "visfz_mt2_sg's run with the right wrist camera fed "
                          "as well", data=sg_demos, seed=10, from_export=True, committed=MULTITASK2_REV,
                          model=three))
+    # most failed arms go for another block than the expert's (the choice binds the instruction's, the
+    # compartments' and the blocks' colours): the encoder trained with the policy instead of kept frozen, on
+    # visfz_mt2_sg's data and schedule
+    stages.append(_train(
+        "visfz_mt2_uv", "1500", "visfz_mt2_sg's run with the vision encoder trained too", data=sg_demos, seed=11,
+        threads=2, init=InitSpec(parent=MULTITASK2, keep_stats=True, from_export=True, committed=MULTITASK2_REV),
+        optim=Optimizer(lr=3e-4, warmup=20, **b16),
+        augment=Augmentation(**noise, first_window_frac=0.5, self_feed_prob=1.0),
+        readouts=ReadOuts(object_weight=3, object_first_block=True, **yaw)))
     # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
     # route left out, the expert trained on with its suffix alone) and the planner's decoder, nothing else (init,
     # data, seed, steps)
