@@ -127,9 +127,9 @@ def evaluate(spec: str, episodes: list[tuple[str, int]], cfg: RolloutConfig, wor
 
 
 def approach_summary(results: list[dict]) -> dict[str, int]:
-    """Over the arms the expert sends to an object: how many came closest to that object ("own"), to the object
-    of the other arm ("other"), or to one no arm should take ("distractor"); a wrong object is a failed grasp
-    that no grasp correction mends."""
+    """Over the arms the expert sends to an object: how many came closest on their approach (until the gripper is
+    first commanded closed) to that object ("own"), to the other arm's ("other"), or to one no arm should take
+    ("distractor"); a wrong object is a failed grasp that no grasp correction mends."""
     out = {"own": 0, "other": 0, "distractor": 0}
     for r in results:
         app = r.get("approach", {})

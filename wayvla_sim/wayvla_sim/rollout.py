@@ -236,6 +236,7 @@ class EpisodeRunner:
         reached = dict.fromkeys(sim.stages(), False)  # sub-goals met at any tick: where a failed episode got to
         closest = dict.fromkeys(sim.tcp_distances(), math.inf)
         by_arm = {a: dict.fromkeys(d, math.inf) for a, d in sim.arm_object_distances().items()}
+        approaching = np.ones(len(by_arm), bool)  # per arm: not yet closed its gripper (robot.ARM_SIDES order)
         try:
             for steps in range(1, budget + 1):
                 clock[0] = (steps - 1) * dt
@@ -275,9 +276,11 @@ class EpisodeRunner:
                     reached[k] |= v
                 for k, v in sim.tcp_distances().items():
                     closest[k] = min(closest[k], v)
-                for a, d in sim.arm_object_distances().items():
+                if last_cmd is not None:  # an arm's approach ends where its gripper is first commanded closed
+                    approaching &= ~self.profile.gripper_closed(last_cmd[self.profile.n_config:])
+                for (a, d), on in zip(sim.arm_object_distances().items(), approaching, strict=True):
                     for k, v in d.items():
-                        by_arm[a][k] = min(by_arm[a][k], v)
+                        by_arm[a][k] = min(by_arm[a][k], v) if on else by_arm[a][k]
                 if sim.success():
                     success = True
                     break

@@ -249,8 +249,8 @@ def _bundle() -> tuple[Stage, ...]:
     # the same data with the right wrist camera fed too: `small` reads the external and left wrist cameras, so the
     # right arm's approach is seen at ~2 px a block; its wrist camera shows the block at 8-20 px as it nears it
     # (the frozen encoder's tokens read the blocks to 3.5 cm from the external camera alone, 2.8 from all three).
-    # Measured: 34 + 29 + 0 / 50 against visfz_mt2's 43 + 30 + 0, not bundled; 55 of 100 arms go for another
-    # block than the expert's (docs/experiments/multitask.md)
+    # Measured: 34 + 29 + 0 / 50 against visfz_mt2's 43 + 30 + 0, not bundled; 58 of 100 of the bundle's arms go for
+    # another block than the expert's (docs/experiments/multitask.md)
     three = ModelSpec("small", decoder="block_ar", conditioning="ngm",
                       cameras=("external", "left_wrist", "right_wrist"))
     stages.append(frozen("visfz_mt2_rw", "1500", MULTITASK2, "visfz_mt2_sg's run with the right wrist camera fed "
@@ -258,7 +258,8 @@ def _bundle() -> tuple[Stage, ...]:
                          model=three))
     # most failed arms go for another block than the expert's (the choice binds the instruction's, the
     # compartments' and the blocks' colours): the encoder trained with the policy instead of kept frozen, on
-    # visfz_mt2_sg's data and schedule
+    # visfz_mt2_sg's data and schedule. Measured: 37 + 36 + 0 / 50 against 43 + 30 + 0, not bundled (73 is not
+    # more than 73, and pepper_banana 6 below)
     stages.append(_train(
         "visfz_mt2_uv", "1500", "visfz_mt2_sg's run with the vision encoder trained too", data=sg_demos, seed=11,
         threads=2, init=InitSpec(parent=MULTITASK2, keep_stats=True, from_export=True, committed=MULTITASK2_REV),
