@@ -279,8 +279,8 @@ class EpisodeRunner:
                 if last_cmd is not None:  # an arm's approach ends where its gripper is first commanded closed
                     approaching &= ~self.profile.gripper_closed(last_cmd[self.profile.n_config:])
                 for (a, d), on in zip(sim.arm_object_distances().items(), approaching, strict=True):
-                    for k, v in d.items():
-                        by_arm[a][k] = min(by_arm[a][k], v) if on else by_arm[a][k]
+                    if on:
+                        by_arm[a] = {k: min(by_arm[a][k], v) for k, v in d.items()}
                 if sim.success():
                     success = True
                     break
