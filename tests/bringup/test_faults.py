@@ -106,6 +106,9 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
             s.start(name)
         try:
             assert s.rec.wait_for(lambda: "moving" in s.rec.phases(), timeout=90), s.logs()
+            # the tests read plans and requests too: each topic heard before the first fault (a CI run once saw no
+            # plan at all in the first test: this node's match to the planner lagged the executor's)
+            assert not (silent := s.rec.wait_heard_all(timeout=30)), (silent, s.logs())
             yield s
         finally:
             stop_all(list(s.procs.values()))

@@ -51,6 +51,7 @@ def test_plans_flow_commands_stream_and_phases_follow_the_protocol(tmp_path: Pat
         try:
             logs = lambda: "\n".join(p.output()[-3000:] for p in procs)  # noqa: E731
             assert rec.wait_for(lambda: "moving" in rec.phases(), timeout=90), logs()
+            assert not (silent := rec.wait_heard_all(timeout=30)), (silent, logs())
             t0 = rec.states[-1][0]
             rec.spin(8.0)
             # a loaded 2-core machine can stall the planner for seconds: the window grows (up to 30 s more) until

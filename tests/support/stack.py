@@ -107,6 +107,19 @@ class Recorder:
     def phases(self, since: float = 0.0) -> list[str]:
         return [m.phase for t, m in self.states if t >= since]
 
+    def unheard(self) -> list[str]:
+        """The stack's topics this subscriber has had nothing on yet. Moving arms prove that the nodes found each
+        other, not that this test node found each of them: on a loaded machine one DDS participant's discovery can
+        lag the others' by seconds, and a test reading a topic before it is matched sees it empty."""
+        boxes = {"/wayvla/executor_state": self.states, "/wayvla/joint_command": self.commands,
+                 "/wayvla/plan_request": self.requests, "/wayvla/plan": self.plans, "/joint_states": self.joint_states}
+        return [topic for topic, box in boxes.items() if not box]
+
+    def wait_heard_all(self, timeout: float) -> list[str]:
+        """Spin until every topic of `unheard` has had a message; returns those still silent (empty: all heard)."""
+        self.wait_for(lambda: not self.unheard(), timeout=timeout)
+        return self.unheard()
+
 
 def call_set_bool(rec: Recorder, name: str, value: bool) -> None:
     cli = rec.node.create_client(SetBool, name)
