@@ -160,8 +160,15 @@ def ensure_data(stage: recipes.Stage, store: Path, runs: Path, parallel: int) ->
         raise SystemExit(1)
     for rule in d.takeovers:
         record_takeovers(stage, rule, store, runs, parallel)
-    if cfg.readouts.any and any(not (store / n / "objects.json").is_file() for n in d.episode_names()):
-        subprocess.run(["wayvla-sim-demos", "--annotate", "--out", str(store)], check=True)
+    def unlabelled(name: str) -> bool:
+        f = store / name / "objects.json"
+        # the arms' order needs each file's arm_objects (demos recorded before they existed lack them)
+        return not f.is_file() or (cfg.readouts.object_order == "arm" and "arm_objects" not in json.loads(
+            f.read_text()))
+
+    if cfg.readouts.any:  # each directory of episodes (a detoured rule's is its own) that has one to annotate
+        for folder in sorted({(store / n).parent for n in d.episode_names() if unlabelled(n)}):
+            subprocess.run(["wayvla-sim-demos", "--annotate", "--out", str(folder)], check=True)
     if d.layouts is not None:
         size = model_config(cfg).image_size
         f = store / d.layouts.file_name(size)

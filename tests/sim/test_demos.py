@@ -149,6 +149,54 @@ def test_objects_json_holds_the_targets_initial_positions_and_annotate_backfills
     assert 0 < first_grasp < ds.episodes[0].episode.n_steps
 
 
+
+def test_arm_objects_name_the_object_each_arm_grasps_and_annotate_adds_them(episode: Path, tmp_path: Path) -> None:
+    """objects.json's ``arm_objects`` (the labels of ``wayvla-train --object-order arm``): per arm, the target its
+    gripper first closes on in the recorded commands, the same as the scripted expert's plan from the reset; on
+    shelf_placement the left arm takes the named block whose compartment lies further left, wherever the block is.
+    ``--annotate`` adds them to a file without them and keeps the rest of it as it was."""
+    from wayvla_core.data.dataset import DemoDataset, object_labels
+    from wayvla_core.profiles import get_profile
+    from wayvla_sim.rollout import expert_objects
+    from wayvla_sim.sim import DualArmSim
+
+    objects = json.loads((episode / "objects.json").read_text())
+    sim = DualArmSim(image_size=16, cameras=())
+    sim.reset("pepper_banana", 3)
+    assert objects["arm_objects"] == expert_objects(sim, "pepper_banana", get_profile("dual_arm"))
+    assert set(objects["arm_objects"].values()) == {"pepper", "banana"}
+    crossed = 0
+    for seed in range(100, 106):
+        sim.reset("shelf_placement", seed)
+        layout, arms = sim.task.layout, expert_objects(sim, "shelf_placement", get_profile("dual_arm"))
+        left, right = sorted(layout["active"], key=lambda c: -layout["cells"][c][1])  # +y is the left
+        assert arms == {"left": f"{left}_block", "right": f"{right}_block"}, seed
+        crossed += bool(sim.data.body(f"{left}_block").xpos[1] < sim.data.body(f"{right}_block").xpos[1])
+    assert crossed  # some layouts have the left arm's block right of the other's: position alone does not decide
+    copy = tmp_path / episode.name
+    shutil.copytree(episode, copy)
+    without = {k: v for k, v in objects.items() if k != "arm_objects"}
+    (copy / "objects.json").write_text(json.dumps(without))
+    assert demos.main(["--annotate", "--out", str(tmp_path)]) == 0
+    assert json.loads((copy / "objects.json").read_text()) == objects
+    # the plan read-out's labels in the arms' order, and a clear error where the file has no arm_objects
+    swapped = dict(objects, arm_objects={"left": "banana", "right": "pepper"})
+    labels, _ = object_labels(swapped, order="arm")
+    assert np.allclose(labels[:2, :2], [objects["initial_positions_m"]["banana"][:2],
+                                        objects["initial_positions_m"]["pepper"][:2]], atol=1e-6)
+    with pytest.raises(ValueError, match="--annotate"):
+        object_labels(without, order="arm")
+    with pytest.raises(ValueError, match="initial_positions_m does not hold"):
+        object_labels(dict(objects, arm_objects={"left": "red_block", "right": "pepper"}), order="arm")
+    # what training reads (DemoDataset, as wayvla-train --object-order arm builds it), and the file named where
+    # an episode lacks them
+    (copy / "objects.json").write_text(json.dumps(swapped))
+    ds = DemoDataset(tmp_path, image_size=8, progress=False, object_order="arm")
+    assert np.allclose(ds.object_labels[0][0][:2, :2], labels[:2, :2])
+    (copy / "objects.json").write_text(json.dumps(without))
+    with pytest.raises(ValueError, match=f"{copy.name}.*arm_objects"):
+        DemoDataset(tmp_path, image_size=8, progress=False, object_order="arm")
+
 def test_takeover_demo_records_the_expert_from_where_the_policy_left_the_arms(tmp_path: Path) -> None:
     """`wayvla-sim-demos --takeover`: the policy runs first (here the oracle plans, interpolated, a policy that
     reaches a mid-approach state without closing a gripper), then the scripted expert is recorded from that state

@@ -66,6 +66,7 @@ class RecordingSim:
         self._joints = Schedule(1.0 / self._joint_hz)
         self._frames = Schedule(1.0 / self._camera_hz)
         self._bag.write_instruction(0.0, self.instruction)
+        self.commands: list[np.ndarray] = []
         self._sample()
         return self.instruction
 
@@ -84,6 +85,11 @@ class RecordingSim:
 
     def record_command(self, step_index: int, command: np.ndarray) -> None:
         self._bag.write_command(self.now(), command)
+        self.commands.append(np.asarray(command, np.float64))
+
+    def objects_with_arms(self) -> dict:
+        """``objects`` with ``arm_objects``, from the commands recorded since ``begin``."""
+        return dict(self.objects, arm_objects=arm_objects(self.objects, np.asarray(self.commands)))
 
 
 def object_layout(sim: object) -> dict:
@@ -91,6 +97,20 @@ def object_layout(sim: object) -> dict:
     beside an episode's bag; the objects stay where they are until the first grasp): world positions (m), yaws
     (rad) and how many yaws look alike to the gripper (``Task.yaw_symmetry``; 0 = the yaw does not matter)."""
     return _labels(sim, list(sim.task.targets()))
+
+
+def arm_objects(objects: dict, commands: np.ndarray) -> dict[str, str | None]:
+    """``objects.json``'s ``arm_objects``: per arm, the target object (of ``objects``) nearest its TCP where its
+    gripper is first commanded closed in the episode's commands [T, action_dim] (None: it never closes), i.e. the
+    object the scripted expert gave that arm (shelf_placement: the block whose compartment is on its side)."""
+    from wayvla_core.profiles import get_profile
+    from wayvla_sim.scripted import grasped_objects
+
+    p = get_profile("dual_arm")
+    xy = {k: np.asarray(v, np.float64)[:2] for k, v in objects["initial_positions_m"].items()}
+    if len(commands) == 0:
+        return dict.fromkeys(("left", "right"))
+    return grasped_objects(commands[:, :p.n_config], p.gripper_closed(commands[:, p.n_config:]), xy)
 
 
 def _labels(sim: object, names: list[str]) -> dict:
@@ -117,18 +137,25 @@ def write_objects_json(path: Path, objects: dict) -> None:
 
 def annotate_objects(sim: object, out: Path) -> int:
     """Write ``objects.json`` for every episode under ``out`` that lacks one or has one without the yaws (an
-    earlier version's; its task and seed from episode.json, the layout from a reset of the sim); returns how
-    many were written."""
+    earlier version's; its task and seed from episode.json, the layout from a reset of the sim), and add the
+    ``arm_objects`` (from the episode's recorded commands) where a file lacks them, the rest of it kept as it is;
+    returns how many were written."""
+    from wayvla_core.data.episode import load_episode
+
     n = 0
     for meta in sorted(out.glob("*/episode.json")):
         f = meta.parent / OBJECTS_FILE
-        if f.exists() and "initial_yaw_rad" in json.loads(f.read_text()):
+        objects = json.loads(f.read_text()) if f.exists() else {}
+        if "initial_yaw_rad" in objects and "arm_objects" in objects:
             continue
         info = json.loads(meta.read_text())
-        if info.get("takeover"):  # its layout is the one at the takeover, not the reset's: nothing to rebuild it from
-            continue
-        sim.reset(info["task"], int(info["seed"]))
-        write_objects_json(meta.parent, object_layout(sim))
+        if "initial_yaw_rad" not in objects:
+            if info.get("takeover"):  # its layout is the one at the takeover, not the reset's: nothing to rebuild
+                continue
+            sim.reset(info["task"], int(info["seed"]))
+            objects = object_layout(sim)
+        objects["arm_objects"] = arm_objects(objects, load_episode(meta.parent, cameras=()).actions)
+        write_objects_json(meta.parent, objects)
         n += 1
     return n
 
@@ -165,7 +192,7 @@ def record_episode(sim: object, task: str, seed: int, out: Path, joint_hz: float
                        control_hz=CONTROL_HZ, steps=int(steps), detours=recorded(detours, offsets),
                        grasp_detours=recorded(grasp_detours, grasp_offsets))
     write_episode_json(path, info)
-    write_objects_json(path, rec.objects)
+    write_objects_json(path, rec.objects_with_arms())
     return info
 
 
@@ -213,7 +240,7 @@ def record_takeover_episode(runner, policy: str, task: str, seed: int, policy_st
                        control_hz=CONTROL_HZ, steps=int(steps),
                        takeover={"policy": policy, "policy_steps": int(res["steps"])})
     write_episode_json(path, info)
-    write_objects_json(path, rec.objects)
+    write_objects_json(path, rec.objects_with_arms())
     return info, res
 
 
@@ -276,7 +303,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--task", help="task name")
     ap.add_argument("--episodes", type=int, help="number of episodes (consecutive seeds)")
     ap.add_argument("--annotate", action="store_true",
-                    help="record nothing: write the missing objects.json (initial object poses) under --out")
+                    help="record nothing: write the missing objects.json (initial object poses) and their "
+                         "arm_objects under --out")
     ap.add_argument("--out", type=Path, required=True, help="output directory (one sub-directory per episode)")
     ap.add_argument("--seed-start", type=int, default=0,
                     help="first seed (default 0); seeds must avoid the task's evaluation seeds (refused if not)")

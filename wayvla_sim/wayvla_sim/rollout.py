@@ -97,21 +97,15 @@ def oracle_waypoints(sim, task: str, profile) -> list:
 def expert_objects(sim, task: str, profile) -> dict[str, str | None]:
     """Per arm, the scene object the scripted expert's plan from the sim's current (just reset) state grasps: the
     one nearest the arm's TCP where its gripper first closes (None: the arm grasps nothing, or no plan)."""
-    from wayvla_sim.scripted import PlanError, ScriptedExpert, kinematics
+    from wayvla_sim.scripted import PlanError, ScriptedExpert, grasped_objects
 
     n = profile.n_config
     try:
         cmds = np.asarray(list(ScriptedExpert(sim, task)), dtype=np.float64)
     except PlanError:
         return dict.fromkeys(robot.ARM_SIDES)
-    closed, kin = profile.gripper_closed(cmds[:, n:]), kinematics()
     objs = {o: sim.data.body(o).xpos[:2].copy() for o in sim.task.scene_objects()}
-    out: dict[str, str | None] = {}
-    for i, side in enumerate(robot.ARM_SIDES):
-        hit = np.flatnonzero(closed[:, i])
-        tcp = kin.fk(cmds[hit[0], :n], side).translation[:2] if len(hit) else None
-        out[side] = None if tcp is None else min(objs, key=lambda o: float(np.linalg.norm(objs[o] - tcp)))
-    return out
+    return grasped_objects(cmds[:, :n], profile.gripper_closed(cmds[:, n:]), objs)
 
 
 class EpisodeRunner:

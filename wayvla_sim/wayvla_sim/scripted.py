@@ -33,6 +33,20 @@ def kinematics() -> DualArmKinematics:
     return _KIN
 
 
+def grasped_objects(q: np.ndarray, closed: np.ndarray, objects_xy: dict[str, np.ndarray]) -> dict[str, str | None]:
+    """Per arm (``robot.ARM_SIDES``), the object of ``objects_xy`` (name -> xy, m) nearest its TCP where its gripper
+    is first commanded closed (None: it never closes). q [T, n_config] commanded joints, closed [T, arms] bool."""
+    kin, out = kinematics(), {}
+    for i, side in enumerate(robot.ARM_SIDES):
+        hit = np.flatnonzero(closed[:, i])
+        if not len(hit) or not objects_xy:
+            out[side] = None
+            continue
+        tcp = kin.fk(np.asarray(q[hit[0]], np.float64), side).translation[:2]
+        out[side] = min(objects_xy, key=lambda o: float(np.linalg.norm(np.asarray(objects_xy[o])[:2] - tcp)))
+    return out
+
+
 @dataclass
 class Key:
     """One keyframe: both arms' joint targets, both gripper widths, control steps to hold after arriving."""

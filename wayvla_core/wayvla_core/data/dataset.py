@@ -57,12 +57,26 @@ def first_grasp_step(ep: Episode) -> int:
     return int(np.argmax(closed)) if closed.any() else ep.n_steps
 
 
-def object_labels(objects: dict, yaw_names: tuple[str, ...] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """One layout's target objects in the task's order (an ``objects.json`` dict): (MAX_OBJECTS, 4) labels
-    [x, y (m), cos n*yaw, sin n*yaw] (n: the object's yaw symmetry, the yaw modulo the turns that look alike to
-    the gripper) and (MAX_OBJECTS, 2) validity [position, yaw] (no yaw where n is 0, the dict predates yaws, or
-    the object is not among ``yaw_names`` when that is given). Raises ValueError on a malformed dict."""
+def object_labels(objects: dict, yaw_names: tuple[str, ...] | None = None,
+                  order: str = "task") -> tuple[np.ndarray, np.ndarray]:
+    """One layout's target objects (an ``objects.json`` dict) in the task's order, or with ``order="arm"`` per
+    arm, left then right (its ``arm_objects``: the object the scripted expert gives each arm): (MAX_OBJECTS, 4)
+    labels [x, y (m), cos n*yaw, sin n*yaw] (n: the object's yaw symmetry, the yaw modulo the turns that look
+    alike to the gripper) and (MAX_OBJECTS, 2) validity [position, yaw] (no yaw where n is 0, the dict predates
+    yaws, or the object is not among ``yaw_names`` when that is given). Raises ValueError on a malformed dict."""
     labels, valid = np.zeros((MAX_OBJECTS, 4), np.float32), np.zeros((MAX_OBJECTS, 2), bool)
+    if order == "arm":
+        arms = objects.get("arm_objects") if isinstance(objects, dict) else None
+        if not isinstance(arms, dict) or any(not isinstance(arms.get(a), str) for a in ("left", "right")):
+            raise ValueError(f"the arm order needs 'arm_objects': {{'left': name, 'right': name}} (got {arms!r}); "
+                             "add it with `wayvla-sim-demos --annotate --out DIR`")
+        positions = objects.get("initial_positions_m", {})
+        missing = [arms[a] for a in ("left", "right") if arms[a] not in positions]
+        if missing:
+            raise ValueError(f"arm_objects names {missing}, which initial_positions_m does not hold")
+        objects = dict(objects, initial_positions_m={arms[a]: positions[arms[a]] for a in ("left", "right")})
+    elif order != "task":
+        raise ValueError(f"order must be 'task' or 'arm', got {order!r}")
     try:
         yaws, sym = objects.get("initial_yaw_rad", {}), objects.get("yaw_symmetry", {})
         for i, (name, v) in enumerate(list(objects["initial_positions_m"].items())[:MAX_OBJECTS]):
@@ -77,13 +91,14 @@ def object_labels(objects: dict, yaw_names: tuple[str, ...] | None = None) -> tu
     return labels, valid
 
 
-def load_object_labels(bag: Path, yaw_names: tuple[str, ...] | None = None) -> tuple[np.ndarray, np.ndarray]:
+def load_object_labels(bag: Path, yaw_names: tuple[str, ...] | None = None,
+                       order: str = "task") -> tuple[np.ndarray, np.ndarray]:
     """An episode's ``object_labels`` from its objects.json (none valid without the file)."""
     f = bag / OBJECTS_FILE
     if not f.exists():
         return np.zeros((MAX_OBJECTS, 4), np.float32), np.zeros((MAX_OBJECTS, 2), bool)
     try:
-        return object_labels(json.loads(f.read_text()), yaw_names)
+        return object_labels(json.loads(f.read_text()), yaw_names, order)
     except ValueError as e:
         raise ValueError(f"{f}: {e}") from None
 
@@ -193,8 +208,10 @@ class DemoDataset(Dataset):
         progress: bool = True,
         object_yaw_names: tuple[str, ...] | None = None,
         episodes: list[Path] | None = None,
+        object_order: str = "task",
     ):
-        """``episodes``: the episode bags to read (default: every one directly under ``root``)."""
+        """``episodes``: the episode bags to read (default: every one directly under ``root``); ``object_order``:
+        the object labels' order (``object_labels``)."""
         if kind not in KINDS:
             raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
         if not 0.0 <= shift_prob <= 1.0:
@@ -224,7 +241,7 @@ class DemoDataset(Dataset):
         self.camera_names = cams.pop()
         self.frames = [episode_waypoint_frames(e.episode, self.profile, eta) for e in self.episodes]
         # object labels hold until the first grasp (the objects have not moved yet)
-        self.object_labels = [load_object_labels(e.bag, object_yaw_names) for e in self.episodes]
+        self.object_labels = [load_object_labels(e.bag, object_yaw_names, object_order) for e in self.episodes]
         self.first_grasp = [first_grasp_step(e.episode) for e in self.episodes]
         self.index = [(k, i) for k, f in enumerate(self.frames) for i in range(len(f))]
         # Quantile stats over the whole action vector (the expert normalizes actions with them); the tokenizer

@@ -396,6 +396,9 @@ class Augmentation:
         _check(_prob(self.first_window_frac), "--first-window-frac must be in [0, 1]")
 
 
+OBJECT_ORDERS = ("task", "arm")
+
+
 @dataclass(frozen=True)
 class ReadOuts:
     """The training-only localization read-outs (never saved): the target objects' xy (and grasp yaws) from the
@@ -408,6 +411,9 @@ class ReadOuts:
     object_yaw_names: tuple[str, ...] | None = None  # None: every object with a yaw symmetry
     object_first_block: bool = False  # the plan read-out on the first plan block only
     object_frames: int = 0
+    # the plan read-out's objects in the task's order ("task": shelf_placement's as the instruction names them) or
+    # per arm, the left arm's object first ("arm": objects.json's ``arm_objects``, the scripted expert's choice)
+    object_order: str = "task"
 
     def __post_init__(self) -> None:
         _check(self.object_weight >= 0 and self.object_vision_weight >= 0,
@@ -421,6 +427,12 @@ class ReadOuts:
                "--object-frames must be >= 0 and feeds the image-token read-out: it needs --object-vision-weight > 0")
         _check(not self.object_first_block or bool(self.object_weight),
                "--object-first-block moves the plan-position localization loss: it needs --object-weight > 0")
+        _check(self.object_order in OBJECT_ORDERS, f"--object-order must be one of {OBJECT_ORDERS}, got "
+               f"{self.object_order!r}")
+        # the image tokens do not see the instruction: which arm takes which object is not theirs to read
+        _check(self.object_order == "task" or (bool(self.object_weight) and not self.object_vision_weight),
+               "--object-order arm is for the plan read-out alone (the image tokens do not see the instruction "
+               "that decides the arms' objects): it needs --object-weight > 0 and --object-vision-weight 0")
 
     @property
     def any(self) -> bool:
@@ -664,6 +676,8 @@ FLAGS: tuple[Flag, ...] = (
     Flag("--object-yaw-names", "readouts.object_yaw_names", list[str], "objects whose yaw is learned (default: all)",
          metavar="NAME"),
     Flag("--object-first-block", "readouts.object_first_block", bool, "plan read-out on the first plan block only"),
+    Flag("--object-order", "readouts.object_order", str,
+         "the plan read-out's objects: task (the task's order) | arm (left arm's first: objects.json arm_objects)"),
     Flag("--object-frames", "readouts.object_frames", int, "extra labelled frames per step for the image read-out"),
     Flag("--object-frames-pool", "data.pool", list[Path], "wayvla-sim-layouts files half of those frames come from",
          metavar="NPZ"),

@@ -41,6 +41,7 @@ class Data:
                   vocab_size=model_cfg.backbone.vocab_size, seed=cfg.seed, progress=show, episodes=d.episode_dirs())
         yaw_names = cfg.readouts.object_yaw_names or None
         self.planner = DemoDataset(d.root, kind="planner", shift_prob=aug.shift_prob, object_yaw_names=yaw_names,
+                                   object_order=cfg.readouts.object_order,
                                    state_noise_prob=aug.state_noise_prob, state_noise_bins=aug.state_noise_bins,
                                    plan_noise_prob=aug.plan_noise_prob, plan_noise_bins=aug.plan_noise_bins, **kw)
         if tuple(self.planner.camera_names) != tuple(model_cfg.cameras):

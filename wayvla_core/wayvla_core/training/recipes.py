@@ -175,7 +175,8 @@ def _bundle() -> tuple[Stage, ...]:
 
     def frozen(name: str, schedule: str, parent: str, why: str, data: DataSpec = demos512, seed: int = 0,
                self_feed: float = 1.0, from_export: bool = False, committed: str | None = None,
-               model: ModelSpec = ModelSpec("small", decoder="block_ar", conditioning="ngm")) -> Stage:
+               model: ModelSpec = ModelSpec("small", decoder="block_ar", conditioning="ngm"),
+               object_order: str = "task") -> Stage:
         """The planner and expert on the vision stage's encoder, kept frozen (a suffix ``model``: the parent's
         NGM route left out)."""
         return _train(name, schedule, why, data=data, seed=seed, threads=2, model=model,
@@ -183,7 +184,7 @@ def _bundle() -> tuple[Stage, ...]:
                                     drop_ngm=model.conditioning == "suffix"),
                       trainable=Trainable(freeze_vision=True), optim=Optimizer(lr=3e-4, warmup=20, **b16),
                       augment=Augmentation(**noise, first_window_frac=0.5, self_feed_prob=self_feed),
-                      readouts=ReadOuts(object_weight=3, object_first_block=True, **yaw))
+                      readouts=ReadOuts(object_weight=3, object_first_block=True, object_order=object_order, **yaw))
 
     focus = DataSpec(demos=(Demos("pepper_banana", 512), Demos("pepper_swap", 256)))
     mt2_demos = DataSpec(demos=(Demos("pepper_banana", 256), Demos("pepper_swap", 512), Demos("shelf_placement", 128)))
@@ -266,6 +267,13 @@ def _bundle() -> tuple[Stage, ...]:
         optim=Optimizer(lr=3e-4, warmup=20, **b16),
         augment=Augmentation(**noise, first_window_frac=0.5, self_feed_prob=1.0),
         readouts=ReadOuts(object_weight=3, object_first_block=True, **yaw)))
+    # the plan read-out of the first block asks for the named blocks in the instruction's order; the approach needs
+    # the block of each arm (the one whose compartment is on its side: instruction, compartments and blocks bound by
+    # colour). visfz_mt2_sg's run, seed and data with the read-out's labels in the arms' order (objects.json's
+    # arm_objects), nothing else changed. Rule fixed before it ran (docs/experiments/multitask.md)
+    stages.append(frozen("visfz_mt2_ao", "1500", MULTITASK2, "visfz_mt2_sg's run with the plan read-out learning "
+                         "each arm's object", data=sg_demos, seed=9, from_export=True, committed=MULTITASK2_REV,
+                         object_order="arm"))
     # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
     # route left out, the expert trained on with its suffix alone) and the planner's decoder, nothing else (init,
     # data, seed, steps)
