@@ -9,6 +9,7 @@ redoes nothing; a stage that fails fails the command, naming it."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -149,6 +150,20 @@ def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -
     again = make_policy(tmp_path)
     assert again.returncode == 0, again.stderr[-3000:]
     assert again.stdout.count(" is done (") == len(recipes.STAGES) and "make policy: training" not in again.stdout
+    # the plan read-out in the arms' order: each episode's arm_objects, recorded with it; where a store's files
+    # predate them, make policy adds them (in each folder of episodes) before the stage trains
+    ao = meta(tmp_path, "visfz_mt2_ao")["train_config"]
+    assert ao["readouts"]["object_order"] == "arm" and ao["data"]["demos"] == sg["train_config"]["data"]["demos"]
+    old = [store / "pepper_banana_0100" / "objects.json",
+           store / grasp_detours / "shelf_placement_7000" / "objects.json"]
+    recorded = [json.loads(f.read_text()) for f in old]
+    assert all(set(o["arm_objects"]) == {"left", "right"} for o in recorded)
+    for f, o in zip(old, recorded, strict=True):
+        f.write_text(json.dumps({k: v for k, v in o.items() if k != "arm_objects"}))
+    shutil.rmtree(tmp_path / "runs" / "visfz_mt2_ao")
+    redo = make_policy(tmp_path)
+    assert redo.returncode == 0, redo.stdout[-3000:] + redo.stderr[-3000:]
+    assert [json.loads(f.read_text()) for f in old] == recorded
     # a stage that cannot train fails the whole command, naming it
     (tmp_path / "runs" / "block_ar_suffix" / "config.json").unlink()
     (tmp_path / "runs" / "block_ar_suffix" / "train_state.pt").write_text("not a saved state")
