@@ -65,3 +65,37 @@ def test_checkpoint_probe_reads_every_camera_of_a_saved_policy(tmp_path: Path,
 def test_checkpoint_probe_refuses_a_missing_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     assert main(["--checkpoint", str(tmp_path / "none"), "--task", "shelf_placement", "--per-task", "10"]) == 2
     assert "none" in capsys.readouterr().err
+
+
+def test_plan_probe_reads_the_first_plan_block_for_objects_targets_and_each_arms_target(
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """``--plan``: the planner's first-block hidden state at each layout's reset (what decides the first waypoints)
+    probed for every object, the targets as named and each arm's target (the scripted expert's choice)."""
+    from wayvla_core.profiles import get_profile
+    from wayvla_eval.vision_probe import plan_features
+    from wayvla_sim.rollout import expert_objects
+    from wayvla_sim.sim import DualArmSim
+
+    save_checkpoint(tmp_path / "ckpt", trained_like(seed=0))
+    out = tmp_path / "plan.json"
+    assert main(["--checkpoint", str(tmp_path / "ckpt"), "--plan", "--task", "shelf_placement", "--per-task", "12",
+                 "--json", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    for what in ("every object and goal", "the targets as named", "each arm's target"):
+        assert any(ln.startswith(f"shelf_placement plan block, {what}: ") and "(blind " in ln for ln in lines), lines
+    res = json.loads(out.read_text())["results"]["shelf_placement"]
+    assert set(res) == {"scene", "named", "arms"} and all(r[0] > 0 and r[2] > 0 for r in res.values())
+    # the labels: each arm's target is the expert's (left first), the named ones in the instruction's order
+    model = load_checkpoint(tmp_path / "ckpt").float()
+    x, ys = plan_features("shelf_placement", [100, 101], model)
+    L, W = model.planner.L, model.cfg.backbone.width
+    assert x.shape == (2, L * W) and ys["scene"].shape == (2, 6, 2) and ys["arms"].shape == (2, 2, 2)
+    sim = DualArmSim(image_size=16, cameras=())
+    for i, seed in enumerate((100, 101)):
+        sim.reset("shelf_placement", seed)
+        arms = expert_objects(sim, "shelf_placement", get_profile("dual_arm"))
+        assert np.allclose(ys["arms"][i], [sim.data.body(arms[a]).xpos[:2] for a in ("left", "right")], atol=1e-6)
+        named = [f"{c}_block" for c in sim.task.layout["active"]]
+        assert np.allclose(ys["named"][i], [sim.data.body(n).xpos[:2] for n in named], atol=1e-6)
+    assert main(["--plan", "--task", "shelf_placement"]) == 2
+    assert "needs --checkpoint" in capsys.readouterr().err

@@ -137,6 +137,58 @@ def probe_checkpoint(path: str, tasks: tuple[str, ...], per_task: int, seed_star
     return out
 
 
+PLAN_TARGETS = ("scene", "named", "arms")  # every object and goal; the task's targets; each arm's target
+
+
+def plan_features(task: str, seeds: list[int], model) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The planner's hidden state of the first plan block (the positions that see the prefix alone: cameras,
+    instruction, state, as at run time) at each layout's reset, flattened [N, L*W]; and per target set of
+    ``PLAN_TARGETS`` the xy labels [N, K, 2] (m): ``scene_layout``'s, the targets in the task's order, and in the
+    arms' order (left first: the scripted expert's choice, ``expert_objects``)."""
+    from wayvla_core.types import Observation
+    from wayvla_sim.demos import object_layout, scene_layout
+    from wayvla_sim.rollout import expert_objects
+    from wayvla_sim.sim import DualArmSim
+
+    planner, cams = model.planner, tuple(model.cfg.cameras)
+    sim = DualArmSim(image_size=224, cameras=cams)
+    feats, labels = [], {k: [] for k in PLAN_TARGETS}
+    for seed in tqdm(seeds, desc=f"{task} plan states", unit="layout"):
+        instruction = sim.reset(task, seed)
+        obs = Observation({c: sim.render(c) for c in cams}, sim.joint_positions(), instruction)
+        with torch.inference_mode():
+            x = planner.prepare([obs])
+            blank = torch.zeros((1, planner.L), dtype=torch.long)
+            h = planner.block_ar_hidden(x, blank, torch.zeros_like(blank, dtype=torch.bool))  # [1, L, W]
+        feats.append(h.flatten().float().numpy())
+        named = object_layout(sim)
+        arms = dict(named, arm_objects=expert_objects(sim, task, model.profile))
+        for k, objects, order in (("scene", scene_layout(sim), "task"), ("named", named, "task"),
+                                  ("arms", arms, "arm")):
+            lab, val = object_labels(objects, order=order)
+            labels[k].append(lab[val[:, 0], :2])
+    sim.close()
+    return np.stack(feats), {k: np.stack(v) for k, v in labels.items()}
+
+
+def probe_plan(path: str, tasks: tuple[str, ...], per_task: int, seed_start: int, held: int = 5) -> dict:
+    """{task: {target: (cm, lambda, blind cm)}}: a ridge probe of the first plan block's hidden state for each
+    target set of ``PLAN_TARGETS`` on held-out layouts."""
+    from wayvla_core.checkpoint import load_checkpoint
+
+    model = load_checkpoint(path).float()
+    seeds = list(range(seed_start, seed_start + per_task))
+    out = {}
+    for t in tasks:
+        x, ys = plan_features(t, seeds, model)
+        test = np.arange(per_task) % held == 0
+        out[t] = {}
+        for k, y in ys.items():
+            blind = float(np.sqrt(((y[test] - y[~test].mean(0)) ** 2).sum(-1).mean()) * 100)
+            out[t][k] = (*ridge_error(x, y, test), blind)
+    return out
+
+
 def resize(images: np.ndarray, size: int) -> torch.Tensor:
     small = [cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA) if im.shape[0] != size else im
              for im in images]
@@ -215,8 +267,31 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batch", type=int, default=32, help="layouts per step")
     ap.add_argument("--seed", type=int, default=0, help="seed of the weights and the batch order")
     ap.add_argument("--checkpoint", help="probe this checkpoint's frozen encoder on every camera instead (no training)")
+    ap.add_argument("--plan", action="store_true",
+                    help="with --checkpoint: probe the first plan block's hidden state (cameras, instruction and "
+                         "state seen) for every object, the task's targets and each arm's target")
     ap.add_argument("--json", help="also write the figures to this file")
     a = ap.parse_args(argv)
+    if a.plan and not a.checkpoint:
+        print("wayvla-vision-probe: error: --plan probes a trained planner: it needs --checkpoint", file=sys.stderr)
+        return 2
+    if a.plan:
+        if a.per_task < 10:
+            print("wayvla-vision-probe: error: --per-task >= 10 with --checkpoint", file=sys.stderr)
+            return 2
+        try:
+            res = probe_plan(a.checkpoint, tuple(a.task), a.per_task, a.seed_start)
+        except (OSError, ValueError) as e:
+            print(f"wayvla-vision-probe: error: {a.checkpoint}: {e}", file=sys.stderr)
+            return 2
+        what = {"scene": "every object and goal", "named": "the targets as named", "arms": "each arm's target"}
+        for t, r in res.items():
+            for k, (err, lam, blind) in r.items():
+                print(f"{t} plan block, {what[k]}: {err:.2f} cm (blind {blind:.2f}, ridge lambda {lam:g})")
+        if a.json:
+            with open(a.json, "w") as f:
+                json.dump({"args": vars(a), "results": res}, f, indent=1)
+        return 0
     if a.checkpoint:
         if a.per_task < 10:
             print("wayvla-vision-probe: error: --per-task >= 10 with --checkpoint", file=sys.stderr)
