@@ -270,7 +270,8 @@ def _bundle() -> tuple[Stage, ...]:
     # the plan read-out of the first block asks for the named blocks in the instruction's order; the approach needs
     # the block of each arm (the one whose compartment is on its side: instruction, compartments and blocks bound by
     # colour). visfz_mt2_sg's run, seed and data with the read-out's labels in the arms' order (objects.json's
-    # arm_objects), nothing else changed. Rule fixed before it ran (docs/experiments/multitask.md)
+    # arm_objects), nothing else changed. Rule fixed before it ran. Measured: 34 + 29 + 0 / 50, approaches 31 own of
+    # 100, not bundled; the first block reads the blocks on its training layouts only (docs/experiments/multitask.md)
     stages.append(frozen("visfz_mt2_ao", "1500", MULTITASK2, "visfz_mt2_sg's run with the plan read-out learning "
                          "each arm's object", data=sg_demos, seed=9, from_export=True, committed=MULTITASK2_REV,
                          object_order="arm"))
