@@ -563,13 +563,15 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         """Plain JSON types (paths as strings), for a checkpoint's metadata. A config without takeover rules,
-        detours or ``init.drop_ngm`` is written as before they existed, as the committed bundles' metadata records
-        it."""
+        detours, ``init.drop_ngm`` or the arms' object order is written as before they existed, as the committed
+        bundles' metadata records it."""
         d = _plain(dataclasses.asdict(self))
         if not self.data.takeovers:
             del d["data"]["takeovers"]
         if not self.init.drop_ngm:
             del d["init"]["drop_ngm"]
+        if self.readouts.object_order == "task":
+            del d["readouts"]["object_order"]
         for rule in d["data"]["demos"]:
             if rule["detours"] is None:
                 del rule["detours"]
