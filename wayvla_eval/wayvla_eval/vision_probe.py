@@ -17,6 +17,14 @@ With ``--checkpoint``, nothing is trained: the checkpoint's own encoder, frozen,
 at the reset pose, and a ridge read-out of its flattened tokens (its strength chosen by 5-fold cross-validation on
 the training layouts alone) finds the objects' positions, per camera and from all cameras together: which view a
 trained policy could read a scene from, and whether feeding it another camera would help.
+
+    wayvla-vision-probe --checkpoint C --plan --task shelf_placement --per-task 400 --seed-start 60000
+
+With ``--plan`` as well, the probed state is the planner's hidden state of the first plan block (the positions
+that decide the first waypoints, which see the prefix alone: the fed cameras, the instruction, the state), at each
+layout's reset as at run time; the read-outs are every object and goal, the task's targets as named, and each
+arm's target (the scripted expert's choice, left first): whether the planner carries what its first plan needs,
+on layouts it has not seen (on its own demos' seeds the same probe shows what it memorized).
 """
 
 from __future__ import annotations
@@ -275,35 +283,21 @@ def main(argv: list[str] | None = None) -> int:
     if a.plan and not a.checkpoint:
         print("wayvla-vision-probe: error: --plan probes a trained planner: it needs --checkpoint", file=sys.stderr)
         return 2
-    if a.plan:
-        if a.per_task < 10:
-            print("wayvla-vision-probe: error: --per-task >= 10 with --checkpoint", file=sys.stderr)
-            return 2
-        try:
-            res = probe_plan(a.checkpoint, tuple(a.task), a.per_task, a.seed_start)
-        except (OSError, ValueError) as e:
-            print(f"wayvla-vision-probe: error: {a.checkpoint}: {e}", file=sys.stderr)
-            return 2
-        what = {"scene": "every object and goal", "named": "the targets as named", "arms": "each arm's target"}
-        for t, r in res.items():
-            for k, (err, lam, blind) in r.items():
-                print(f"{t} plan block, {what[k]}: {err:.2f} cm (blind {blind:.2f}, ridge lambda {lam:g})")
-        if a.json:
-            with open(a.json, "w") as f:
-                json.dump({"args": vars(a), "results": res}, f, indent=1)
-        return 0
     if a.checkpoint:
         if a.per_task < 10:
             print("wayvla-vision-probe: error: --per-task >= 10 with --checkpoint", file=sys.stderr)
             return 2
         try:
-            res = probe_checkpoint(a.checkpoint, tuple(a.task), a.per_task, a.seed_start)
+            res = (probe_plan if a.plan else probe_checkpoint)(a.checkpoint, tuple(a.task), a.per_task, a.seed_start)
         except (OSError, ValueError) as e:
             print(f"wayvla-vision-probe: error: {a.checkpoint}: {e}", file=sys.stderr)
             return 2
+        what = {"scene": "every object and goal", "named": "the targets as named", "arms": "each arm's target"}
         for t, r in res.items():
             for c, v in r.items():
-                if c not in ("blind", "fed"):
+                if a.plan:
+                    print(f"{t} plan block, {what[c]}: {v[0]:.2f} cm (blind {v[2]:.2f}, ridge lambda {v[1]:g})")
+                elif c not in ("blind", "fed"):
                     note = " fed to the model" if c in r["fed"] else ""
                     print(f"{t} {c} objects position error: {v[0]:.2f} cm (blind {r['blind']:.2f}, ridge "
                           f"lambda {v[1]:g}){note}")
