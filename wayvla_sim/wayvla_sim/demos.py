@@ -107,9 +107,8 @@ def arm_objects(objects: dict, commands: np.ndarray) -> dict[str, str | None]:
     from wayvla_sim.scripted import grasped_objects
 
     p = get_profile("dual_arm")
+    commands = np.asarray(commands, np.float64).reshape(-1, p.action_dim)  # no commands: [0, action_dim]
     xy = {k: np.asarray(v, np.float64)[:2] for k, v in objects["initial_positions_m"].items()}
-    if len(commands) == 0:
-        return dict.fromkeys(("left", "right"))
     return grasped_objects(commands[:, :p.n_config], p.gripper_closed(commands[:, p.n_config:]), xy)
 
 
