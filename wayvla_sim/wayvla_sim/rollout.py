@@ -272,9 +272,10 @@ class EpisodeRunner:
                     closest[k] = min(closest[k], v)
                 if last_cmd is not None:  # an arm's approach ends where its gripper is first commanded closed
                     approaching &= ~self.profile.gripper_closed(last_cmd[self.profile.n_config:])
-                for (a, d), on in zip(sim.arm_object_distances().items(), approaching, strict=True):
-                    if on:
-                        by_arm[a] = {k: min(by_arm[a][k], v) for k, v in d.items()}
+                if approaching.any():  # once both arms have closed, nothing is left to measure
+                    for (a, d), on in zip(sim.arm_object_distances().items(), approaching, strict=True):
+                        if on:
+                            by_arm[a] = {k: min(by_arm[a][k], v) for k, v in d.items()}
                 if sim.success():
                     success = True
                     break
