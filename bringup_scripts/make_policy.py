@@ -153,7 +153,7 @@ def record_takeovers(stage: recipes.Stage, rule: Takeovers, store: Path, runs: P
 
 def ensure_data(stage: recipes.Stage, store: Path, runs: Path, parallel: int) -> None:
     """Record the stage's missing demos (``recording_jobs``, ``parallel`` processes at a time) and takeovers,
-    annotate the demos for the read-outs, write its layouts file."""
+    annotate the demos for the read-outs, write its layouts and reset-plans files."""
     cfg = stage.config
     d = cfg.data
     if run_side_by_side(recording_jobs(stage, store, runs, parallel), parallel):
@@ -175,6 +175,13 @@ def ensure_data(stage: recipes.Stage, store: Path, runs: Path, parallel: int) ->
         if not f.is_file():
             say(f"writing {d.layouts.describe()} at {size} px for {stage.name}")
             subprocess.run(d.layouts.command(f, d.image_size, size), check=True, stdout=subprocess.DEVNULL)
+    mcfg = model_config(cfg)
+    for rule in d.plans:  # rendered for the model's cameras and size, as its demos' frames reach it
+        f = store / rule.file_name(mcfg.image_size, tuple(mcfg.cameras))
+        if not f.is_file():
+            say(f"writing {rule.describe()} at {mcfg.image_size} px for {stage.name}")
+            subprocess.run(rule.command(f, d.image_size, mcfg.image_size, tuple(mcfg.cameras), parallel),
+                           check=True, stdout=subprocess.DEVNULL)
 
 
 def parse(argv: list[str] | None):

@@ -18,6 +18,7 @@ import pytest
 from safetensors.torch import load_file
 
 from wayvla_core.checkpoint import read_config
+from wayvla_core.data.layouts import load_plans
 from wayvla_core.training import recipes
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -128,6 +129,13 @@ def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -
     assert sg["train_config"]["data"]["demos"][-1]["detour_at"] == "grasp"
     info = json.loads((store / grasp_detours / "shelf_placement_7000" / "episode.json").read_text())
     assert info["success"] and len(info["grasp_detours"]) == 2 and "detours" not in info
+    # the reset plans' stage: its layouts' files written for the model's cameras and size, read as first windows
+    rp = meta(tmp_path, "visfz_mt2_rp")
+    files = [store / "plans_shelf_placement_10_s40000_28px_external-left_wrist.npz",
+             store / "plans_pepper_banana-pepper_swap_3_s40000_28px_external-left_wrist.npz"]  # 2000, 500 scaled
+    assert all(f.is_file() for f in files) and "the first plans of 10 layouts per task of shelf_placement" in rp["data"]
+    assert len(load_plans(files[1])["seeds"]) == 6 and rp["train_config"]["data"]["plans"][0]["count"] == 10
+    assert rp["episodes"] == m["episodes"] and rp["data_seed"] == 12
     # Table 4's twins of visfz_mt2_dtb: its init and data, suffix conditioning with the NGM route left out
     dtb = meta(tmp_path, "visfz_mt2_dtb")
     for dec in ("block_ar", "token_ar"):

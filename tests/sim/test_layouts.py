@@ -93,3 +93,40 @@ def test_cli_refuses_eval_seeds_an_existing_file_and_bad_sizes(tmp_path: Path) -
     with pytest.raises(ValueError, match="not a wayvla-sim-layouts file"):
         load_layouts(out)
     assert not list(tmp_path.glob("*.partial.npz"))
+
+
+def test_reset_plans_are_the_first_window_of_a_demo_of_that_seed(tmp_path: Path) -> None:
+    """`--plans`: a layout's entry is, example for example, the first planner window training reads from a demo of
+    the same seed (cameras, instruction, state block, the plan's target blocks, object labels in both orders), so
+    that the extra first windows teach what the demos do, on more layouts."""
+    from wayvla_core.data.dataset import DemoDataset, ResetPlans
+    from wayvla_core.data.layouts import load_plans
+
+    out, demos = tmp_path / "plans.npz", tmp_path / "demos"
+    r = cli("wayvla-sim-layouts", "--task", "shelf_placement", "pepper_banana", "--count", "3", "--seed-start", "3",
+            "--image-size", "48", "--size", "16", "--plans", "--cameras", "external", "left_wrist", "--workers", "2",
+            "--out", str(out))
+    assert r.returncode == 0, r.stderr[-3000:]
+    f = load_plans(out)
+    assert f["tasks"].tolist() == ["shelf_placement"] * 3 + ["pepper_banana"] * 3  # the tasks' order, then seeds
+    assert f["seeds"].tolist() == [3, 4, 5] * 2 and f["plan_images"].shape == (6, 2, 16, 16, 3)
+    assert np.array_equal(f["images"], f["plan_images"][:, 0])  # the first camera is the external one here
+    r = cli("wayvla-sim-demos", "--task", "shelf_placement", "--episodes", "1", "--seed-start", "4", "--out",
+            str(demos), "--image-size", "48", "--camera-rate", "5")
+    assert r.returncode == 0, r.stderr[-3000:]
+    for order in ("task", "arm"):
+        ds = DemoDataset(demos, image_size=16, cameras=("external", "left_wrist"), progress=False,
+                         object_order=order)
+        plans = ResetPlans([out], ds, object_order=order)
+        demo, plan = ds[0], plans[1]  # the demo's first window; the plans' shelf_placement seed 4
+        assert demo["step"] == 0 and plan["episode"] == "plans:shelf_placement_0004"
+        for key in ("images", "state_ids", "target_ids", "target_mask", "input_ids", "objects", "objects_valid"):
+            assert np.array_equal(demo[key], plan[key]), key
+        assert demo["instruction"] == plan["instruction"] and demo["ends"] == plan["ends"]
+        assert np.allclose(demo["state"], plan["state"])
+    assert not np.array_equal(plans[0]["target_ids"], plans[1]["target_ids"])  # another layout, another plan
+    wrong = DemoDataset(demos, image_size=16, cameras=("external",), progress=False)
+    with pytest.raises(ValueError, match="--plans --cameras external --size 16"):
+        ResetPlans([out], wrong)
+    with pytest.raises(ValueError, match="not a `wayvla-sim-layouts --plans` file"):
+        load_plans(tmp_path / "missing.npz")

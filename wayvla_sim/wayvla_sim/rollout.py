@@ -80,14 +80,20 @@ def interpolate_actions(state: np.ndarray, waypoint, horizon: int, profile) -> n
     return np.concatenate([q, g], axis=1)
 
 
+def expert_commands(sim, task: str) -> np.ndarray:
+    """The scripted expert's commands [T, action_dim] from the sim's current (just reset) state: a demo's."""
+    from wayvla_sim.scripted import ScriptedExpert
+
+    return np.asarray(list(ScriptedExpert(sim, task)), dtype=np.float64)
+
+
 def oracle_waypoints(sim, task: str, profile) -> list:
     """The waypoints of the scripted expert's trajectory from the sim's current (just reset) state, extracted
     as the training data's are (wayvla_core.data.windows): the plan a perfect planner would decode."""
     from wayvla_core.waypoints import waypoints_from_episode
-    from wayvla_sim.scripted import ScriptedExpert
 
     n = profile.n_config
-    cmds = np.asarray(list(ScriptedExpert(sim, task)), dtype=np.float64)  # plans from the initial poses only
+    cmds = expert_commands(sim, task)  # plans from the initial poses only
     traj = np.concatenate([sim.joint_positions()[None, :n], cmds[:, :n]])
     closed = profile.gripper_closed(cmds[:, n:])
     grip = np.concatenate([closed[:1], closed])

@@ -516,3 +516,57 @@ def test_bf16_autocast_trains_and_saves_float32_weights(demo_root: Path, tmp_pat
     assert run(demo_root, ref, "--steps", "1", "--lr", "3e-3", "--warmup", "2") == 0
     first32 = json.loads((ref / "train_log.jsonl").read_text().splitlines()[0])["loss"]
     assert tr[0]["loss"] != first32 and tr[0]["loss"] == pytest.approx(first32, rel=0.05)
+
+
+def write_reset_plans(demo_root: Path, out: Path, size: int = 28) -> Path:
+    """A ``--plans`` file of the synthetic demos' own first windows (their frames, state and first waypoints)."""
+    from wayvla_core.data.dataset import DemoDataset
+    from wayvla_core.data.layouts import save_plans
+    from wayvla_core.data.windows import episode_waypoints, planner_window
+
+    ds = DemoDataset(demo_root, image_size=size, cameras=("external", "left_wrist"), progress=False)
+    p, M = ds.profile, ds.profile.max_blocks
+    cols: dict[str, list] = {k: [] for k in ("images", "plan_images", "instructions", "objects", "states", "plan_q",
+                                             "plan_gripper", "plan_duration", "plan_waypoints", "tasks", "seeds")}
+    for k, ce in enumerate(ds.episodes):
+        ep, frames = ce.episode, ds.frames[k]
+        w, wps = planner_window(ep, p, frames, 0), episode_waypoints(ep, p, frames)
+        cols["plan_images"].append(ce.images_at(0))
+        cols["images"].append(ce.images_at(0)[0])
+        cols["instructions"].append(ep.instruction)
+        cols["objects"].append(json.dumps({"initial_positions_m": {}}))
+        cols["states"].append(w.state)
+        q, g, d = np.zeros((M, p.n_config)), np.zeros((M, p.n_gripper), bool), np.zeros(M, np.int64)
+        for b, x in enumerate(wps[:M]):
+            q[b], g[b], d[b] = x.q, x.gripper_closed, x.duration
+        cols["plan_q"].append(q), cols["plan_gripper"].append(g), cols["plan_duration"].append(d)
+        cols["plan_waypoints"].append(len(wps))
+        cols["tasks"].append("pick"), cols["seeds"].append(k)
+    save_plans(out, cameras=np.array(["external", "left_wrist"]), **{k: np.array(v) for k, v in cols.items()})
+    return out
+
+
+def test_reset_plans_are_extra_first_windows_and_a_mismatched_file_is_refused(demo_root: Path, tmp_path: Path,
+                                                                              capsys):
+    plans = write_reset_plans(demo_root, tmp_path / "plans.npz")
+    cfg = train_mod.parse_args([*FAST, "--data", str(demo_root), "--out", "unused", "--first-window-frac", "0.5",
+                                "--reset-plans", str(plans)])
+    data = Data(cfg, model_config(cfg), show=False)
+    n_demo = len(data.train["planner"]) - 3
+    assert len(data.reset_plans) == 3 and set(range(n_demo, n_demo + 3)) <= set(data.first_windows)
+    drawn = {i for step in range(20) for i in planner_batch(data, cfg, step, 0, 1)[:3]}
+    assert drawn & set(range(n_demo, n_demo + 3)) and drawn - set(range(n_demo, n_demo + 3))  # both kinds
+    first = data.planner[data.planner.index.index((0, 0))]  # episode 0's own first window, as the file holds it
+    extra = data.train["planner"][n_demo]
+    for key in ("images", "state_ids", "target_ids", "target_mask"):
+        assert np.array_equal(first[key], extra[key]), key
+    out = tmp_path / "ck"
+    assert run(demo_root, out, "--steps", "2", "--first-window-frac", "0.5", "--reset-plans", str(plans)) == 0
+    meta = json.loads((out / "config.json").read_text())["metadata"]
+    assert meta["train_config"]["data"]["plan_pool"] == [str(plans)] and "first plans" in meta["data"]
+    wrong = write_reset_plans(demo_root, tmp_path / "wrong.npz", size=16)
+    capsys.readouterr()
+    assert run(demo_root, tmp_path / "ck2", "--steps", "1", "--reset-plans", str(wrong)) == 2
+    assert "wayvla-sim-layouts --plans --cameras external left_wrist --size 28" in capsys.readouterr().err
+    assert run(demo_root, tmp_path / "ck3", "--steps", "1", "--reset-plans", str(tmp_path / "none.npz")) == 2
+    assert "does not exist" in capsys.readouterr().err

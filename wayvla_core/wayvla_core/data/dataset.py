@@ -36,6 +36,7 @@ from tqdm import tqdm
 
 from wayvla_core.data.episode import OBJECTS_FILE, Episode, find_episodes, load_episode
 from wayvla_core.data.windows import (
+    PlannerWindow,
     episode_waypoint_frames,
     expert_segment,
     expert_segments,
@@ -45,6 +46,7 @@ from wayvla_core.data.windows import (
 )
 from wayvla_core.profiles import RobotProfile, get_profile
 from wayvla_core.tokenizer import NormStats, WaypointTokenizer
+from wayvla_core.types import Waypoint
 
 CACHE_VERSION = 1
 KINDS = ("planner", "expert")
@@ -319,26 +321,9 @@ class DemoDataset(Dataset):
         ep = ce.episode
         if self.kind == "planner":
             w = planner_window(ep, p, frames, i, self._shift(idx, frames, i, ep.n_steps))
-            seen = w.state
-            noise = self._state_noise(idx)
-            if noise is not None:
-                bins = np.clip(tok.encode_values(w.state[: p.n_config]) + noise, 0, tok.n_bins - 1)
-                seen = np.concatenate([tok.decode_values(bins), w.state[p.n_config :]])
-            blocks = np.zeros((p.max_blocks, p.block_len), dtype=np.int64)
-            ids = np.asarray(tok.encode_plan(w.targets, w.ends, allow_33_first=True), dtype=np.int64)
-            n_blocks = len(ids) // p.block_len
-            blocks[:n_blocks] = ids.reshape(n_blocks, p.block_len)
-            return {
-                "kind": "planner", "episode": ep.name, "step": w.step, "images": ce.images_at(w.step),
-                "instruction": ep.instruction, "state": w.state.astype(np.float32),
-                "gripper_closed": w.gripper_closed.astype(bool),
-                "state_ids": np.asarray(tok.state_block(seen, w.gripper_closed), dtype=np.int64),
-                "target_ids": blocks, "target_mask": np.arange(p.max_blocks) < n_blocks,
-                "input_ids": self._plan_inputs(idx, blocks, n_blocks),
-                "objects": self.object_labels[k][0],
-                "objects_valid": self.object_labels[k][1] & (w.step < self.first_grasp[k]),  # [K, 2]
-                "n_waypoints": len(w.targets), "ends": w.ends, "shift": w.shift,
-            }
+            labels, valid = self.object_labels[k]
+            return self.planner_example(idx, ep.name, w, ce.images_at(w.step), ep.instruction, labels,
+                                        valid & (w.step < self.first_grasp[k]))  # labels hold until the grasp
         s = expert_segment(ep, p, frames, i)
         return {
             "kind": "expert", "episode": ep.name, "step": s.step, "images": ce.images_at(s.step),
@@ -349,6 +334,87 @@ class DemoDataset(Dataset):
             "waypoint_gripper": s.waypoint.gripper_closed.astype(np.float32),
             "duration": s.waypoint.duration, "actions": s.actions.astype(np.float32), "action_mask": s.action_mask,
         }
+
+
+    def planner_example(self, idx: int, name: str, w: PlannerWindow, images: np.ndarray, instruction: str,
+                        objects: np.ndarray, objects_valid: np.ndarray) -> dict:
+        """A planner window as the example dict (the module docstring), with this dataset's tokenizer and its
+        state and plan noise drawn for ``idx``."""
+        p, tok = self.profile, self.tokenizer
+        seen = w.state
+        noise = self._state_noise(idx)
+        if noise is not None:
+            bins = np.clip(tok.encode_values(w.state[: p.n_config]) + noise, 0, tok.n_bins - 1)
+            seen = np.concatenate([tok.decode_values(bins), w.state[p.n_config :]])
+        blocks = np.zeros((p.max_blocks, p.block_len), dtype=np.int64)
+        ids = np.asarray(tok.encode_plan(w.targets, w.ends, allow_33_first=True), dtype=np.int64)
+        n_blocks = len(ids) // p.block_len
+        blocks[:n_blocks] = ids.reshape(n_blocks, p.block_len)
+        return {
+            "kind": "planner", "episode": name, "step": w.step, "images": images, "instruction": instruction,
+            "state": w.state.astype(np.float32), "gripper_closed": w.gripper_closed.astype(bool),
+            "state_ids": np.asarray(tok.state_block(seen, w.gripper_closed), dtype=np.int64),
+            "target_ids": blocks, "target_mask": np.arange(p.max_blocks) < n_blocks,
+            "input_ids": self._plan_inputs(idx, blocks, n_blocks),
+            "objects": objects, "objects_valid": objects_valid,  # [K, 4], [K, 2]
+            "n_waypoints": len(w.targets), "ends": w.ends, "shift": w.shift,
+        }
+
+
+class ResetPlans(Dataset):
+    """First planner windows of ``wayvla-sim-layouts --plans`` files: per layout the window a demo of that seed
+    starts with (the model's cameras at the reset, the instruction, the reset state, the scripted expert's plan),
+    as the example dicts of ``demos`` (a planner ``DemoDataset``: its tokenizer, object order and noise; the
+    episode name ``plans:<task>_<seed>``). Cheap layouts, so that the first plan is learned on many."""
+
+    def __init__(self, paths: list[Path] | tuple[Path, ...], demos: DemoDataset, object_yaw_names=None,
+                 object_order: str = "task"):
+        from wayvla_core.data.layouts import load_plans
+
+        if demos.kind != "planner":
+            raise ValueError("ResetPlans builds planner windows: pass the planner DemoDataset")
+        self.demos, p = demos, demos.profile
+        self.files = [load_plans(f) for f in paths]
+        for f, path in zip(self.files, paths, strict=True):
+            cams, hw = tuple(str(c) for c in f["cameras"]), tuple(f["plan_images"].shape[2:4])
+            if cams != tuple(demos.camera_names) or hw != tuple(demos.hw):
+                raise ValueError(f"{path} holds cameras {cams} at {hw[0]} px; the model is fed {demos.camera_names} "
+                                 f"at {demos.hw[0]} px: write it again with `wayvla-sim-layouts --plans --cameras "
+                                 f"{' '.join(demos.camera_names)} --size {demos.hw[0]}`")
+            if f["states"].shape[1] != p.action_dim or f["plan_q"].shape[1:] != (p.max_blocks, p.n_config):
+                raise ValueError(f"{path}: states / plans are not the {p.name} robot's ({f['states'].shape[1]}, "
+                                 f"{f['plan_q'].shape[1:]})")
+        self.index = [(j, i) for j, f in enumerate(self.files) for i in range(len(f["seeds"]))]
+        self.labels = []
+        for j, i in self.index:
+            f = self.files[j]
+            try:
+                self.labels.append(object_labels(json.loads(str(f["objects"][i])), object_yaw_names, object_order))
+            except ValueError as e:
+                raise ValueError(f"{paths[j]}, layout {i} ({f['tasks'][i]} seed {f['seeds'][i]}): {e}") from None
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def window(self, idx: int) -> PlannerWindow:
+        """The layout's first window (boundary 0, no shift), as ``planner_window`` makes a demo's."""
+        j, i = self.index[idx]
+        f, p = self.files[j], self.demos.profile
+        n_wp, M = int(f["plan_waypoints"][i]), p.max_blocks
+        ends = n_wp <= M - 1  # room for the end block inside the M blocks
+        targets = [Waypoint(f["plan_q"][i, b].copy(), f["plan_gripper"][i, b].copy(), int(f["plan_duration"][i, b]))
+                   for b in range(min(n_wp, M - 1 if ends else M))]
+        state = f["states"][i]
+        return PlannerWindow(step=0, boundary=0, shift=0, state=state.copy(),
+                             gripper_closed=p.gripper_closed(state[p.n_config:]), targets=targets, ends=ends)
+
+    def __getitem__(self, idx: int) -> dict:
+        j, i = self.index[idx]
+        f = self.files[j]
+        labels, valid = self.labels[idx]
+        return self.demos.planner_example(len(self.demos) + idx, f"plans:{f['tasks'][i]}_{int(f['seeds'][i]):04d}",
+                                          self.window(idx), f["plan_images"][i], str(f["instructions"][i]),
+                                          labels, valid)
 
 
 def collate(batch: list[dict]) -> dict:

@@ -40,3 +40,40 @@ def load_layouts(path: Path | str) -> dict[str, np.ndarray]:
     return out
 
 
+
+
+# ``wayvla-sim-layouts --plans``: each layout also a first planner window (the scripted expert's plan from the reset)
+PLAN_KEYS = KEYS + ("cameras", "plan_images", "instructions", "states", "plan_q", "plan_gripper", "plan_duration",
+                    "plan_waypoints")
+
+
+def save_plans(path: Path, **arrays: np.ndarray) -> None:
+    """The ``--plans`` file: ``PLAN_KEYS``, written whole and renamed into place."""
+    missing = [k for k in PLAN_KEYS if k not in arrays]
+    if missing:
+        raise ValueError(f"save_plans: missing {missing}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".partial.npz")
+    np.savez(tmp, **{k: np.asarray(arrays[k]) for k in PLAN_KEYS})
+    tmp.replace(path)
+
+
+def load_plans(path: Path | str) -> dict[str, np.ndarray]:
+    """A ``wayvla-sim-layouts --plans`` file, checked: every key of ``PLAN_KEYS``, one length."""
+    try:
+        with np.load(path) as f:
+            out = {k: f[k] for k in PLAN_KEYS}
+    except (OSError, ValueError, KeyError) as e:
+        raise ValueError(f"{path} is not a `wayvla-sim-layouts --plans` file ({', '.join(PLAN_KEYS)}): {e}; write "
+                         "it with wayvla-sim-layouts --plans") from None
+    n = len(out["images"])
+    per_layout = [k for k in PLAN_KEYS if k != "cameras"]
+    if n == 0 or any(len(out[k]) != n for k in per_layout):
+        raise ValueError(f"{path}: the layouts' arrays differ in length or are empty "
+                         f"({', '.join(f'{k} {len(out[k])}' for k in per_layout)})")
+    im = out["plan_images"]
+    if im.ndim != 5 or im.dtype != np.uint8 or im.shape[1] != len(out["cameras"]) or im.shape[-1] != 3:
+        raise ValueError(f"{path}: plan_images must be [N, {len(out['cameras'])} cameras, H, W, 3] uint8, got "
+                         f"{im.shape} {im.dtype}")
+    return out

@@ -206,6 +206,26 @@ class Layouts:
 
 
 @dataclass(frozen=True)
+class PlanLayouts(Layouts):
+    """``count`` layouts per task, each the first planner window a demo of that seed starts with
+    (``wayvla-sim-layouts --plans``: the model's cameras at the reset, the instruction, the state and the scripted
+    expert's plan), from seed ``seed_start``: more first windows than demos, for the choice the first block makes."""
+
+    seed_start: int = 40000
+
+    def file_name(self, size: int, cameras: tuple[str, ...] = ()) -> str:
+        return f"plans_{'-'.join(self.tasks)}_{self.count}_s{self.seed_start}_{size}px_{'-'.join(cameras)}.npz"
+
+    def describe(self) -> str:
+        return (f"the first plans of {self.count} layouts per task of {', '.join(self.tasks)} "
+                f"(seeds {self.seed_start}..)")
+
+    def command(self, out: Path, image_size: int, size: int, cameras: tuple[str, ...] = (),
+                workers: int = 1) -> list[str]:
+        return [*super().command(out, image_size, size), "--plans", "--cameras", *cameras, "--workers", str(workers)]
+
+
+@dataclass(frozen=True)
 class DataSpec:
     """Which episodes train: those ``demos`` name, picked from the directory ``root`` (without rules: every episode
     bag under it), plus labelled frames for the image read-out (``layouts`` by rule, written under ``root``, and
@@ -216,6 +236,8 @@ class DataSpec:
     takeovers: tuple[Takeovers, ...] = ()
     layouts: Layouts | None = None
     pool: tuple[Path, ...] = ()
+    plans: tuple[PlanLayouts, ...] = ()  # extra first planner windows by rule, written under ``root``
+    plan_pool: tuple[Path, ...] = ()  # and as files (``--reset-plans``)
     image_size: int = 224  # the camera size the demos are recorded at (the model resizes to its own)
     val_episodes: int | None = None  # held-out episodes (None: ~10 %, at least 1)
 
@@ -248,6 +270,11 @@ class DataSpec:
         rule = (self.root / self.layouts.file_name(size),) if self.layouts is not None and self.root else ()
         return rule + tuple(self.pool)
 
+    def plan_files(self, size: int, cameras: tuple[str, ...]) -> tuple[Path, ...]:
+        """Every reset-plans file, the rules' (for the model's image ``size`` and ``cameras``) first."""
+        rules = tuple(self.root / r.file_name(size, cameras) for r in self.plans) if self.root else ()
+        return rules + tuple(self.plan_pool)
+
     def describe(self) -> str:
         """One line: the demos by rule (or the directory) and the layouts."""
         if not self.demos and not self.takeovers:
@@ -256,7 +283,9 @@ class DataSpec:
             text = describe_demos(self.demos, self.takeovers)
         if self.layouts is not None:
             text += f" and {self.layouts.describe()}"
-        return text + "".join(f" and layouts {p}" for p in self.pool)
+        text += "".join(f" and {r.describe()}" for r in self.plans)
+        return text + "".join(f" and layouts {p}" for p in self.pool) + "".join(f" and first plans {p}"
+                                                                               for p in self.plan_pool)
 
 
 def describe_demos(demos: tuple[Demos, ...], takeovers: tuple[Takeovers, ...] = ()) -> str:
@@ -530,6 +559,15 @@ class TrainConfig:
             return ()
         return self.data.pool_files(get_config(self.model.config, self.model.profile).image_size)
 
+    def plan_files(self) -> tuple[Path, ...]:
+        """The reset-plans files of the run (rules' names need the model's image size and cameras)."""
+        from wayvla_core.models.configs import get_config
+
+        if not (self.data.plans or self.data.plan_pool):
+            return ()
+        mcfg = get_config(self.model.config, self.model.profile)
+        return self.data.plan_files(mcfg.image_size, tuple(self.model.cameras or mcfg.cameras))
+
     def check_paths(self) -> None:
         """What a run needs on disk (ConfigError naming the command that makes what is missing)."""
         d = self.data
@@ -556,18 +594,26 @@ class TrainConfig:
         for f in self.pool_files():
             if not f.is_file():
                 raise ConfigError(f"--object-frames-pool {f} does not exist (write it with wayvla-sim-layouts)")
+        for f in self.plan_files():
+            if not f.is_file():
+                raise ConfigError(f"--reset-plans {f} does not exist (write it with wayvla-sim-layouts --plans; "
+                                  "make policy writes a stage's)")
 
     def with_layout_files(self) -> TrainConfig:
         """The same run with its layouts rule as the file it names (what flags can say)."""
-        return replace(self, data=replace(self.data, layouts=None, pool=self.pool_files()))
+        return replace(self, data=replace(self.data, layouts=None, pool=self.pool_files(), plans=(),
+                                          plan_pool=self.plan_files()))
 
     def to_dict(self) -> dict:
         """Plain JSON types (paths as strings), for a checkpoint's metadata. A config without takeover rules,
-        detours, ``init.drop_ngm`` or the arms' object order is written as before they existed, as the committed
-        bundles' metadata records it."""
+        detours, reset plans, ``init.drop_ngm`` or the arms' object order is written as before they existed, as
+        the committed bundles' metadata records it."""
         d = _plain(dataclasses.asdict(self))
         if not self.data.takeovers:
             del d["data"]["takeovers"]
+        for key in ("plans", "plan_pool"):
+            if not getattr(self.data, key):
+                del d["data"][key]
         if not self.init.drop_ngm:
             del d["init"]["drop_ngm"]
         if self.readouts.object_order == "task":
@@ -683,6 +729,8 @@ FLAGS: tuple[Flag, ...] = (
     Flag("--object-frames", "readouts.object_frames", int, "extra labelled frames per step for the image read-out"),
     Flag("--object-frames-pool", "data.pool", list[Path], "wayvla-sim-layouts files half of those frames come from",
          metavar="NPZ"),
+    Flag("--reset-plans", "data.plan_pool", list[Path],
+         "wayvla-sim-layouts --plans files: their layouts' first plans as extra planner windows", metavar="NPZ"),
     Flag("--vision-only", "trainable.vision_only", bool, "train the vision encoder alone, on the image read-out"),
     Flag("--freeze-vision", "trainable.freeze_vision", bool, "keep the --init checkpoint's vision encoder"),
     Flag("--image-size", "data.image_size", int, "camera size the demos are recorded at, px (make policy)"),

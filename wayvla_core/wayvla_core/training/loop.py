@@ -119,7 +119,9 @@ def train(cfg: TrainConfig, provenance: dict | None = None) -> Path:
         print(f"wayvla-train: {mcfg.name}/{cfg.model.profile}, {mcfg.conditioning} conditioning, "
               f"{cfg.model.decoder}, {f'LoRA rank {lora}' if lora else 'full training'}; trainable {n_train:,} of "
               f"{n_total:,} parameters ({100 * n_train / n_total:.2f}%); {world} process(es) on {device}; "
-              f"{len(data.train['planner'])} planner windows / {len(data.train['expert'])} expert segments "
+              f"{len(data.train['planner'])} planner windows"
+              f"{f' ({len(data.reset_plans)} of them reset plans)' if data.reset_plans else ''} / "
+              f"{len(data.train['expert'])} expert segments "
               f"for training, {len(data.val_eps)} held-out episode(s)", flush=True)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=opt_cfg.lr, betas=(0.9, 0.95), weight_decay=opt_cfg.weight_decay)
@@ -142,7 +144,7 @@ def train(cfg: TrainConfig, provenance: dict | None = None) -> Path:
         net = nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
                                                   find_unused_parameters=cfg.model.decoder == "token_ar")
     root = Path(cfg.data.root).resolve()
-    ruled = cfg.data.demos or cfg.data.takeovers
+    ruled = cfg.data.demos or cfg.data.takeovers or cfg.plan_files()
     meta = default_metadata(data=f"{root}: {cfg.data.describe()}" if ruled else str(root),
                             data_seed=cfg.seed, config=mcfg.name, decoder=cfg.model.decoder,
                             conditioning=mcfg.conditioning, lora_rank=lora, episodes=data.episode_names,

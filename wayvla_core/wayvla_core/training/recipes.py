@@ -28,6 +28,7 @@ from wayvla_core.training.config import (
     Layouts,
     ModelSpec,
     Optimizer,
+    PlanLayouts,
     ReadOuts,
     Schedule,
     Takeovers,
@@ -275,6 +276,17 @@ def _bundle() -> tuple[Stage, ...]:
     stages.append(frozen("visfz_mt2_ao", "1500", MULTITASK2, "visfz_mt2_sg's run with the plan read-out learning "
                          "each arm's object", data=sg_demos, seed=9, from_export=True, committed=MULTITASK2_REV,
                          object_order="arm"))
+    # ...because the shelf planner memorized its 128 layouts: its first block reads the named blocks on them
+    # (ridge probe 5.2 cm, blind 9.3) and not on new ones (10.4, blind 9.6), and that block picks each arm's block.
+    # Demos cost an episode a layout; a reset plan (the scripted expert's plan from the reset, rendered as a demo's
+    # first frames) ~0.4 s. visfz_mt2's run with 2,000 shelf layouts' first windows and 500 of each pepper task's
+    # beside its demos (drawn as first windows are), nothing else changed. Rule fixed before it ran: bundled if the
+    # tuning seeds' sum beats 73 with neither pepper task more than 4 below 43 / 30
+    stages.append(frozen("visfz_mt2_rp", "1500", MULTITASK2, "visfz_mt2 on its demos and the first plans of 2,000 "
+                         "shelf_placement and 500 of each pepper task's layouts",
+                         data=replace(mt2_demos, plans=(PlanLayouts(("shelf_placement",), 2000),
+                                                        PlanLayouts(("pepper_banana", "pepper_swap"), 500))),
+                         seed=12, from_export=True, committed=MULTITASK2_REV))
     # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
     # route left out, the expert trained on with its suffix alone) and the planner's decoder, nothing else (init,
     # data, seed, steps)
@@ -406,7 +418,8 @@ def scaled(stage: Stage, steps: float = 1.0, demos: float = 1.0) -> Stage:
     d = stage.config.data
     data = replace(d, demos=tuple(replace(r, episodes=up(r.episodes, demos)) for r in d.demos),
                    takeovers=tuple(replace(r, seeds=up(r.seeds, demos)) for r in d.takeovers),
-                   layouts=None if d.layouts is None else replace(d.layouts, count=up(d.layouts.count, demos)))
+                   layouts=None if d.layouts is None else replace(d.layouts, count=up(d.layouts.count, demos)),
+                   plans=tuple(replace(r, count=up(r.count, demos)) for r in d.plans))
     cfg = replace(stage.config, data=data).with_(**{"schedule.steps": segs[-1].steps,
                                                     "schedule.stop_at": segs[-1].stop_at})
     return replace(stage, config=cfg, segments=segs)
