@@ -117,8 +117,9 @@ def test_the_bundle_is_its_registry_stage_run_as_recorded() -> None:
     check_stage_run(read_config(default_checkpoint())["metadata"], recipes.BUNDLE)
 
 
-def test_the_bundle_before_it_is_its_registry_stage_run_as_recorded() -> None:
-    """The multi-task bundle the current one starts from, as git holds it at MULTITASK_REV."""
+def test_the_bundles_before_it_are_their_registry_stages_run_as_recorded() -> None:
+    """The multi-task bundles the current one starts from, as git holds them at MULTITASK2_REV and MULTITASK_REV."""
+    check_stage_run(committed_metadata(recipes.MULTITASK2_REV), recipes.MULTITASK2)
     check_stage_run(committed_metadata(recipes.MULTITASK_REV), recipes.MULTITASK)
 
 

@@ -142,23 +142,24 @@ def test_batched_flow_samples_run_on_the_fast_path():
 
 # --- the bundled checkpoint: the same plans as before ---------------------------------------------------------
 # sha256 of the bundled model.safetensors these were pinned on; another bundle only gets the fast == reference check
-BUNDLE_SHA256 = "29762e6d925779ea24331dc44057a7c14510d5cefe308e681b9d61de6bad10e6"
+BUNDLE_SHA256 = "5be5acff2e9bfc65484fb28d8b6177f8c0887589c93d44367c19bf7c06fd9ccd"  # visfz_mt2_rp
 SCENES = [("pepper_banana", 9000), ("pepper_banana", 9001), ("pepper_swap", 9000), ("shelf_placement", 9000)]
-# sha1 of json.dumps(greedy plan token ids), from the eager code of 5403651 (before the inference paths)
+# sha1 of json.dumps(greedy plan token ids), from the eager reference path (fast=False) of the commit that bundled it
+# (the paths' agreement is checked below on every bundle; the first pins were from the eager code of 5403651)
 PINNED_PLANS = {
-    "pepper_banana_9000_block_ar": "745451c35efc1256", "pepper_banana_9000_token_ar": "7aa9eba3dea26277",
-    "pepper_banana_9001_block_ar": "1b47ccb6adc14448", "pepper_banana_9001_token_ar": "ad593f52324615ca",
-    "pepper_swap_9000_block_ar": "402fae409d345481", "pepper_swap_9000_token_ar": "290b96f2d5e4899b",
-    "shelf_placement_9000_block_ar": "b48acdf9847766e7", "shelf_placement_9000_token_ar": "f19e707db0206056",
+    "pepper_banana_9000_block_ar": "15977256e547eeab", "pepper_banana_9000_token_ar": "b966da38760afa17",
+    "pepper_banana_9001_block_ar": "7c06c307ef052f51", "pepper_banana_9001_token_ar": "bb80f51d0ad5e254",
+    "pepper_swap_9000_block_ar": "69955705d82d74df", "pepper_swap_9000_token_ar": "02818e726e16f5c6",
+    "shelf_placement_9000_block_ar": "e4771a7ad595948d", "shelf_placement_9000_token_ar": "25a150339502ecc3",
 }
 # pepper_banana 9000: the expert's actions (steps 0, 7, 15) toward the first Block-AR waypoint, noise seed 9000
 PINNED_ACTIONS = [
-    [0.00756, 0.34351, 0.00121, 1.74317, 0.00012, 1.00929, 0.00103, 0.00362, 0.34189, -0.00044, 1.7484, 0.01454,
-     0.99712, 0.00126, 0.08498, 0.08498],
-    [-0.00412, 0.38157, -0.00345, 1.75962, 0.00079, 0.95388, -0.00198, 0.01293, 0.38673, 0.01565, 1.78461, 0.0093,
-     0.94559, 0.01391, 0.08462, 0.08479],
-    [-0.0224, 0.51493, -0.01114, 1.78593, 0.00484, 0.81275, -0.00725, 0.03755, 0.51129, 0.0562, 1.86567, -0.06044,
-     0.75378, 0.02653, 0.0848, 0.08512],
+    [0.00233, 0.34069, 0.00203, 1.74681, 0.00719, 1.00632, 0.00143, 0.00485, 0.34484, 0.00144, 1.74998, -0.00865,
+     0.99335, 0.00019, 0.08546, 0.0853],
+    [-0.01213, 0.38568, -0.005, 1.7628, 0.0022, 0.96197, -0.00233, 0.01923, 0.40024, 0.02185, 1.7915, -0.02056,
+     0.94323, 0.00713, 0.08557, 0.08539],
+    [-0.02763, 0.49486, -0.01094, 1.78169, 0.00056, 0.83581, -0.00646, 0.02205, 0.512, 0.05815, 1.86145, -0.15706,
+     0.77496, 0.0094, 0.08553, 0.08542],
 ]
 
 

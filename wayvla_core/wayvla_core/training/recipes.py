@@ -38,13 +38,13 @@ from wayvla_core.training.config import (
 )
 
 TASKS = ("pepper_banana", "pepper_swap", "shelf_placement")
-BUNDLE = "visfz_mt2"  # make policy exports this stage as the bundled default
-MULTITASK2 = "visfz_mt2"  # the bundle committed at MULTITASK2_REV
+BUNDLE = "visfz_mt2_rp"  # make policy exports this stage as the bundled default
+MULTITASK2 = "visfz_mt2"  # the bundle before it, committed at MULTITASK2_REV, which it starts from
 MULTITASK2_REV = "44c8f72"  # a git revision whose committed bundled default is MULTITASK2's fp16 export
 DETOURS = (0.5, 0.02, 0.06)  # pepper_swap demos: half the carries stop 2-6 cm off the place, then correct
-MULTITASK = "visfz_mt"  # the bundle before it (the first on the three tasks), which it starts from
+MULTITASK = "visfz_mt"  # the bundle before that (the first on the three tasks), which MULTITASK2 starts from
 MULTITASK_REV = "05cae1a"  # a git revision whose committed bundled default is MULTITASK's fp16 export
-SPECIALIST = "visfz_pbonly"  # the bundle before that (pepper_banana alone), which MULTITASK starts from
+SPECIALIST = "visfz_pbonly"  # the first bundle (pepper_banana alone), which MULTITASK starts from
 SPECIALIST_REV = "9bf2d34"  # a git revision whose committed bundled default is SPECIALIST's fp16 export
 
 
@@ -281,8 +281,9 @@ def _bundle() -> tuple[Stage, ...]:
     # Demos cost an episode a layout; a reset plan (the scripted expert's plan from the reset, rendered as a demo's
     # first frames) ~0.4 s. visfz_mt2's run with 2,000 shelf layouts' first windows and 500 of each pepper task's
     # beside its demos (drawn as first windows are), nothing else changed. Rule fixed before it ran: bundled if the
-    # tuning seeds' sum beats 73 with neither pepper task more than 4 below 43 / 30
-    stages.append(frozen("visfz_mt2_rp", "1500", MULTITASK2, "visfz_mt2 on its demos and the first plans of 2,000 "
+    # tuning seeds' sum beats 73 with neither pepper task more than 4 below 43 / 30. Measured: 41 + 37 + 0 / 50,
+    # bundled; shelf's arms still pick a block blind (docs/experiments/multitask.md)
+    stages.append(frozen(BUNDLE, "1500", MULTITASK2, "visfz_mt2 on its demos and the first plans of 2,000 "
                          "shelf_placement and 500 of each pepper task's layouts",
                          data=replace(mt2_demos, plans=(PlanLayouts(("shelf_placement",), 2000),
                                                         PlanLayouts(("pepper_banana", "pepper_swap"), 500))),
