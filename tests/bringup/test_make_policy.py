@@ -140,6 +140,9 @@ def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -
              store / "plans_pepper_banana-pepper_swap_3_s40000_28px_external-left_wrist.npz"]  # 2000, 500 scaled
     assert all(f.is_file() for f in files) and "the first plans of 10 layouts per task of shelf_placement" in rp["data"]
     assert len(load_plans(files[1])["seeds"]) == 6 and rp["train_config"]["data"]["plans"][0]["count"] == 10
+    rp_ao = meta(tmp_path, "visfz_mt2_rp_ao")  # the same files, the read-out in the arms' order (their arm_objects)
+    assert rp_ao["train_config"]["readouts"]["object_order"] == "arm" and rp_ao["data"] == rp["data"]
+    assert rp_ao["train_config"]["init"]["checkpoint"].endswith(f"{recipes.BUNDLE}_fp16")
     # Table 4's twins of visfz_mt2_dtb: its init and data, suffix conditioning with the NGM route left out
     dtb = meta(tmp_path, "visfz_mt2_dtb")
     for dec in ("block_ar", "token_ar"):

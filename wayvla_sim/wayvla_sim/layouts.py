@@ -65,9 +65,8 @@ def render_plans(task: str, seeds: list[int], size: int, image_size: int, jpeg_q
     expert's first plan and objects.json (targets and ``arm_objects``): the arrays of one task's ``--plans``
     entries (keys as ``wayvla_core.data.layouts.PLAN_KEYS``; its own sim, so that workers can run it)."""
     from wayvla_core.profiles import get_profile
-    from wayvla_core.waypoints import waypoints_from_episode
     from wayvla_sim.demos import arm_objects, object_layout
-    from wayvla_sim.rollout import expert_commands
+    from wayvla_sim.rollout import command_waypoints, expert_commands
     from wayvla_sim.scripted import PlanError
     from wayvla_sim.sim import DualArmSim
 
@@ -91,9 +90,7 @@ def render_plans(task: str, seeds: list[int], size: int, image_size: int, jpeg_q
             cmds = expert_commands(sim, task)  # from the reset poses: the demo's commands of this seed
         except PlanError as e:  # a layout no demo can show either
             raise PlanError(f"{what}: the scripted expert has no plan ({e}); pick other seeds") from None
-        traj = np.concatenate([state[None, :n], cmds[:, :n]])
-        closed = p.gripper_closed(cmds[:, n:])
-        wps = waypoints_from_episode(traj, np.concatenate([closed[:1], closed]), p.eta, p.max_duration)
+        wps = command_waypoints(state, cmds, p)
         out["states"][i] = state
         out["plan_waypoints"][i] = len(wps)
         for b, w in enumerate(wps[:M]):

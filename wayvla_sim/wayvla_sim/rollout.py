@@ -87,17 +87,21 @@ def expert_commands(sim, task: str) -> np.ndarray:
     return np.asarray(list(ScriptedExpert(sim, task)), dtype=np.float64)
 
 
-def oracle_waypoints(sim, task: str, profile) -> list:
-    """The waypoints of the scripted expert's trajectory from the sim's current (just reset) state, extracted
-    as the training data's are (wayvla_core.data.windows): the plan a perfect planner would decode."""
+def command_waypoints(state: np.ndarray, cmds: np.ndarray, profile) -> list:
+    """The waypoints of commands [T, action_dim] from ``state``, extracted as the training data's are
+    (wayvla_core.data.windows: the trajectory is the start state, then the commands)."""
     from wayvla_core.waypoints import waypoints_from_episode
 
     n = profile.n_config
-    cmds = expert_commands(sim, task)  # plans from the initial poses only
-    traj = np.concatenate([sim.joint_positions()[None, :n], cmds[:, :n]])
+    traj = np.concatenate([np.asarray(state)[None, :n], cmds[:, :n]])
     closed = profile.gripper_closed(cmds[:, n:])
-    grip = np.concatenate([closed[:1], closed])
-    return waypoints_from_episode(traj, grip, profile.eta, profile.max_duration)
+    return waypoints_from_episode(traj, np.concatenate([closed[:1], closed]), profile.eta, profile.max_duration)
+
+
+def oracle_waypoints(sim, task: str, profile) -> list:
+    """The waypoints of the scripted expert's trajectory from the sim's current (just reset) state: the plan a
+    perfect planner would decode."""
+    return command_waypoints(sim.joint_positions(), expert_commands(sim, task), profile)  # from the initial poses
 
 
 def expert_objects(sim, task: str, profile) -> dict[str, str | None]:

@@ -39,6 +39,7 @@ from wayvla_core.training.config import (
 
 TASKS = ("pepper_banana", "pepper_swap", "shelf_placement")
 BUNDLE = "visfz_mt2_rp"  # make policy exports this stage as the bundled default
+BUNDLE_REV = "a43988b"  # a git revision whose committed bundled default is BUNDLE's fp16 export
 MULTITASK2 = "visfz_mt2"  # the bundle before it, committed at MULTITASK2_REV, which it starts from
 MULTITASK2_REV = "44c8f72"  # a git revision whose committed bundled default is MULTITASK2's fp16 export
 DETOURS = (0.5, 0.02, 0.06)  # pepper_swap demos: half the carries stop 2-6 cm off the place, then correct
@@ -283,11 +284,18 @@ def _bundle() -> tuple[Stage, ...]:
     # beside its demos (drawn as first windows are), nothing else changed. Rule fixed before it ran: bundled if the
     # tuning seeds' sum beats 73 with neither pepper task more than 4 below 43 / 30. Measured: 41 + 37 + 0 / 50,
     # bundled; shelf's arms still pick a block blind (docs/experiments/multitask.md)
+    rp_data = replace(mt2_demos, plans=(PlanLayouts(("shelf_placement",), 2000),
+                                        PlanLayouts(("pepper_banana", "pepper_swap"), 500)))
     stages.append(frozen(BUNDLE, "1500", MULTITASK2, "visfz_mt2 on its demos and the first plans of 2,000 "
-                         "shelf_placement and 500 of each pepper task's layouts",
-                         data=replace(mt2_demos, plans=(PlanLayouts(("shelf_placement",), 2000),
-                                                        PlanLayouts(("pepper_banana", "pepper_swap"), 500))),
+                         "shelf_placement and 500 of each pepper task's layouts", data=rp_data,
                          seed=12, from_export=True, committed=MULTITASK2_REV))
+    # the bundle's first block reads the named blocks on new layouts (7.6 cm, blind 9.7) but not each arm's (9.5,
+    # blind 9.7), on its trained layouts either (9.1): the read-out in the arms' order, on the 2,128 shelf layouts
+    # now (it memorized 512 before, visfz_mt2_ao), from the bundle's export, its data, seed 13. Rule fixed before
+    # it ran: bundled if the tuning seeds' sum beats 78 with neither pepper task more than 4 below 41 / 37
+    stages.append(frozen("visfz_mt2_rp_ao", "1500", BUNDLE, "visfz_mt2_rp on its data with the plan read-out "
+                         "learning each arm's object", data=rp_data, seed=13, from_export=True,
+                         committed=BUNDLE_REV, object_order="arm"))
     # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
     # route left out, the expert trained on with its suffix alone) and the planner's decoder, nothing else (init,
     # data, seed, steps)
