@@ -15,21 +15,29 @@ KEYS = ("images", "tasks", "seeds", "objects")
 def save_layouts(path: Path, images: np.ndarray, tasks: Sequence[str], seeds: Sequence[int],
                  objects: Sequence[str]) -> None:
     """Write the file whole, then rename it into place: an interrupted run leaves no half file at ``path``."""
+    _write_whole(path, images=np.asarray(images, np.uint8), tasks=np.array(list(tasks)),
+                 seeds=np.asarray(list(seeds), np.int64), objects=np.array(list(objects)))
+
+
+def _write_whole(path: Path, **arrays: np.ndarray) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".partial.npz")
-    np.savez(tmp, images=np.asarray(images, np.uint8), tasks=np.array(list(tasks)),
-             seeds=np.asarray(list(seeds), np.int64), objects=np.array(list(objects)))
+    np.savez(tmp, **arrays)
     tmp.replace(path)
+
+
+def _read(path: Path | str, keys: tuple[str, ...], what: str) -> dict[str, np.ndarray]:
+    try:
+        with np.load(path) as f:
+            return {k: f[k] for k in keys}
+    except (OSError, ValueError, KeyError) as e:
+        raise ValueError(f"{path} is not a {what} file ({', '.join(keys)}): {e}; write it with {what}") from None
 
 
 def load_layouts(path: Path | str) -> dict[str, np.ndarray]:
     """A ``wayvla-sim-layouts`` file, checked: ``images``, ``tasks``, ``seeds``, ``objects`` of one length."""
-    try:
-        with np.load(path) as f:
-            out = {k: f[k] for k in KEYS}
-    except (OSError, ValueError, KeyError) as e:
-        raise ValueError(f"{path} is not a wayvla-sim-layouts file (images, tasks, seeds, objects): {e}") from None
+    out = _read(path, KEYS, "wayvla-sim-layouts")
     n = len(out["images"])
     if out["images"].ndim != 4 or out["images"].dtype != np.uint8 or out["images"].shape[-1] != 3 or n == 0:
         raise ValueError(f"{path}: images must be [N > 0, H, W, 3] uint8, got {out['images'].shape} "
@@ -38,8 +46,6 @@ def load_layouts(path: Path | str) -> dict[str, np.ndarray]:
         raise ValueError(f"{path}: images, tasks, seeds and objects differ in length "
                          f"({', '.join(f'{k} {len(v)}' for k, v in out.items())})")
     return out
-
-
 
 
 # ``wayvla-sim-layouts --plans``: each layout also a first planner window (the scripted expert's plan from the reset)
@@ -52,21 +58,12 @@ def save_plans(path: Path, **arrays: np.ndarray) -> None:
     missing = [k for k in PLAN_KEYS if k not in arrays]
     if missing:
         raise ValueError(f"save_plans: missing {missing}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".partial.npz")
-    np.savez(tmp, **{k: np.asarray(arrays[k]) for k in PLAN_KEYS})
-    tmp.replace(path)
+    _write_whole(path, **{k: np.asarray(arrays[k]) for k in PLAN_KEYS})
 
 
 def load_plans(path: Path | str) -> dict[str, np.ndarray]:
     """A ``wayvla-sim-layouts --plans`` file, checked: every key of ``PLAN_KEYS``, one length."""
-    try:
-        with np.load(path) as f:
-            out = {k: f[k] for k in PLAN_KEYS}
-    except (OSError, ValueError, KeyError) as e:
-        raise ValueError(f"{path} is not a `wayvla-sim-layouts --plans` file ({', '.join(PLAN_KEYS)}): {e}; write "
-                         "it with wayvla-sim-layouts --plans") from None
+    out = _read(path, PLAN_KEYS, "`wayvla-sim-layouts --plans`")
     n = len(out["images"])
     per_layout = [k for k in PLAN_KEYS if k != "cameras"]
     if n == 0 or any(len(out[k]) != n for k in per_layout):
