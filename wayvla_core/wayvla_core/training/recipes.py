@@ -277,7 +277,7 @@ def _bundle() -> tuple[Stage, ...]:
     stages.append(frozen("visfz_mt2_ao", "1500", MULTITASK2, "visfz_mt2_sg's run with the plan read-out learning "
                          "each arm's object", data=sg_demos, seed=9, from_export=True, committed=MULTITASK2_REV,
                          object_order="arm"))
-    # ...because the shelf planner memorized its 128 layouts: its first block reads the named blocks on them
+    # the shelf planner memorized its 128 layouts: its first block reads the named blocks on them
     # (ridge probe 5.2 cm, blind 9.3) and not on new ones (10.4, blind 9.6), and that block picks each arm's block.
     # Demos cost an episode a layout; a reset plan (the scripted expert's plan from the reset, rendered as a demo's
     # first frames) ~0.4 s. visfz_mt2's run with 2,000 shelf layouts' first windows and 500 of each pepper task's
