@@ -292,7 +292,8 @@ def _bundle() -> tuple[Stage, ...]:
     # the bundle's first block reads the named blocks on new layouts (7.6 cm, blind 9.7) but not each arm's (9.5,
     # blind 9.7), on its trained layouts either (9.1): the read-out in the arms' order, on the 2,128 shelf layouts
     # now (it memorized 512 before, visfz_mt2_ao), from the bundle's export, its data, seed 13. Rule fixed before
-    # it ran: bundled if the tuning seeds' sum beats 78 with neither pepper task more than 4 below 41 / 37
+    # it ran: bundled if the tuning seeds' sum beats 78 with neither pepper task more than 4 below 41 / 37.
+    # Measured: 33 + 31 + 0 / 50, approaches 35 own of 100: not bundled (docs/experiments/multitask.md)
     stages.append(frozen("visfz_mt2_rp_ao", "1500", BUNDLE, "visfz_mt2_rp on its data with the plan read-out "
                          "learning each arm's object", data=rp_data, seed=13, from_export=True,
                          committed=BUNDLE_REV, object_order="arm"))
