@@ -43,6 +43,7 @@ from wayvla_core.data.windows import (
     planner_window,
     sigma_delta,
     valid_shifts,
+    window_targets,
 )
 from wayvla_core.profiles import RobotProfile, get_profile
 from wayvla_core.tokenizer import NormStats, WaypointTokenizer
@@ -400,10 +401,9 @@ class ResetPlans(Dataset):
         """The layout's first window (boundary 0, no shift), as ``planner_window`` makes a demo's."""
         j, i = self.index[idx]
         f, p = self.files[j], self.demos.profile
-        n_wp, M = int(f["plan_waypoints"][i]), p.max_blocks
-        ends = n_wp <= M - 1  # room for the end block inside the M blocks
-        targets = [Waypoint(f["plan_q"][i, b].copy(), f["plan_gripper"][i, b].copy(), int(f["plan_duration"][i, b]))
-                   for b in range(min(n_wp, M - 1 if ends else M))]
+        stored = [Waypoint(f["plan_q"][i, b].copy(), f["plan_gripper"][i, b].copy(), int(f["plan_duration"][i, b]))
+                  for b in range(p.max_blocks)]  # the plan's first max_blocks waypoints
+        targets, ends = window_targets(stored, p.max_blocks, int(f["plan_waypoints"][i]))
         state = f["states"][i]
         return PlannerWindow(step=0, boundary=0, shift=0, state=state.copy(),
                              gripper_closed=p.gripper_closed(state[p.n_config:]), targets=targets, ends=ends)

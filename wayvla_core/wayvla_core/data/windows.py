@@ -103,14 +103,21 @@ def planner_window(ep: Episode, profile: RobotProfile, frames: np.ndarray, i: in
     if shift not in valid_shifts(frames, i, ep.n_steps):
         raise ValueError(f"shift {shift} is not valid at boundary {i} (valid: {valid_shifts(frames, i, ep.n_steps)})")
     step = int(bounds[i]) + shift
-    wps = episode_waypoints(ep, profile, frames)
-    M = profile.max_blocks
-    remaining = wps[i:]
-    ends = len(remaining) <= M - 1  # room for the end block inside the M blocks
-    targets = [Waypoint(w.q, w.gripper_closed, w.duration) for w in remaining[: M - 1 if ends else M]]
+    targets, ends = window_targets(episode_waypoints(ep, profile, frames)[i:], profile.max_blocks)
     targets[0].duration = targets[0].duration - shift
     return PlannerWindow(step=step, boundary=int(bounds[i]), shift=shift, state=ep.state[step].copy(),
                          gripper_closed=current_gripper(ep, profile, step), targets=targets, ends=ends)
+
+
+def window_targets(remaining: Sequence[Waypoint], max_blocks: int, n_remaining: int | None = None
+                   ) -> tuple[list[Waypoint], bool]:
+    """(copies of the target waypoints, ends) of a window whose waypoints from its boundary on are ``remaining``
+    (``n_remaining`` of them in all when only the first are given): up to ``max_blocks``, or one fewer and the end
+    block where the rest fits."""
+    n = len(remaining) if n_remaining is None else n_remaining
+    ends = n <= max_blocks - 1  # room for the end block inside the M blocks
+    return [Waypoint(w.q, w.gripper_closed, w.duration) for w in remaining[: max_blocks - 1 if ends else max_blocks]
+            ][:n], ends
 
 
 def valid_shifts(frames: np.ndarray, i: int, n_steps: int) -> list[int]:
