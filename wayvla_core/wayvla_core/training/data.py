@@ -65,13 +65,13 @@ class Data:
         # positions in train["planner"] of the episodes' first windows (i = 0: the plan from the start)
         self.first_windows = [j for j, i in enumerate(self.train["planner"].indices) if self.planner.index[i][1] == 0]
         # the reset-plans files' layouts: more first windows, after the demos' (drawn as theirs are)
-        self.reset_plans = None
-        if cfg.plan_files():
+        self.reset_plans, plan_files = None, cfg.plan_files()
+        if plan_files:
             from torch.utils.data import ConcatDataset
 
             from wayvla_core.data.dataset import ResetPlans
 
-            self.reset_plans = ResetPlans(cfg.plan_files(), self.planner, yaw_names, cfg.readouts.object_order)
+            self.reset_plans = ResetPlans(plan_files, self.planner, yaw_names, cfg.readouts.object_order)
             n = len(self.train["planner"])
             self.train["planner"] = ConcatDataset([self.train["planner"], self.reset_plans])
             self.first_windows += range(n, n + len(self.reset_plans))
