@@ -107,6 +107,9 @@ _VISION = {
                                kind="conv", channels=(16, 32, 64, 128)),
     "tiny_conv": VisionConfig(image_size=32, patch_size=8, width=16, depth=3, num_heads=1, mlp_dim=0,
                               kind="conv", channels=(8, 16, 16)),
+    # small's ViT at twice the pixels (a block ~4 px, not 2), its 8 x 8 grid pooled 2 x 2: still 16 tokens a
+    # camera, so the backbone's sequence and shapes stay small's
+    "small_112": VisionConfig(image_size=112, patch_size=14, width=128, depth=2, num_heads=2, mlp_dim=512, pool=2),
 }
 _BACKBONE = {
     "tiny": _gemma(64, 2, 128, 2, 1, 32, OWN_VOCAB),
@@ -114,15 +117,15 @@ _BACKBONE = {
     "small": _gemma(256, 4, 448, 4, 1, 64, OWN_VOCAB),
     "pi05": _gemma(2048, 18, 16384, 8, 1, 256, 257152),  # Gemma-2B
 }
-_BACKBONE |= {"small_conv": _BACKBONE["small"], "tiny_conv": _BACKBONE["tiny"]}
+_BACKBONE |= {"small_conv": _BACKBONE["small"], "tiny_conv": _BACKBONE["tiny"], "small_112": _BACKBONE["small"]}
 _EXPERT = {
     "tiny": _gemma(32, 2, 64, 2, 1, 32, OWN_VOCAB),
     "small": _gemma(128, 4, 384, 2, 1, 64, OWN_VOCAB),  # GeGLU 3x: 10 Euler steps inside one 33 ms period
     "pi05": _gemma(1024, 18, 4096, 8, 1, 256, 257152),  # Gemma-300M
 }
-_EXPERT |= {"small_conv": _EXPERT["small"], "tiny_conv": _EXPERT["tiny"]}
+_EXPERT |= {"small_conv": _EXPERT["small"], "tiny_conv": _EXPERT["tiny"], "small_112": _EXPERT["small"]}
 # bytes for ours (the sim tasks say ~65), tokens for pi05
-_TEXT_LEN = {"tiny": 16, "small": 72, "pi05": 200, "small_conv": 72, "tiny_conv": 16}
+_TEXT_LEN = {"tiny": 16, "small": 72, "pi05": 200, "small_conv": 72, "tiny_conv": 16, "small_112": 72}
 
 
 def config_names() -> list[str]:

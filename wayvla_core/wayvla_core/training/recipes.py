@@ -297,6 +297,20 @@ def _bundle() -> tuple[Stage, ...]:
     stages.append(frozen("visfz_mt2_rp_ao", "1500", BUNDLE, "visfz_mt2_rp on its data with the plan read-out "
                          "learning each arm's object", data=rp_data, seed=13, from_export=True,
                          committed=BUNDLE_REV, object_order="arm"))
+    # the bundle's encoder was trained when a shelf layout labelled only the instruction's two blocks (which an
+    # image cannot tell from the distractor). Its frozen tokens carry the blocks (ridge on 1,200 layouts: 2.0 cm from
+    # the external camera, blind 10.2; a fresh ViT trained with a read-out of all three: 1.6), but its first plan
+    # block hardly (8.2 cm, blind 10.4; docs/experiments/multitask.md): the encoder retrained alone from the bundle's
+    # on 4,000 layouts of each task labelled with every object, then the bundle's run on it, frozen. Rule fixed
+    # before they ran: bundled if the tuning seeds' sum beats 78 with neither pepper task more than 4 below 41 / 37
+    stages.append(_train(
+        "visfz_mt2_rv_vision", "3000", "the bundle's encoder alone on 4,000 labelled layouts of each task (all "
+        "three blocks)", data=replace(mt2_demos, layouts=Layouts(TASKS, 4000)),
+        init=InitSpec(parent=BUNDLE, keep_stats=True, from_export=True, committed=BUNDLE_REV),
+        trainable=Trainable(vision_only=True), readouts=ReadOuts(object_vision_weight=1, object_frames=128, **yaw),
+        optim=Optimizer(lr=1e-3, warmup=50, **b16), schedule=Schedule(val_every=500), seed=14, threads=2))
+    stages.append(frozen("visfz_mt2_rv", "1500", "visfz_mt2_rv_vision", "visfz_mt2_rp's run on the retrained "
+                         "encoder, frozen", data=rp_data, seed=14))
     # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
     # route left out, the expert trained on with its suffix alone) and the planner's decoder, nothing else (init,
     # data, seed, steps)
