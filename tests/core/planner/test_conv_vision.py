@@ -11,6 +11,7 @@ import torch
 from wayvla_core.checkpoint import load_checkpoint, save_checkpoint
 from wayvla_core.models.configs import VisionConfig, get_config
 from wayvla_core.models.conv_vision import ConvEncoder
+from wayvla_core.models.vision import VisionEncoder
 from wayvla_core.policy import random_init
 
 
@@ -69,3 +70,22 @@ def test_conv_tokens_localize_a_dot_after_a_few_steps() -> None:
         err = ((head(enc(img).flatten(1)) - xy) ** 2).mean().item()
     blind = ((xy - xy.mean(0)) ** 2).mean().item()
     assert err < 0.2 * blind, (err, blind)
+
+
+def test_small_112_sees_twice_the_pixels_through_small_s_token_count_and_backbone() -> None:
+    """The probed 112 px ViT pools its 8 x 8 grid to small's 16 tokens a camera: a checkpoint of ``small`` keeps
+    every weight but the encoder's under it, and a change in one pooled cell moves that cell's token alone."""
+    big, small = get_config("small_112"), get_config("small")
+    assert (big.image_size, big.vision.grid, big.vision.num_tokens) == (112, 8, small.vision.num_tokens)
+    assert (big.backbone, big.expert, big.max_text_len) == (small.backbone, small.expert, small.max_text_len)
+    torch.manual_seed(0)
+    enc = VisionEncoder(big.vision, big.backbone.width).eval()
+    x = torch.rand(1, 3, 112, 112) * 2 - 1
+    y = x.clone()
+    y[..., :28, :28] = -1.0  # the top-left pooled cell (2 x 2 patches of 14 px)
+    with torch.inference_mode():
+        a, b = enc(x), enc(y)
+    assert a.shape == (1, 16, big.backbone.width)
+    moved = (a - b).abs().amax(-1)
+    assert moved[0, 0] > 0  # attention mixes the cells, so the others move too, but the changed one most
+    assert int(moved[0].argmax()) == 0
