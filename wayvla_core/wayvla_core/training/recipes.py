@@ -302,7 +302,9 @@ def _bundle() -> tuple[Stage, ...]:
     # the external camera, blind 10.2; a fresh ViT trained with a read-out of all three: 1.6), but its first plan
     # block hardly (8.2 cm, blind 10.4; docs/experiments/multitask.md): the encoder retrained alone from the bundle's
     # on 4,000 layouts of each task labelled with every object, then the bundle's run on it, frozen. Rule fixed
-    # before they ran: bundled if the tuning seeds' sum beats 78 with neither pepper task more than 4 below 41 / 37
+    # before they ran: bundled if the tuning seeds' sum beats 78 with neither pepper task more than 4 below 41 / 37.
+    # Measured: tokens 0.85 cm from the external camera; 43 + 24 + 0 / 50, the first block finds the named blocks
+    # (3.2 cm on new layouts) and the arms still pick blind: not bundled (docs/experiments/multitask.md)
     stages.append(_train(
         "visfz_mt2_rv_vision", "3000", "the bundle's encoder alone on 4,000 labelled layouts of each task (all "
         "three blocks)", data=replace(mt2_demos, layouts=Layouts(TASKS, 4000)),
