@@ -313,6 +313,12 @@ def _bundle() -> tuple[Stage, ...]:
         optim=Optimizer(lr=1e-3, warmup=50, **b16), schedule=Schedule(val_every=500), seed=14, threads=2))
     stages.append(frozen("visfz_mt2_rv", "1500", "visfz_mt2_rv_vision", "visfz_mt2_rp's run on the retrained "
                          "encoder, frozen", data=rp_data, seed=14))
+    # its first block finds the named blocks now but not which arm takes which (the compartments' order decides):
+    # the read-out in the arms' order, as visfz_mt2_rp_ao tried when the blocks were not found yet, from its run,
+    # its data, seed 15. Rule fixed before it ran: bundled if the tuning seeds' sum beats 78 with neither pepper task
+    # more than 4 below 41 / 37
+    stages.append(frozen("visfz_mt2_rv_ao", "1500", "visfz_mt2_rv", "visfz_mt2_rv on its data with the plan "
+                         "read-out learning each arm's object", data=rp_data, seed=15, object_order="arm"))
     # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
     # route left out, the expert trained on with its suffix alone) and the planner's decoder, nothing else (init,
     # data, seed, steps)
