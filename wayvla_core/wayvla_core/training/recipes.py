@@ -316,7 +316,8 @@ def _bundle() -> tuple[Stage, ...]:
     # its first block finds the named blocks now but not which arm takes which (the compartments' order decides):
     # the read-out in the arms' order, as visfz_mt2_rp_ao tried when the blocks were not found yet, from its run,
     # its data, seed 15. Rule fixed before it ran: bundled if the tuning seeds' sum beats 78 with neither pepper task
-    # more than 4 below 41 / 37
+    # more than 4 below 41 / 37. Measured: 38 + 32 + 1 / 50, 62 of 100 shelf arms go for their own block (36
+    # before), each arm's block read 3.9 cm from the first block: not bundled (docs/experiments/multitask.md)
     stages.append(frozen("visfz_mt2_rv_ao", "1500", "visfz_mt2_rv", "visfz_mt2_rv on its data with the plan "
                          "read-out learning each arm's object", data=rp_data, seed=15, object_order="arm"))
     # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
