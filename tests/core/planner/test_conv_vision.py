@@ -74,7 +74,7 @@ def test_conv_tokens_localize_a_dot_after_a_few_steps() -> None:
 
 def test_small_112_sees_twice_the_pixels_through_small_s_token_count_and_backbone() -> None:
     """The probed 112 px ViT pools its 8 x 8 grid to small's 16 tokens a camera: a checkpoint of ``small`` keeps
-    every weight but the encoder's under it, and a change in one pooled cell moves that cell's token alone."""
+    every weight but the encoder's under it, and a change in one pooled cell moves that cell's token most."""
     big, small = get_config("small_112"), get_config("small")
     assert (big.image_size, big.vision.grid, big.vision.num_tokens) == (112, 8, small.vision.num_tokens)
     assert (big.backbone, big.expert, big.max_text_len) == (small.backbone, small.expert, small.max_text_len)
