@@ -320,6 +320,13 @@ def _bundle() -> tuple[Stage, ...]:
     # before), each arm's block read 3.9 cm from the first block: not bundled (docs/experiments/multitask.md)
     stages.append(frozen("visfz_mt2_rv_ao", "1500", "visfz_mt2_rv", "visfz_mt2_rv on its data with the plan "
                          "read-out learning each arm's object", data=rp_data, seed=15, object_order="arm"))
+    # the arms take their own blocks now; the grasp is what fails (27 of 100 lifted, closest TCP 4.5-5.5 cm; with
+    # oracle plans this expert grasps 17 of 20): visfz_mt2_sg's approach detours (384 shelf demos) beside rp_data,
+    # from visfz_mt2_rv_ao's run, seed 16. Rule fixed before it ran: bundled if the tuning seeds' sum beats 78 with
+    # neither pepper task more than 4 below 41 / 37
+    stages.append(frozen("visfz_mt2_rv_sg", "1500", "visfz_mt2_rv_ao", "visfz_mt2_rv_ao on its data and 384 "
+                         "shelf_placement demos whose approaches are detoured",
+                         data=replace(sg_demos, plans=rp_data.plans), seed=16, object_order="arm"))
     # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
     # route left out, the expert trained on with its suffix alone) and the planner's decoder, nothing else (init,
     # data, seed, steps)
