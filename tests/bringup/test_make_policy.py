@@ -58,7 +58,8 @@ def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -
     done = json.loads((store / takeovers / "takeovers_done.json").read_text())
     assert done["rule"] == "pepper_swap:2:6000:visfz_mt2:130:320" and done["policy_export"].endswith("visfz_mt2_fp16")
     assert not any(p.is_symlink() for p in store.iterdir())
-    assert (store / "layouts40_s30000_28px.npz").is_file()  # 8000 per task scaled, at the tiny config's size
+    all_tasks = "-".join(recipes.TASKS)  # 8000 per task scaled, at the tiny config's size
+    assert (store / f"layouts_{all_tasks}_40_s30000_28px.npz").is_file()
     variants = {v: meta(tmp_path, v) for v in VARIANTS}
     assert {(m["decoder"], m["conditioning"]) for m in variants.values()} == {
         ("token_ar", "suffix"), ("block_ar", "suffix"), ("block_ar", "ngm")}

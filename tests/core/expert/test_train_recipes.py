@@ -17,8 +17,10 @@ from wayvla_core.training.config import (
     DataSpec,
     Demos,
     InitSpec,
+    Layouts,
     ModelSpec,
     Optimizer,
+    PlanLayouts,
     ReadOuts,
     Schedule,
     Takeovers,
@@ -140,6 +142,18 @@ def test_grasp_detoured_demos_are_a_rule_of_their_own(tmp_path: Path) -> None:
         config_from_flags(["--demos", "shelf_placement:2:7000:reach:0.5:0.02:0.06"])
     with pytest.raises(ConfigError, match="detour_at 'reach'"):
         Demos("shelf_placement", 2, 7000, (0.5, 0.02, 0.06), "reach")
+
+
+def test_layout_rules_of_other_tasks_are_other_files() -> None:
+    """A layouts file is reused by any rule that names it: two rules of one count, seed and size but other tasks
+    (or another camera size) must not share one, for layouts and reset plans alike."""
+    names = {Layouts(tasks, 4000).file_name(56) for tasks in (recipes.TASKS, ("shelf_placement",),
+                                                                  ("pepper_banana", "pepper_swap"))}
+    assert len(names) == 3 and Layouts(recipes.TASKS, 4000).file_name(112) not in names
+    assert Layouts(("shelf_placement",), 4000).file_name(56) == "layouts_shelf_placement_4000_s30000_56px.npz"
+    plans = {PlanLayouts(tasks, 500).file_name(56, ("external",)) for tasks in (("shelf_placement",),
+                                                                                 ("pepper_swap",))}
+    assert len(plans) == 2
 
 
 def test_the_registry_is_a_chain_of_stages_each_after_its_parents() -> None:

@@ -195,7 +195,8 @@ class Layouts:
         _check(bool(self.tasks) and self.count >= 1, f"Layouts({self.tasks}, {self.count}): tasks and a count >= 1")
 
     def file_name(self, size: int) -> str:
-        return f"layouts{self.count}_s{self.seed_start}_{size}px.npz"
+        # the tasks are in the name: two rules of one count, seed and size but other tasks are other files
+        return f"layouts_{'-'.join(self.tasks)}_{self.count}_s{self.seed_start}_{size}px.npz"
 
     def describe(self) -> str:
         return f"{self.count} layouts per task of {', '.join(self.tasks)} (seeds {self.seed_start}..)"
