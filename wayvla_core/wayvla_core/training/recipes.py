@@ -327,6 +327,10 @@ def _bundle() -> tuple[Stage, ...]:
     stages.append(frozen("visfz_mt2_rv_sg", "1500", "visfz_mt2_rv_ao", "visfz_mt2_rv_ao on its data and 384 "
                          "shelf_placement demos whose approaches are detoured",
                          data=replace(sg_demos, plans=rp_data.plans), seed=16, object_order="arm"))
+    # measured: 42 + 19 + 1 / 50, shelf arms 72 own of 100, blocks lifted 35: pepper_swap lost 13 with its share of
+    # the demos (57 -> 40 %). Not bundled. The mean of the two runs' weights (one lineage, one encoder), the same rule
+    stages.append(Stage("visfz_mt2_rv_soup", average=("visfz_mt2_rv_ao", "visfz_mt2_rv_sg"),
+                        why="the mean of visfz_mt2_rv_ao's weights (pepper_swap) and visfz_mt2_rv_sg's (the grasp)"))
     # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
     # route left out, the expert trained on with its suffix alone) and the planner's decoder, nothing else (init,
     # data, seed, steps)
