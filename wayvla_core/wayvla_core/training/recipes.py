@@ -332,7 +332,8 @@ def _bundle() -> tuple[Stage, ...]:
     stages.append(Stage("visfz_mt2_rv_soup", average=("visfz_mt2_rv_ao", "visfz_mt2_rv_sg"),
                         why="the mean of visfz_mt2_rv_ao's weights (pepper_swap) and visfz_mt2_rv_sg's (the grasp)"))
     # measured: 44 + 25 + 1 / 50, blocks lifted 37 of 100: not bundled. pepper_swap is what stays short (its places
-    # and releases): the mean's export on rp_data again (pepper_swap 57 % of the demos), 800 steps, seed 17, the
+    # and releases): the mean's export on rp_data again (pepper_swap 57 % of the demos), 800 steps (what the session
+    # had left, fixed before it ran), seed 17, the
     # same rule. Measured: 39 + 30 + 2 / 50, both blocks grasped in 10 episodes of 50 (visfz_mt2_rv_ao: 2): not bundled
     # (docs/experiments/multitask.md)
     stages.append(frozen("visfz_mt2_rv_soup_rp", "800", "visfz_mt2_rv_soup", "the mean's fp16 export on "
