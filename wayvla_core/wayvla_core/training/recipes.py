@@ -333,9 +333,8 @@ def _bundle() -> tuple[Stage, ...]:
                         why="the mean of visfz_mt2_rv_ao's weights (pepper_swap) and visfz_mt2_rv_sg's (the grasp)"))
     # measured: 44 + 25 + 1 / 50, blocks lifted 37 of 100: not bundled. pepper_swap is what stays short (its places
     # and releases): the mean's export on rp_data again (pepper_swap 57 % of the demos), 800 steps (what the session
-    # had left, fixed before it ran), seed 17, the
-    # same rule. Measured: 39 + 30 + 2 / 50, both blocks grasped in 10 episodes of 50 (visfz_mt2_rv_ao: 2): not bundled
-    # (docs/experiments/multitask.md)
+    # had left, fixed before it ran), seed 17, the same rule. Measured: 39 + 30 + 2 / 50, both blocks grasped in 10
+    # episodes of 50 (visfz_mt2_rv_ao: 2): not bundled (docs/experiments/multitask.md)
     stages.append(frozen("visfz_mt2_rv_soup_rp", "800", "visfz_mt2_rv_soup", "the mean's fp16 export on "
                          "visfz_mt2_rv_ao's data again", data=rp_data, seed=17, from_export=True, object_order="arm"))
     # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
