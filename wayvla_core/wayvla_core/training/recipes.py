@@ -337,6 +337,19 @@ def _bundle() -> tuple[Stage, ...]:
     # episodes of 50 (visfz_mt2_rv_ao: 2): not bundled (docs/experiments/multitask.md)
     stages.append(frozen("visfz_mt2_rv_soup_rp", "800", "visfz_mt2_rv_soup", "the mean's fp16 export on "
                          "visfz_mt2_rv_ao's data again", data=rp_data, seed=17, from_export=True, object_order="arm"))
+    # every run since visfz_mt2_rv_ao trades pepper_swap (its share of the demos) against the shelf's grasp (its
+    # approach detours), each 1,500 steps or less: one mix holding both, trained 3,000 steps as two stages of 1,500
+    # (the issue's 60-minute stage) from visfz_mt2_rv_soup_rp's run: rp_data, pepper_swap's 384 place-detoured demos
+    # (visfz_mt2_dt: 41 / 50 pepper_swap), the shelf's 384 approach-detoured ones, and 128 more pepper_banana demos so
+    # that its share stays at visfz_mt2_rv_sg's (~20 %). Rule fixed before they ran, on the second stage: bundled if
+    # the tuning seeds' sum beats 78 with neither pepper task more than 4 below 41 / 37
+    mix_data = replace(rp_data, demos=(Demos("pepper_banana", 384), Demos("pepper_swap", 512),
+                                       Demos("shelf_placement", 128), Demos("pepper_swap", 384, 7000, DETOURS),
+                                       Demos("shelf_placement", 384, 7000, DETOURS, "grasp")))
+    stages.append(frozen("visfz_mt2_rv_mix", "1500", "visfz_mt2_rv_soup_rp", "visfz_mt2_rv_soup_rp on one mix of "
+                         "both tasks' detours", data=mix_data, seed=18, object_order="arm"))
+    stages.append(frozen("visfz_mt2_rv_mix2", "1500", "visfz_mt2_rv_mix", "visfz_mt2_rv_mix trained on, another "
+                         "batch order", data=mix_data, seed=19, object_order="arm"))
     # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
     # route left out, the expert trained on with its suffix alone) and the planner's decoder, nothing else (init,
     # data, seed, steps)
