@@ -97,18 +97,21 @@ def specialist_metadata() -> dict:
 def check_stage_run(meta: dict, name: str) -> None:
     """A `make policy` run's metadata is the registry stage's: its config (but paths), its chain, its data rules'
     episodes and its seed's held-out ones; it started from its parent's export as committed at the revision the
-    stage names."""
+    stage names (itself, or the first stage back in its chain that starts from a committed export)."""
     stage = recipes.get_stage(name)
     assert meta["command"].startswith(f"wayvla-train {name} ") and meta["exported_by"] == "make policy"
     # the run's config as `make policy` (or `wayvla-train STAGE --runs runs/policy`) resolves it: paths relative
     ours = segment_config(stage, stage.segments[-1], Path("runs/policy"), Path("data/demos")).to_dict()
     assert {**meta["train_config"], "resume": None} == {**ours, "resume": None}  # resumed or not: the same run
-    assert ours["init"]["checkpoint"] == f"runs/policy/{stage.parent}_fp16" and stage.config.init.committed
-    parent = committed_metadata(stage.config.init.committed)
-    assert parent["command"].startswith(f"wayvla-train {stage.parent} ") or stage.parent == recipes.SPECIALIST
-    assert Path(parent["exported_from"]).name == stage.parent
+    init = stage.config.init
+    assert ours["init"]["checkpoint"] == f"runs/policy/{stage.parent}" + ("_fp16" if init.from_export else "")
+    root = next(s for s in reversed(recipes.chain(name)) if s.config is not None and s.config.init.committed)
+    parent = committed_metadata(root.config.init.committed)
+    assert parent["command"].startswith(f"wayvla-train {root.parent} ") or root.parent == recipes.SPECIALIST
+    assert Path(parent["exported_from"]).name == root.parent and root.config.init.from_export
     assert meta["step"] == stage.end and meta["trained_from"] == recipes.history(name)
-    names = stage.config.data.episode_names()
+    # in the order training reads them, by name (a detoured rule's directory left out, as the metadata writes them)
+    names = [d.name for d in replace(stage.config.data, root=Path("data/demos")).episode_dirs()]
     assert meta["episodes"] == names
     assert meta["val_episodes"] == [names[k] for k in held_out(len(names), stage.config.seed)]
 
@@ -118,7 +121,9 @@ def test_the_bundle_is_its_registry_stage_run_as_recorded() -> None:
 
 
 def test_the_bundles_before_it_are_their_registry_stages_run_as_recorded() -> None:
-    """The multi-task bundles the current one starts from, as git holds them at MULTITASK2_REV and MULTITASK_REV."""
+    """The multi-task bundles the current one starts from, as git holds them at RESETPLANS_REV, MULTITASK2_REV and
+    MULTITASK_REV."""
+    check_stage_run(committed_metadata(recipes.RESETPLANS_REV), recipes.RESETPLANS)
     check_stage_run(committed_metadata(recipes.MULTITASK2_REV), recipes.MULTITASK2)
     check_stage_run(committed_metadata(recipes.MULTITASK_REV), recipes.MULTITASK)
 

@@ -1,11 +1,11 @@
-"""`make policy` end to end in a shortened form (bringup_scripts/make_policy.py: the whole registry with every
-stage's steps and demo counts scaled down, tiny config): demos by rule into one store -> the three variants side
-by side -> the default's further training -> the fine-tuning stages (a stopped schedule, a resumed longer one) ->
-the vision chain on labelled layouts -> the focus stages, their mean, its fp16 export trained on pepper_banana alone
--> that run's export trained on the three tasks -> that one's on twice pepper_swap's demos -> that one's with its
-layouts' reset plans too (the bundle; the other stages after visfz_mt2 beside it) -> the bundle's fp16 export with
-its provenance from the stage objects; a second run redoes nothing; a stage that fails fails the command, naming
-it."""
+"""`make policy` end to end in a shortened form (bringup_scripts/make_policy.py: the whole registry with every stage's
+steps and demo counts scaled down, tiny config): demos by rule into one store -> the three variants side by side ->
+the default's further training -> the fine-tuning stages (a stopped schedule, a resumed longer one) -> the vision
+chain on labelled layouts -> the focus stages, their mean, its fp16 export trained on pepper_banana alone -> that
+run's export trained on the three tasks -> that one's on twice pepper_swap's demos -> that one's with its layouts'
+reset plans too -> its encoder retrained on labelled layouts and the policy's line on it to the bundle (the other
+stages after visfz_mt2 beside it) -> the bundle's fp16 export with its provenance from the stage objects; a second
+run redoes nothing; a stage that fails fails the command, naming it."""
 
 from __future__ import annotations
 
@@ -95,7 +95,7 @@ def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -
     assert spec["episodes"] == ["pepper_banana_0100", "pepper_banana_0101", "pepper_banana_0102"]
     # then the specialist's fp16 export on all three tasks (a shortened recipe re-runs the chain instead of taking
     # the committed bundles from git), then that run's export on twice pepper_swap's demos, then that one's export
-    # with the reset plans: that run is the bundle
+    # with the reset plans, then the retrained encoder's line to the bundle
     mt = meta(tmp_path, recipes.MULTITASK)
     assert mt["train_config"]["init"]["checkpoint"].endswith(f"{recipes.SPECIALIST}_fp16") and mt["data_seed"] == 3
     assert mt["episodes"] == [f"{t}_{s:04d}" for t in recipes.TASKS for s in (100, 101)] and mt["step"] == 2
@@ -107,8 +107,11 @@ def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -
     assert mt2["train_config"]["init"]["checkpoint"].endswith(f"{recipes.MULTITASK}_fp16") and mt2["data_seed"] == 4
     assert mt2["episodes"] == ["pepper_banana_0100", "pepper_banana_0101", "pepper_swap_0100", "pepper_swap_0101",
                                "pepper_swap_0102", "shelf_placement_0100"] and mt2["step"] == 2
-    assert m["train_config"]["init"]["checkpoint"].endswith(f"{recipes.MULTITASK2}_fp16") and m["data_seed"] == 12
-    assert m["episodes"] == mt2["episodes"] and m["step"] == 2 and m["train_config"]["data"]["plans"]
+    # the bundle: the retrained encoder's line, its last two stages one mix of both detours, run on run
+    mix = meta(tmp_path, "visfz_mt2_rv_mix")
+    assert m["train_config"]["init"]["checkpoint"].endswith("visfz_mt2_rv_mix") and m["data_seed"] == 19
+    assert m["episodes"] == mix["episodes"] and m["step"] == 2 and m["train_config"]["data"]["plans"]
+    assert {"pepper_swap_7000", "shelf_placement_7000", "pepper_banana_0100"} <= set(m["episodes"])
     short = {n: recipes.scaled(s, STEPS, DEMOS) for n, s in recipes.STAGES.items()}
     assert m["trained_from"] == recipes.history(recipes.BUNDLE, short)
     assert "selffeed 2 3 4; vision 5 on 3 demos per task" in m["trained_from"]
@@ -136,14 +139,14 @@ def test_make_policy_runs_the_registry_and_exports_the_default(tmp_path: Path) -
     info = json.loads((store / grasp_detours / "shelf_placement_7000" / "episode.json").read_text())
     assert info["success"] and len(info["grasp_detours"]) == 2 and "detours" not in info
     # the reset plans' stage: its layouts' files written for the model's cameras and size, read as first windows
-    rp = meta(tmp_path, recipes.BUNDLE)
+    rp = meta(tmp_path, recipes.RESETPLANS)
     files = [store / "plans_shelf_placement_10_s40000_28px_external-left_wrist.npz",
              store / "plans_pepper_banana-pepper_swap_3_s40000_28px_external-left_wrist.npz"]  # 2000, 500 scaled
     assert all(f.is_file() for f in files) and "the first plans of 10 layouts per task of shelf_placement" in rp["data"]
     assert len(load_plans(files[1])["seeds"]) == 6 and rp["train_config"]["data"]["plans"][0]["count"] == 10
     rp_ao = meta(tmp_path, "visfz_mt2_rp_ao")  # the same files, the read-out in the arms' order (their arm_objects)
     assert rp_ao["train_config"]["readouts"]["object_order"] == "arm" and rp_ao["data"] == rp["data"]
-    assert rp_ao["train_config"]["init"]["checkpoint"].endswith(f"{recipes.BUNDLE}_fp16")
+    assert rp_ao["train_config"]["init"]["checkpoint"].endswith(f"{recipes.RESETPLANS}_fp16")
     # Table 4's twins of visfz_mt2_dtb: its init and data, suffix conditioning with the NGM route left out
     dtb = meta(tmp_path, "visfz_mt2_dtb")
     for dec in ("block_ar", "token_ar"):

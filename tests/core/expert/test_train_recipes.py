@@ -161,10 +161,12 @@ def test_the_registry_is_a_chain_of_stages_each_after_its_parents() -> None:
     for k, s in enumerate(recipes.STAGES.values()):
         assert all(p in names[:k] for p in s.parents), s.name
     assert [s.name for s in recipes.needed("visobj")] == ["block_ar_ngm", "block_ar_ngm_default", "visobj"]
-    assert recipes.chain(recipes.BUNDLE)[-5].average == ("visfz_pb", "visfz_pb2")
-    assert [s.name for s in recipes.chain(recipes.BUNDLE)[-4:]] == [recipes.SPECIALIST, recipes.MULTITASK,
-                                                                     recipes.MULTITASK2,
-                                                                     recipes.BUNDLE]
+    line = [s.name for s in recipes.chain(recipes.BUNDLE)]
+    assert recipes.chain(recipes.BUNDLE)[line.index(recipes.SPECIALIST) - 1].average == ("visfz_pb", "visfz_pb2")
+    assert line[line.index(recipes.SPECIALIST):] == [
+        recipes.SPECIALIST, recipes.MULTITASK, recipes.MULTITASK2, recipes.RESETPLANS, "visfz_mt2_rv_vision",
+        "visfz_mt2_rv", "visfz_mt2_rv_ao", "visfz_mt2_rv_sg", "visfz_mt2_rv_soup", "visfz_mt2_rv_soup_rp",
+        "visfz_mt2_rv_mix", recipes.BUNDLE]
     text = recipes.history("firstwin")
     assert text.startswith("block_ar_ngm 2200 on 128 demos per task of pepper_banana, pepper_swap, shelf_placement "
                            "(seeds 100..227); block_ar_ngm_default 3000 on 256 demos per task")

@@ -142,24 +142,24 @@ def test_batched_flow_samples_run_on_the_fast_path():
 
 # --- the bundled checkpoint: the same plans as before ---------------------------------------------------------
 # sha256 of the bundled model.safetensors these were pinned on; another bundle only gets the fast == reference check
-BUNDLE_SHA256 = "5be5acff2e9bfc65484fb28d8b6177f8c0887589c93d44367c19bf7c06fd9ccd"  # visfz_mt2_rp
+BUNDLE_SHA256 = "219c29e08d82bccc89eb2204ab296ded00720b91884f355c6354e5c8251ff0db"  # visfz_mt2_rv_mix2
 SCENES = [("pepper_banana", 9000), ("pepper_banana", 9001), ("pepper_swap", 9000), ("shelf_placement", 9000)]
 # sha1 of json.dumps(greedy plan token ids), from the eager reference path (fast=False) of the commit that bundled it
 # (the paths' agreement is checked below on every bundle; the first pins were from the eager code of 5403651)
 PINNED_PLANS = {
-    "pepper_banana_9000_block_ar": "15977256e547eeab", "pepper_banana_9000_token_ar": "b966da38760afa17",
-    "pepper_banana_9001_block_ar": "7c06c307ef052f51", "pepper_banana_9001_token_ar": "bb80f51d0ad5e254",
-    "pepper_swap_9000_block_ar": "69955705d82d74df", "pepper_swap_9000_token_ar": "02818e726e16f5c6",
-    "shelf_placement_9000_block_ar": "e4771a7ad595948d", "shelf_placement_9000_token_ar": "25a150339502ecc3",
+    "pepper_banana_9000_block_ar": "59dbd92550e06eb9", "pepper_banana_9000_token_ar": "a80ee14f0b5295ae",
+    "pepper_banana_9001_block_ar": "94c05870d35d0649", "pepper_banana_9001_token_ar": "fe8adb2d4c19f5f3",
+    "pepper_swap_9000_block_ar": "85c231aaf6a4aaa0", "pepper_swap_9000_token_ar": "f87b7c9fde330b7d",
+    "shelf_placement_9000_block_ar": "15763367d51b294b", "shelf_placement_9000_token_ar": "2ac2012b6d931e22",
 }
 # pepper_banana 9000: the expert's actions (steps 0, 7, 15) toward the first Block-AR waypoint, noise seed 9000
 PINNED_ACTIONS = [
-    [0.00233, 0.34069, 0.00203, 1.74681, 0.00719, 1.00632, 0.00143, 0.00485, 0.34484, 0.00144, 1.74998, -0.00865,
-     0.99335, 0.00019, 0.08546, 0.0853],
-    [-0.01213, 0.38568, -0.005, 1.7628, 0.0022, 0.96197, -0.00233, 0.01923, 0.40024, 0.02185, 1.7915, -0.02056,
-     0.94323, 0.00713, 0.08557, 0.08539],
-    [-0.02763, 0.49486, -0.01094, 1.78169, 0.00056, 0.83581, -0.00646, 0.02205, 0.512, 0.05815, 1.86145, -0.15706,
-     0.77496, 0.0094, 0.08553, 0.08542],
+    [0.00791, 0.3406, 0.00241, 1.73807, 0.00521, 1.008, 0.00052, 0.00533, 0.33797, 0.00043, 1.74805, 0.00855,
+     1.00519, -0.00059, 0.0852, 0.0851],
+    [-0.01073, 0.39384, -0.00539, 1.75404, -0.0007, 0.95264, -0.00576, 0.02391, 0.39521, 0.02105, 1.80214, 0.01129,
+     0.92726, 0.01319, 0.08488, 0.0849],
+    [-0.03808, 0.52981, -0.01452, 1.778, -0.00676, 0.79981, -0.01379, 0.06374, 0.52699, 0.05961, 1.91254, -0.06818,
+     0.69311, 0.02555, 0.08511, 0.08537],
 ]
 
 

@@ -38,12 +38,13 @@ from wayvla_core.training.config import (
 )
 
 TASKS = ("pepper_banana", "pepper_swap", "shelf_placement")
-BUNDLE = "visfz_mt2_rp"  # make policy exports this stage as the bundled default
-BUNDLE_REV = "a43988b"  # a git revision whose committed bundled default is BUNDLE's fp16 export
-MULTITASK2 = "visfz_mt2"  # the bundle before it, committed at MULTITASK2_REV, which it starts from
+BUNDLE = "visfz_mt2_rv_mix2"  # make policy exports this stage as the bundled default
+RESETPLANS = "visfz_mt2_rp"  # the bundle before it, committed at RESETPLANS_REV, which its chain starts from
+RESETPLANS_REV = "a43988b"  # a git revision whose committed bundled default is RESETPLANS's fp16 export
+MULTITASK2 = "visfz_mt2"  # the bundle before that, committed at MULTITASK2_REV, which it starts from
 MULTITASK2_REV = "44c8f72"  # a git revision whose committed bundled default is MULTITASK2's fp16 export
 DETOURS = (0.5, 0.02, 0.06)  # pepper_swap demos: half the carries stop 2-6 cm off the place, then correct
-MULTITASK = "visfz_mt"  # the bundle before that (the first on the three tasks), which MULTITASK2 starts from
+MULTITASK = "visfz_mt"  # the bundle before that one (the first on the three tasks), which MULTITASK2 starts from
 MULTITASK_REV = "05cae1a"  # a git revision whose committed bundled default is MULTITASK's fp16 export
 SPECIALIST = "visfz_pbonly"  # the first bundle (pepper_banana alone), which MULTITASK starts from
 SPECIALIST_REV = "9bf2d34"  # a git revision whose committed bundled default is SPECIALIST's fp16 export
@@ -286,7 +287,7 @@ def _bundle() -> tuple[Stage, ...]:
     # bundled; shelf's arms still pick a block blind (docs/experiments/multitask.md)
     rp_data = replace(mt2_demos, plans=(PlanLayouts(("shelf_placement",), 2000),
                                         PlanLayouts(("pepper_banana", "pepper_swap"), 500)))
-    stages.append(frozen(BUNDLE, "1500", MULTITASK2, "visfz_mt2 on its demos and the first plans of 2,000 "
+    stages.append(frozen(RESETPLANS, "1500", MULTITASK2, "visfz_mt2 on its demos and the first plans of 2,000 "
                          "shelf_placement and 500 of each pepper task's layouts", data=rp_data,
                          seed=12, from_export=True, committed=MULTITASK2_REV))
     # the bundle's first block reads the named blocks on new layouts (7.6 cm, blind 9.7) but not each arm's (9.5,
@@ -294,9 +295,9 @@ def _bundle() -> tuple[Stage, ...]:
     # now (it memorized 512 before, visfz_mt2_ao), from the bundle's export, its data, seed 13. Rule fixed before
     # it ran: bundled if the tuning seeds' sum beats 78 with neither pepper task more than 4 below 41 / 37.
     # Measured: 33 + 31 + 0 / 50, approaches 35 own of 100: not bundled (docs/experiments/multitask.md)
-    stages.append(frozen("visfz_mt2_rp_ao", "1500", BUNDLE, "visfz_mt2_rp on its data with the plan read-out "
+    stages.append(frozen("visfz_mt2_rp_ao", "1500", RESETPLANS, "visfz_mt2_rp on its data with the plan read-out "
                          "learning each arm's object", data=rp_data, seed=13, from_export=True,
-                         committed=BUNDLE_REV, object_order="arm"))
+                         committed=RESETPLANS_REV, object_order="arm"))
     # the bundle's encoder was trained when a shelf layout labelled only the instruction's two blocks (which an
     # image cannot tell from the distractor). Its frozen tokens carry the blocks (ridge on 1,200 layouts: 2.0 cm from
     # the external camera, blind 10.2; a fresh ViT trained with a read-out of all three: 1.6), but its first plan
@@ -308,7 +309,7 @@ def _bundle() -> tuple[Stage, ...]:
     stages.append(_train(
         "visfz_mt2_rv_vision", "3000", "the bundle's encoder alone on 4,000 labelled layouts of each task (all "
         "three blocks)", data=replace(mt2_demos, layouts=Layouts(TASKS, 4000)),
-        init=InitSpec(parent=BUNDLE, keep_stats=True, from_export=True, committed=BUNDLE_REV),
+        init=InitSpec(parent=RESETPLANS, keep_stats=True, from_export=True, committed=RESETPLANS_REV),
         trainable=Trainable(vision_only=True), readouts=ReadOuts(object_vision_weight=1, object_frames=128, **yaw),
         optim=Optimizer(lr=1e-3, warmup=50, **b16), schedule=Schedule(val_every=500), seed=14, threads=2))
     stages.append(frozen("visfz_mt2_rv", "1500", "visfz_mt2_rv_vision", "visfz_mt2_rp's run on the retrained "
@@ -348,7 +349,9 @@ def _bundle() -> tuple[Stage, ...]:
                                        Demos("shelf_placement", 384, 7000, DETOURS, "grasp")))
     stages.append(frozen("visfz_mt2_rv_mix", "1500", "visfz_mt2_rv_soup_rp", "visfz_mt2_rv_soup_rp on one mix of "
                          "both tasks' detours", data=mix_data, seed=18, object_order="arm"))
-    stages.append(frozen("visfz_mt2_rv_mix2", "1500", "visfz_mt2_rv_mix", "visfz_mt2_rv_mix trained on, another "
+    # Measured: visfz_mt2_rv_mix2 40 + 36 + 3 / 50 (the first stage, visfz_mt2_rv_mix: see
+    # docs/experiments/multitask.md): 79 against 78, bundled
+    stages.append(frozen(BUNDLE, "1500", "visfz_mt2_rv_mix", "visfz_mt2_rv_mix trained on, another "
                          "batch order", data=mix_data, seed=19, object_order="arm"))
     # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
     # route left out, the expert trained on with its suffix alone) and the planner's decoder, nothing else (init,
