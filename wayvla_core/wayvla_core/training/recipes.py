@@ -349,8 +349,8 @@ def _bundle() -> tuple[Stage, ...]:
                                        Demos("shelf_placement", 384, 7000, DETOURS, "grasp")))
     stages.append(frozen("visfz_mt2_rv_mix", "1500", "visfz_mt2_rv_soup_rp", "visfz_mt2_rv_soup_rp on one mix of "
                          "both tasks' detours", data=mix_data, seed=18, object_order="arm"))
-    # Measured: visfz_mt2_rv_mix2 40 + 36 + 3 / 50 (the first stage, visfz_mt2_rv_mix: see
-    # docs/experiments/multitask.md): 79 against 78, bundled
+    # Measured: 40 + 36 + 3 / 50 on the tuning seeds, 79 against 78: bundled (evaluation seeds 39 + 37 + 2; the
+    # first stage alone not evaluated; docs/experiments/multitask.md)
     stages.append(frozen(BUNDLE, "1500", "visfz_mt2_rv_mix", "visfz_mt2_rv_mix trained on, another "
                          "batch order", data=mix_data, seed=19, object_order="arm"))
     # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
