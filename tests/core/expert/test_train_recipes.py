@@ -161,8 +161,9 @@ def test_the_registry_is_a_chain_of_stages_each_after_its_parents() -> None:
     for k, s in enumerate(recipes.STAGES.values()):
         assert all(p in names[:k] for p in s.parents), s.name
     assert [s.name for s in recipes.needed("visobj")] == ["block_ar_ngm", "block_ar_ngm_default", "visobj"]
-    line = [s.name for s in recipes.chain(recipes.BUNDLE)]
-    assert recipes.chain(recipes.BUNDLE)[line.index(recipes.SPECIALIST) - 1].average == ("visfz_pb", "visfz_pb2")
+    bundle_chain = recipes.chain(recipes.BUNDLE)
+    line = [s.name for s in bundle_chain]
+    assert bundle_chain[line.index(recipes.SPECIALIST) - 1].average == ("visfz_pb", "visfz_pb2")
     assert line[line.index(recipes.SPECIALIST):] == [
         recipes.SPECIALIST, recipes.MULTITASK, recipes.MULTITASK2, recipes.RESETPLANS, "visfz_mt2_rv_vision",
         "visfz_mt2_rv", "visfz_mt2_rv_ao", "visfz_mt2_rv_sg", "visfz_mt2_rv_soup", "visfz_mt2_rv_soup_rp",
