@@ -117,6 +117,45 @@ def test_object_loss_needs_labels_trains_and_is_not_saved(demo_root: Path, tmp_p
         train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--object-first-block"])
 
 
+def test_read_out_heads_start_from_the_init_runs_where_asked(demo_root: Path, tmp_path: Path, capsys) -> None:
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(demo_root, data, ignore=shutil.ignore_patterns(".wayvla_cache"))
+    for k, ep in enumerate(sorted(p for p in data.iterdir() if (p / "episode.json").exists())):
+        (ep / "objects.json").write_text(json.dumps({"initial_positions_m": {"a": [0.1 * k, -0.1, 0.02],
+                                                                             "b": [-0.2, 0.05 * k, 0.02]}}))
+    parent = tmp_path / "parent"
+    assert run(data, parent, "--steps", "30", "--lr", "3e-3", "--warmup", "3", "--object-weight", "1.0") == 0
+
+    def first_obj(name: str, *extra: str) -> float:
+        out = tmp_path / name
+        assert run(data, out, "--steps", "1", "--init", str(parent), "--object-weight", "1.0", *extra) == 0
+        return json.loads((out / "train_log.jsonl").read_text().splitlines()[0])["obj"]
+
+    # a new head reads the objects as badly as at the parent's start; the parent's reads them as it ended
+    trained = np.mean([json.loads(line)["obj"] for line in (parent / "train_log.jsonl").read_text().splitlines()
+                       if "obj" in json.loads(line)][-5:])
+    kept, new = first_obj("kept", "--object-heads-from-init"), first_obj("new")
+    assert kept < 0.5 * new and kept < 3 * trained
+    assert "read-out heads from" in capsys.readouterr().out
+    # other targets (the first block's positions only), an export without the run's state, no --init: refused
+    capsys.readouterr()
+    assert run(data, tmp_path / "other", "--steps", "1", "--init", str(parent), "--object-weight", "1.0",
+               "--object-first-block", "--object-heads-from-init") == 2
+    assert "object_first_block" in capsys.readouterr().err
+    export = tmp_path / "export"
+    export.mkdir()
+    for f in ("config.json", "model.safetensors"):
+        shutil.copy(parent / f, export / f)
+    assert run(data, tmp_path / "from_export", "--steps", "1", "--init", str(export), "--object-weight", "1.0",
+               "--object-heads-from-init") == 2
+    assert "has no train_state.pt" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        train_mod.parse_args([*FAST, "--data", str(data), "--out", "unused", "--object-weight", "1.0",
+                              "--object-heads-from-init"])
+
+
 def test_object_loss_counts_the_yaw_only_where_it_decides_the_grasp() -> None:
     """Positions in dm for every valid object; (cos n*yaw, sin n*yaw) x the yaw weight for those whose yaw counts."""
     model = random_init("tiny")

@@ -23,6 +23,7 @@ from typing import Any
 from wayvla_core.models.vla import FM_WEIGHT
 
 DEMO_SEED_START = 100  # training demos' first seed (the tasks' evaluation seeds are 1000+, tuning seeds 9000+)
+TRAIN_STATE = "train_state.pt"  # a run's training state beside its checkpoint (weights, read-out heads, Adam)
 DETOUR_AT = ("place", "grasp")  # what a rule's detours perturb (wayvla-sim-demos --place-detours, --grasp-detours)
 
 
@@ -444,6 +445,9 @@ class ReadOuts:
     # the plan read-out's objects in the task's order ("task": shelf_placement's as the instruction names them) or
     # per arm, the left arm's object first ("arm": objects.json's ``arm_objects``, the scripted expert's choice)
     object_order: str = "task"
+    # the heads start as the --init run's (its train_state.pt) instead of new: a new plan head's loss (~7 against
+    # ~0.03 trained, x object_weight) leads the gradient of a stage's first steps into the backbone
+    heads_from_init: bool = False
 
     def __post_init__(self) -> None:
         _check(self.object_weight >= 0 and self.object_vision_weight >= 0,
@@ -539,6 +543,10 @@ class TrainConfig:
                "--object-vision-weight and --object-frames (they train the encoder)")
         _check(not (self.data.layouts or self.data.pool) or bool(r.object_frames),
                "--object-frames-pool is where --object-frames' frames come from: it needs --object-frames > 0")
+        _check(not r.heads_from_init or bool(r.any and init.given and not init.encoder_only),
+               "--object-heads-from-init starts the read-out heads from the --init run's: it needs --init RUN_DIR "
+               "(a training run's directory, not --init-encoder-only) and a read-out (--object-weight or "
+               "--object-vision-weight > 0)")
         _check(self.threads is None or self.threads >= 1, "--threads must be >= 1")
 
     # -- derived ---------------------------------------------------------------------------------------------
@@ -581,6 +589,10 @@ class TrainConfig:
                               f"stage with `wayvla-train {self.init.parent}` first, or pass --init CHECKPOINT")
         if self.init.checkpoint is not None and not Path(self.init.checkpoint).is_dir():
             raise ConfigError(f"--init {self.init.checkpoint} is not a checkpoint directory")
+        if self.readouts.heads_from_init and not (Path(self.init.checkpoint) / TRAIN_STATE).is_file():
+            raise ConfigError(f"--object-heads-from-init: {self.init.checkpoint} has no {TRAIN_STATE} (an export, "
+                              "or a run from before it was kept): the heads are in a training run's state only; "
+                              "start from the run's directory, or leave the flag off for new heads")
         src = self.init.pi05_source()
         if src is not None and not src[0].is_dir():
             raise ConfigError(f"--init-pi05 {src[0]} is not a directory (an openpi PyTorch export or a LeRobot pi05 "
@@ -619,6 +631,8 @@ class TrainConfig:
             del d["init"]["drop_ngm"]
         if self.readouts.object_order == "task":
             del d["readouts"]["object_order"]
+        if not self.readouts.heads_from_init:
+            del d["readouts"]["heads_from_init"]
         for rule in d["data"]["demos"]:
             if rule["detours"] is None:
                 del rule["detours"]
@@ -727,6 +741,8 @@ FLAGS: tuple[Flag, ...] = (
     Flag("--object-first-block", "readouts.object_first_block", bool, "plan read-out on the first plan block only"),
     Flag("--object-order", "readouts.object_order", str,
          "the plan read-out's objects: task (the task's order) | arm (left arm's first: objects.json arm_objects)"),
+    Flag("--object-heads-from-init", "readouts.heads_from_init", bool,
+         "start the read-out heads from the --init run's (its train_state.pt) instead of new ones"),
     Flag("--object-frames", "readouts.object_frames", int, "extra labelled frames per step for the image read-out"),
     Flag("--object-frames-pool", "data.pool", list[Path], "wayvla-sim-layouts files half of those frames come from",
          metavar="NPZ"),

@@ -25,7 +25,7 @@ from tqdm import tqdm
 from wayvla_core.checkpoint import default_metadata, save_checkpoint
 from wayvla_core.models.vla import trainable_share
 from wayvla_core.training import data as data_mod
-from wayvla_core.training.config import TrainConfig
+from wayvla_core.training.config import TRAIN_STATE, TrainConfig
 from wayvla_core.training.model import (
     build_model,
     kept_normalization,
@@ -37,7 +37,7 @@ from wayvla_core.training.model import (
 from wayvla_core.training.objectives import OBJECT_LOG, joint_loss, validation, vision_only_loss
 from wayvla_core.training.plots import plot_losses
 
-STATE = "train_state.pt"
+STATE = TRAIN_STATE
 
 
 def setup_distributed(device_arg: str) -> tuple[int, int, torch.device]:

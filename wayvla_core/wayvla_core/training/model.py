@@ -22,7 +22,7 @@ from torch import nn
 from wayvla_core.checkpoint import Pi05Start, load_checkpoint, load_into, load_pi05_weights, prepare_pi05
 from wayvla_core.models.configs import WayvlaConfig, get_config, with_cameras
 from wayvla_core.models.vla import WayvlaModel
-from wayvla_core.training.config import ConfigError, TrainConfig
+from wayvla_core.training.config import TRAIN_STATE, ConfigError, TrainConfig
 
 NGM_KEYS = ("expert.ngm.", "expert.null_")  # the NGM route and its null goal: a suffix expert has neither
 FULLY_TRAINED = (*NGM_KEYS, "planner.first_query")  # new parts: no pretrained weights to adapt
@@ -117,6 +117,8 @@ def build_model(cfg: TrainConfig, mcfg: WayvlaConfig, data, world: int = 1, log=
         data.check_labels(cfg)
         model.add_object_head(MAX_OBJECTS, r.object_weight, r.object_vision_weight, r.object_first_block,
                               r.object_yaw_weight)
+        if r.heads_from_init:
+            log(f"wayvla-train: {load_object_heads(model, cfg)}")
     if cfg.trainable.vision_only:
         if world > 1:
             raise ValueError("--vision-only runs in one process (a few minutes on a CPU); start it without torchrun")
@@ -129,6 +131,28 @@ def build_model(cfg: TrainConfig, mcfg: WayvlaConfig, data, world: int = 1, log=
     if rank:
         apply_lora(model, rank)
     return model
+
+
+def load_object_heads(model: WayvlaModel, cfg: TrainConfig) -> str:
+    """The read-out heads of ``cfg.init.checkpoint``'s run (its train_state.pt) into ``model``'s new ones, where
+    that run read out the same objects in the same order; -> a line for the log."""
+    state_file = Path(cfg.init.checkpoint) / TRAIN_STATE
+    st = torch.load(state_file, map_location="cpu", weights_only=False)  # this project's own file: config, log
+    heads = {k[len("object_head."):]: v for k, v in st["model"].items() if k.startswith("object_head.")}
+    if not heads:
+        raise ConfigError(f"--object-heads-from-init: {state_file} holds no read-out heads (its run had none); "
+                          "leave the flag off for new heads")
+    theirs = {"object_order": "task", "object_yaw_names": None, "object_first_block": False,
+              **st.get("config", {}).get("readouts", {})}
+    ours = cfg.to_dict()["readouts"] | {"object_order": cfg.readouts.object_order}
+    differ = [k for k in ("object_order", "object_yaw_names", "object_first_block")
+              if (theirs[k] or None) != (ours[k] or None)]
+    if differ:
+        raise ConfigError(f"--object-heads-from-init: {state_file}'s run read out other targets ("
+                          + ", ".join(f"{k} {theirs[k]!r}, this run {ours[k]!r}" for k in differ)
+                          + "): its heads would start this run's read-out wrong; leave the flag off")
+    load_into(model.object_head, heads, source=f"{state_file}'s read-out heads")
+    return f"read-out heads from {state_file} (step {st.get('step', '?')})"
 
 
 def apply_lora(model: WayvlaModel, rank: int) -> nn.Module:

@@ -179,15 +179,16 @@ def _bundle() -> tuple[Stage, ...]:
     def frozen(name: str, schedule: str, parent: str, why: str, data: DataSpec = demos512, seed: int = 0,
                self_feed: float = 1.0, from_export: bool = False, committed: str | None = None,
                model: ModelSpec = ModelSpec("small", decoder="block_ar", conditioning="ngm"),
-               object_order: str = "task") -> Stage:
+               object_order: str = "task", heads_from_init: bool = False) -> Stage:
         """The planner and expert on the vision stage's encoder, kept frozen (a suffix ``model``: the parent's
-        NGM route left out)."""
+        NGM route left out; ``heads_from_init``: the read-out heads the parent's run trained)."""
         return _train(name, schedule, why, data=data, seed=seed, threads=2, model=model,
                       init=InitSpec(parent=parent, keep_stats=True, from_export=from_export, committed=committed,
                                     drop_ngm=model.conditioning == "suffix"),
                       trainable=Trainable(freeze_vision=True), optim=Optimizer(lr=3e-4, warmup=20, **b16),
                       augment=Augmentation(**noise, first_window_frac=0.5, self_feed_prob=self_feed),
-                      readouts=ReadOuts(object_weight=3, object_first_block=True, object_order=object_order, **yaw))
+                      readouts=ReadOuts(object_weight=3, object_first_block=True, object_order=object_order,
+                                        heads_from_init=heads_from_init, **yaw))
 
     focus = DataSpec(demos=(Demos("pepper_banana", 512), Demos("pepper_swap", 256)))
     mt2_demos = DataSpec(demos=(Demos("pepper_banana", 256), Demos("pepper_swap", 512), Demos("shelf_placement", 128)))
@@ -353,6 +354,12 @@ def _bundle() -> tuple[Stage, ...]:
     # first stage alone not evaluated; docs/experiments/multitask.md)
     stages.append(frozen(BUNDLE, "1500", "visfz_mt2_rv_mix", "visfz_mt2_rv_mix trained on, another "
                          "batch order", data=mix_data, seed=19, object_order="arm"))
+    # every stage so far started its read-out heads new: their loss (x 3) is ~20 of a first step's ~23 (obj ~7
+    # against ~0.03 trained) and leads the warm-up's updates into the backbone for ~50 steps. A third 1,500 steps on
+    # the bundle's mix from its run, the heads kept (its train_state.pt), seed 20. Rule fixed before it ran: bundled
+    # if the tuning seeds' sum beats 79 with neither pepper task more than 4 below 40 / 36
+    stages.append(frozen("visfz_mt2_rv_mix3", "1500", BUNDLE, f"{BUNDLE} trained on with its read-out heads, "
+                         "another batch order", data=mix_data, seed=20, object_order="arm", heads_from_init=True))
     # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
     # route left out, the expert trained on with its suffix alone) and the planner's decoder, nothing else (init,
     # data, seed, steps)
