@@ -357,9 +357,14 @@ def _bundle() -> tuple[Stage, ...]:
     # every stage so far started its read-out heads new: their loss (x 3) is ~20 of a first step's ~23 (obj ~7
     # against ~0.03 trained) and leads the warm-up's updates into the backbone for ~50 steps. A third 1,500 steps on
     # the bundle's mix from its run, the heads kept (its train_state.pt), seed 20. Rule fixed before it ran: bundled
-    # if the tuning seeds' sum beats 79 with neither pepper task more than 4 below 40 / 36
+    # if the tuning seeds' sum beats 79 with neither pepper task more than 4 below 40 / 36. Measured: its first step's
+    # obj 0.05 (the bundle's stages: 6.8-7.0); 39 + 27 + 5 / 50, shelf blocks lifted 45 of 100: not bundled
+    # (pepper_swap's red pepper reached its plate 38 times of 50, the bundle's 50; docs/experiments/multitask.md)
     stages.append(frozen("visfz_mt2_rv_mix3", "1500", BUNDLE, f"{BUNDLE} trained on with its read-out heads, "
                          "another batch order", data=mix_data, seed=20, object_order="arm", heads_from_init=True))
+    # the mean of the two last runs of one lineage (a tail average): the same rule, fixed before it ran
+    stages.append(Stage("visfz_mt2_rv_mix_soup", average=(BUNDLE, "visfz_mt2_rv_mix3"),
+                        why=f"the mean of {BUNDLE}'s weights and visfz_mt2_rv_mix3's"))
     # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
     # route left out, the expert trained on with its suffix alone) and the planner's decoder, nothing else (init,
     # data, seed, steps)
