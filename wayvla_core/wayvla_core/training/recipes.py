@@ -362,7 +362,9 @@ def _bundle() -> tuple[Stage, ...]:
     # (pepper_swap's red pepper reached its plate 38 times of 50, the bundle's 50; docs/experiments/multitask.md)
     stages.append(frozen("visfz_mt2_rv_mix3", "1500", BUNDLE, f"{BUNDLE} trained on with its read-out heads, "
                          "another batch order", data=mix_data, seed=20, object_order="arm", heads_from_init=True))
-    # the mean of the two last runs of one lineage (a tail average): the same rule, fixed before it ran
+    # the mean of the two last runs of one lineage (a tail average): the same rule, fixed before it ran. Measured:
+    # 39 + 40 + 0 / 50 (pepper_swap's best tuning figure; shelf blocks lifted 41 of 100): 79 is not above 79, not
+    # bundled (docs/experiments/multitask.md)
     stages.append(Stage("visfz_mt2_rv_mix_soup", average=(BUNDLE, "visfz_mt2_rv_mix3"),
                         why=f"the mean of {BUNDLE}'s weights and visfz_mt2_rv_mix3's"))
     # Table 4's variants: visfz_mt2_dtb is Block-AR + NGM; these two differ from it in the conditioning (the NGM
