@@ -153,6 +153,24 @@ def test_adaptive_lookahead_starts_a_slow_expert_early_enough() -> None:
     check_limits(adaptive.commands)
 
 
+def test_a_lookahead_expert_starts_off_its_command_by_the_robots_offset() -> None:
+    """The look-ahead start carries the robot's present offset from its command: a gripper closed on an object
+    measures wider than commanded, and the expert learned from measured states (a commanded one put it off its
+    data on every look-ahead segment of a carry)."""
+    rig = Rig("plan", expert_ticks=3, plan_ticks=4, lookahead=4, d=6, k=3)
+    offset = np.zeros_like(HOME)
+    offset[14:] = -0.03  # both grippers measure 3 cm off their command
+    for _ in range(120):
+        rig.step()
+        if rig.commands:
+            rig.q = rig.commands[-1] + offset
+    jobs = [j for j in rig.expert.jobs if j.lookahead]
+    assert len(jobs) >= 4
+    for j in jobs:
+        assert np.allclose(j.state[:14], j.command[:14]) and np.allclose(j.state[14:], j.command[14:] - 0.03)
+    check_limits(rig.commands)
+
+
 def test_segments_start_from_the_measured_state() -> None:
     rig = Rig("wait", expert_ticks=1, plan_ticks=2, d=5)
     rig.step(10)

@@ -10,7 +10,8 @@ Execution semantics (paper §4.1, docs/architecture.md "Execution semantics"):
   protocol, `wayvla-eval --replan plan`: the arms hold while the planner works, once per plan);
 - an ended (d = 0) plan whose waypoints are used up, or an empty plan, leads to a new request;
 - look-ahead (optional): the next segment's expert starts `lookahead_ticks` before the current segment
-  ends, from the state the current segment is commanded to reach (its last action); adaptive (the default),
+  ends, from the state the current segment is commanded to reach (its last action) plus the robot's present
+  offset from its command (measured - commanded: a gripper holding an object stays open by it); adaptive (the default),
   it starts earlier when the expert's recent wall latencies say it needs longer (a slower or busier machine),
   never before the segment's own first tick;
 - safety: stale joint states, a disabled executor, a silent planner, NaN actions or a failed expert make
@@ -398,9 +399,13 @@ class Controller:
             return  # wait mode: the next segment belongs to a plan that has not arrived
         if index >= len(plan.waypoints):
             return
-        # The segment has not ended yet, so its start state is the one it is commanded to reach.
+        # The segment has not ended yet: its start state is the one it is commanded to reach, offset by what the
+        # robot does not follow of its command now. The expert learned from measured states: a gripper closed on
+        # an object measures the object's width, and a commanded "closed" state put it off its data on every
+        # look-ahead segment of a carry (pepper_swap's places missed in make demo, not in wayvla-eval)
         end = seg.actions[-1].copy()
-        self._submit(ExpertJob(rid, index, end, plan.waypoints[index], lookahead, plan, command=end.copy()), now)
+        start = end if self.measured is None or self.last_command is None else end + self.measured - self.last_command
+        self._submit(ExpertJob(rid, index, start, plan.waypoints[index], lookahead, plan, command=end.copy()), now)
 
     def _command_in_force(self) -> np.ndarray | None:
         return None if self.last_command is None else self.last_command.copy()
