@@ -191,11 +191,12 @@ def test_tuning_seeds_and_inference_settings_are_the_ones_asked_for(capsys):
 
     assert main(["--checkpoint", "random:tiny", "--task", TASK, "--seeds", "2", "--seed-start", "9000",
                  "--step-budget", "10", "--workers", "1", "--denoise-steps", "3", "--waypoint-pull", "0.5",
-                 "--temperature", "0.7", "--expert-samples", "3", "--json"]) == 0
+                 "--temperature", "0.7", "--expert-samples", "3", "--value-bins", "median", "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert [e["seed"] for e in rep["episodes"]] == [9000, 9001] and rep["config"]["denoise_steps"] == 3
     w = evaluate._WORKER  # the worker's expert integrates with 3 Euler steps, its planner samples at 0.7
     assert (w.executor.steps, w.executor.waypoint_pull, w.planner.temperature, w.executor.samples) == (3, 0.5, 0.7, 3)
+    assert w.planner.value_bins == "median" and rep["config"]["value_bins"] == "median"
     with pytest.raises(SystemExit, match="miss pepper_banana's evaluation seeds 1000..1049"):
         main(["--checkpoint", "random:tiny", "--task", TASK, "--seeds", "5", "--seed-start", "996"])
     with pytest.raises(ValueError, match="denoise_steps must be >= 1"):
@@ -206,6 +207,8 @@ def test_tuning_seeds_and_inference_settings_are_the_ones_asked_for(capsys):
         RolloutConfig(temperature=-1.0)
     with pytest.raises(ValueError, match="expert_samples must be in 1..64"):
         RolloutConfig(expert_samples=0)
+    with pytest.raises(ValueError, match="value_bins must be 'mode' or 'median'"):
+        RolloutConfig(value_bins="mean")
 
 
 def test_bad_arguments_are_explained(capsys: pytest.CaptureFixture[str]) -> None:

@@ -45,3 +45,6 @@ def test_cli_prints_the_figures(capsys):
     assert sum(line.startswith("block ") and line.endswith(" deg)") and "closing-yaw" in line for line in out) == blocks
     with pytest.raises(SystemExit):
         main(["--checkpoint", "random:tiny", "--seeds", "1"])
+    assert main(["--checkpoint", "random:tiny", "--seeds", "2", "--seed-start", "9000", "--image-size", "64",
+                 "--value-bins", "median"]) == 0
+    assert "value bins median" in capsys.readouterr().out

@@ -82,6 +82,7 @@ def _delivers_a_message(node, executable: str) -> bool:
 @pytest.mark.parametrize(("package", "executable", "param", "value"), [
     ("wayvla_planner_node", "planner", "decoder", "fast_ar"),
     ("wayvla_planner_node", "planner", "temperature", "hot"),
+    ("wayvla_planner_node", "planner", "value_bins", "mean"),
     ("wayvla_executor_node", "executor", "control_rate_hz", "-5.0"),
     ("wayvla_executor_node", "executor", "replan_mode", "later"),
     ("wayvla_sim_bridge", "sim_bridge", "real_time_factor", "0.0"),

@@ -65,6 +65,8 @@ def build(args: list[str] | None = None) -> tuple[PlannerNode, ExecutorNode, Sha
     p["cameras"] = resolve_cameras(policies["planner"], p["cameras"])
     if hasattr(policies["planner"], "temperature"):
         policies["planner"].temperature = p["temperature"]
+    if hasattr(policies["planner"], "value_bins"):
+        policies["planner"].value_bins = p["value_bins"]
     executor_node = ExecutorNode(policy=policies["executor"], name="executor")
     prefixes = SharedPrefixes()
 

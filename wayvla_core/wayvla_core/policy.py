@@ -119,10 +119,12 @@ class Planner(_PolicyBase):
     """Observation + instruction -> Plan, with Block-AR (default) or Token-AR decoding."""
 
     def __init__(self, model: WayvlaModel, device: str | torch.device = "cpu", decoder: str = "block_ar",
-                 temperature: float = 0.0, lock: threading.Lock | None = None, seed: int | None = None):
+                 temperature: float = 0.0, lock: threading.Lock | None = None, seed: int | None = None,
+                 value_bins: str = "mode"):
         super().__init__(model, device, lock)
         self.decoder = self._check(decoder)
         self.temperature = temperature
+        self.value_bins = value_bins  # VALUE_BINS: a greedy value slot's mode or median bin
         self.generator = torch.Generator(device=self.device)  # the sampled bins at temperature > 0
         if seed is not None:
             self.generator.manual_seed(seed)
@@ -147,7 +149,8 @@ class Planner(_PolicyBase):
         pm = self.model.planner
         with self.lock, torch.inference_mode():
             x = _to(pm.prepare([obs]), self.device)
-            res = pm.decode(x, decoder, temperature=self.temperature, generator=self.generator)
+            res = pm.decode(x, decoder, temperature=self.temperature, generator=self.generator,
+                            value_bins=self.value_bins)
         if res.prefix is not None:  # the plan's own prefill, kept for the executor's first segment
             self.last_prefix = CachedPrefix(res.prefix, obs.stamp_s, obs.state.copy(), obs.instruction)
         return res.plans[0]

@@ -68,6 +68,7 @@ def _init_worker(spec: str, decoder: str | None, cfg: RolloutConfig, threads: in
     if cfg.denoise_steps is not None:
         executor.steps = cfg.denoise_steps
     planner.temperature = cfg.temperature
+    planner.value_bins = cfg.value_bins
     executor.waypoint_pull = cfg.waypoint_pull
     executor.samples = cfg.expert_samples
     _WORKER = EpisodeRunner(planner, executor, cfg)
@@ -229,12 +230,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="move the expert's actions this fraction of their endpoint error toward each waypoint (0..1)")
     ap.add_argument("--expert-samples", type=int, default=1,
                     help="flow samples averaged per expert call (default 1: the paper's single draw)")
+    ap.add_argument("--value-bins", default="mode", choices=("mode", "median"),
+                    help="the planner's greedy value bins: the most probable (argmax) or the median")
     a = ap.parse_args(argv)
     from wayvla_sim.tasks import TASKS
 
     tasks = list(TASKS) if a.task == ["all"] else a.task
     cfg = RolloutConfig(a.replan, a.erase_endpoint, a.step_budget, a.image_size, a.planner, a.executor,
-                     a.denoise_steps, a.temperature, a.waypoint_pull, a.expert_samples)
+                     a.denoise_steps, a.temperature, a.waypoint_pull, a.expert_samples, a.value_bins)
     episodes = episode_list(tasks, a.seeds, a.seed_start)
     try:  # fails fast on a bad checkpoint, before any worker starts
         _, _, info = load_policy(a.checkpoint, a.decoder)

@@ -1,6 +1,6 @@
-"""wayvla-plan-accuracy: does the planner read the scene? Its first plan for each evaluation seed (decoded from the
-initial observation, as wayvla-eval decodes it) against the oracle plan, block by block, as TCP position error,
-beside a layout-blind baseline: the oracle plans' mean over the seeds, block by block. And its layout
+"""wayvla-plan-accuracy: does the planner read the scene? Its first plan for each evaluation (or tuning) seed
+(decoded from the initial observation, as wayvla-eval decodes it) against the oracle plan, block by block, as TCP
+position error, beside a layout-blind baseline: the oracle plans' mean over the seeds, block by block. And its layout
 sensitivity: how far the plan moves when the same state comes with the images of another seed's scene.
 
 A planner that uses the images beats the blind baseline and moves with the layout; one that continues its own
@@ -40,12 +40,14 @@ def yaw_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.abs(np.angle(np.exp(2j * (a - b))) / 2)
 
 
-def first_plans(spec: str, episodes: list[tuple[str, int]], image_size: int = 224, progress: bool = True) -> dict:
+def first_plans(spec: str, episodes: list[tuple[str, int]], image_size: int = 224, progress: bool = True,
+                value_bins: str = "mode") -> dict:
     """Per episode: the oracle's, the policy's and the swapped-images plan's TCP positions, (E, M, 2, 3) each."""
     from wayvla_sim.scripted import kinematics
     from wayvla_sim.sim import DualArmSim
 
     planner, _, info = load_policy(spec)
+    planner.value_bins = value_bins
     cams = tuple(planner.model.cfg.cameras)
     M, n, kin = planner.profile.max_blocks, planner.profile.n_config, kinematics()
     sim = DualArmSim(image_size, cameras=cams)
@@ -95,7 +97,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="policy spec: a checkpoint directory, '' (bundled) or random:<config>[:mode]")
     ap.add_argument("--task", nargs="+", default=["pepper_banana"], help="task name(s), or 'all'")
     ap.add_argument("--seeds", type=int, default=20, help="the first N of each task's evaluation seeds (>= 2)")
+    ap.add_argument("--seed-start", type=int, default=None,
+                    help="N tuning seeds from this one instead of the evaluation seeds")
     ap.add_argument("--image-size", type=int, default=224, help="rendered camera size, px (the demos' size)")
+    ap.add_argument("--value-bins", default="mode", choices=("mode", "median"),
+                    help="the planner's greedy value bins: the most probable (argmax) or the median")
     a = ap.parse_args(argv)
     try:
         parse_spec(a.checkpoint)
@@ -106,10 +112,11 @@ def main(argv: list[str] | None = None) -> int:
     from wayvla_sim.tasks import TASKS
 
     tasks = list(TASKS) if a.task == ["all"] else a.task
-    res = first_plans(a.checkpoint, episode_list(tasks, a.seeds), a.image_size, progress=sys.stderr.isatty())
+    res = first_plans(a.checkpoint, episode_list(tasks, a.seeds, a.seed_start), a.image_size,
+                      progress=sys.stderr.isatty(), value_bins=a.value_bins)
     acc = accuracy(res)
     print(f"wayvla-plan-accuracy: {a.checkpoint} ({res['info'].config}, {res['info'].decoder}); first plans of "
-          f"{len(res['policy'])} scenes ({', '.join(tasks)}) against the oracle plans")
+          f"{len(res['policy'])} scenes ({', '.join(tasks)}, value bins {a.value_bins}) against the oracle plans")
     for k, (e, b) in enumerate(zip(acc["error_m"], acc["blind_m"], strict=True)):
         print(f"block {k} TCP error: {100 * e:.1f} cm (layout-blind mean plan: {100 * b:.1f} cm)")
     for k, (e, b) in enumerate(zip(acc["yaw_rad"], acc["yaw_blind_rad"], strict=True)):

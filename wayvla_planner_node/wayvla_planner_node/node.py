@@ -19,6 +19,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import String
 
+from wayvla_core.models.planner import VALUE_BINS
 from wayvla_core.profiles import get_profile
 from wayvla_core.types import Observation, Plan
 from wayvla_msgs.msg import PlanRequest, WaypointPlan
@@ -33,6 +34,8 @@ from wayvla_ros.qos import LATCHED, RELIABLE, SENSOR
 PARAMS = policy_params("planner") + [
     Param("decoder", "block_ar", "plan decoder", choices=("block_ar", "token_ar")),
     Param("temperature", 0.0, "sampling temperature; 0 = greedy", min=0.0, max=10.0),
+    Param("value_bins", "mode", "a greedy decode's bin of each value slot: the most probable or the median",
+          choices=VALUE_BINS),
     Param("injected_delay_ms", 0.0, "latency added to every plan (latency studies), ms", min=0.0, max=60000.0),
     Param("injected_delay_jitter_ms", 0.0, "std of the sampled injected delay; 0 = fixed, ms", min=0.0, max=60000.0),
     Param("injected_delay_mode", "add", "add: sleep the delay after decoding; pad: sleep until decode + sleep = delay",
@@ -51,6 +54,8 @@ class PlannerNode(Node):
             p["checkpoint"], ("planner",), p["profile"], p["seed"], p["torch_threads"])["planner"], self.context)
         if hasattr(self.planner, "temperature"):
             self.planner.temperature = p["temperature"]
+        if hasattr(self.planner, "value_bins"):
+            self.planner.value_bins = p["value_bins"]
         if not getattr(self.planner, "deferred", False):  # co-located: resolved once the shared model is built
             p["cameras"] = resolve_cameras(self.planner, p["cameras"])
         self.delay = LatencyInjection(p["injected_delay_ms"], p["injected_delay_jitter_ms"], p["injected_delay_mode"],

@@ -49,6 +49,7 @@ class RolloutConfig:
     temperature: float = 0.0  # the planner's sampling temperature; 0 = greedy
     waypoint_pull: float = 0.0  # the expert's endpoint pulled this far to its waypoint (policy.pull_to_waypoint)
     expert_samples: int = 1  # flow samples averaged per expert call (Executor.samples)
+    value_bins: str = "mode"  # the planner's greedy value bins: "mode" (argmax) or "median"
 
     def __post_init__(self) -> None:
         if self.replan not in REPLAN:
@@ -67,6 +68,8 @@ class RolloutConfig:
             raise ValueError(f"waypoint_pull must be in [0, 1], got {self.waypoint_pull}")
         if not 1 <= self.expert_samples <= 64:
             raise ValueError(f"expert_samples must be in 1..64, got {self.expert_samples}")
+        if self.value_bins not in ("mode", "median"):
+            raise ValueError(f"value_bins must be 'mode' or 'median', got {self.value_bins!r}")
 
 
 def interpolate_actions(state: np.ndarray, waypoint, horizon: int, profile) -> np.ndarray:

@@ -134,6 +134,37 @@ def test_sampling_with_temperature_is_valid_and_seeded():
         assert 1 <= wp.duration <= 32 and wp.q.shape == (6,)
 
 
+def test_median_bins_take_the_middle_of_a_spread_distribution_not_its_peak():
+    from wayvla_core.models.planner import median_bin
+
+    # 40 % on bin 2, the other 60 % spread over bins 5..7: the mode is 2, the median 5 (cdf 0.4 -> 0.6)
+    p = torch.tensor([0.0, 0.0, 0.4, 0.0, 0.0, 0.2, 0.2, 0.2, 0.0])
+    logits = torch.log(p.clamp(min=1e-12))
+    assert int(logits.argmax()) == 2 and int(median_bin(logits)) == 5
+    assert int(median_bin(torch.log(torch.tensor([0.1, 0.8, 0.1])))) == 1  # a peaked one: the same bin
+
+
+def test_median_value_bins_pick_each_value_slots_median_and_both_decoders_take_them():
+    from wayvla_core.models.planner import median_bin
+
+    m = make_model("dual_arm")
+    with torch.no_grad():  # flatten the value slots' distributions, where the median and the mode part ways
+        m.backbone.embed_tokens.weight[m.head_value] *= 0.05
+    x = m.prepare([make_obs(m, 3, "put it back")])
+    r = m.decode(x, "block_ar", max_blocks=2, allow_end=False, keep_logits=True, value_bins="median")
+    slots = torch.tensor(m.readout["value"])
+    kept = [j for j, i in enumerate(m.value_pos) if i in m.readout["value"]]  # value slots among the kept rows
+    for k, lg in enumerate(r.logits):
+        want = m.head_value[median_bin(lg[0, kept][:, m.head_value].float())]
+        assert torch.equal(r.raw_ids[0, k * m.L + slots], want)
+    mode = m.decode(x, "block_ar", max_blocks=2, allow_end=False)
+    assert not torch.equal(mode.raw_ids, r.raw_ids)
+    tok = [m.decode(x, "token_ar", max_blocks=1, allow_end=False, value_bins=v).raw_ids for v in ("mode", "median")]
+    assert not torch.equal(*tok)
+    with pytest.raises(ValueError, match="value_bins must be one of"):
+        m.decode(x, "block_ar", value_bins="mean")
+
+
 def test_bad_inputs_are_named():
     m = make_model("dual_arm")
     o = make_obs(m, 0, "z")

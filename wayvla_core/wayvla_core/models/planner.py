@@ -41,6 +41,17 @@ from wayvla_core.tokenizer import END_CODE, WaypointTokenizer
 from wayvla_core.types import Observation, Plan
 
 DECODERS = ("block_ar", "token_ar")
+VALUE_BINS = ("mode", "median")  # how a greedy decode picks a value slot's bin
+
+
+def median_bin(logits: torch.Tensor) -> torch.Tensor:
+    """The bin where the softmax's cumulative probability first reaches 1/2: [..., n_bins] -> [...].
+
+    Value bins are ordered (a normalized coordinate, 300 bins), so where a slot's distribution is spread over
+    neighbouring bins its median is closer to the target on average than its mode (it minimizes the expected
+    absolute error, the mode only the chance of hitting the bin exactly)."""
+    cdf = torch.softmax(logits, -1).cumsum(-1)
+    return (cdf < 0.5).sum(-1).clamp(max=logits.shape[-1] - 1)
 
 
 @dataclass
@@ -224,16 +235,19 @@ class PlannerModel(nn.Module):
 
     def _pick(
         self, h: torch.Tensor, family: str, allow_end: bool, temperature: float, generator: torch.Generator | None,
-        head: torch.Tensor | None = None,
+        head: torch.Tensor | None = None, value_bins: str = "mode",
     ) -> torch.Tensor:
         """Slot-constrained LM-head call: logits over ``family``'s ids only (the tied head's rows of that family,
         the same choice as masking the full-vocabulary logits to the slot mask, without computing the rest).
-        h [..., W] -> chosen vocabulary ids [...]. ``head``: those rows, transposed, gathered once per decode."""
+        h [..., W] -> chosen vocabulary ids [...]. ``head``: those rows, transposed, gathered once per decode.
+        ``value_bins="median"``: a greedy value slot takes its distribution's median bin instead of its mode."""
         ids = getattr(self, f"head_{family}")
         logits = h @ (self.backbone.embed_tokens.weight[ids].T if head is None else head)
         logits = logits if logits.dtype == torch.float32 else logits.float()
         if family == "duration" and not allow_end:
             logits[..., END_CODE] = float("-inf")  # duration family ids are codes 0..33 in order
+        if family == "value" and value_bins == "median" and temperature <= 0.0:
+            return ids[median_bin(logits)]
         return ids[self._select(logits, temperature, generator)]
 
     @staticmethod
@@ -329,6 +343,11 @@ class PlannerModel(nn.Module):
         res.logits, res.raw_ids, res.prefix = logits, ids, cur.cache
         return res
 
+    @staticmethod
+    def _check_value_bins(value_bins: str) -> None:
+        if value_bins not in VALUE_BINS:
+            raise ValueError(f"value_bins must be one of {VALUE_BINS}, got {value_bins!r}")
+
     def _check_decoder(self, decoder: str) -> None:
         if decoder not in DECODERS:
             raise ValueError(f"decoder must be one of {DECODERS}, got {decoder!r}")
@@ -344,10 +363,13 @@ class PlannerModel(nn.Module):
         keep_logits: bool = False,
         allow_end: bool = True,
         fast: bool | None = None,
+        value_bins: str = "mode",
     ) -> DecodeResult:
         """One prefill, then one pass per value token. ``allow_end=False`` masks the d = 0 code (fixed-horizon
         plans of ``max_blocks`` blocks, e.g. for cost measurements). ``fast`` (default: in eval mode) runs the
-        inference path (preallocated cache, tables built once); ``fast=False`` the reference path."""
+        inference path (preallocated cache, tables built once); ``fast=False`` the reference path. ``value_bins``
+        (``VALUE_BINS``): a greedy value slot's bin, the most probable (the paper's argmax) or the median."""
+        self._check_value_bins(value_bins)
         M, L = self._max_blocks(max_blocks), self.L
         fast = (not self.training) if fast is None else fast
         B, dev = x.batch, x.text_ids.device
@@ -375,7 +397,7 @@ class PlannerModel(nn.Module):
                 else:
                     h = self._cached_pass(cur, emb, torch.ones(emb.shape[:2], dtype=torch.bool, device=dev))[:, -1]
                 fed = n
-                seq[:, n] = self._pick(h, fam, allow_end, temperature, generator, heads.get(fam))
+                seq[:, n] = self._pick(h, fam, allow_end, temperature, generator, heads.get(fam), value_bins)
                 n += 1
                 cur.times.append(time.perf_counter() - t0)
                 if keep_logits:  # full-vocabulary logits, for checks
@@ -398,8 +420,10 @@ class PlannerModel(nn.Module):
         keep_logits: bool = False,
         allow_end: bool = True,
         fast: bool | None = None,
+        value_bins: str = "mode",
     ) -> DecodeResult:
         """One prefill, then one pass per block (see ``decode_token_ar`` for the options)."""
+        self._check_value_bins(value_bins)
         M, L = self._max_blocks(max_blocks), self.L
         fast = (not self.training) if fast is None else fast
         B, dev = x.batch, x.text_ids.device
@@ -422,7 +446,7 @@ class PlannerModel(nn.Module):
                 h = self._cached_pass(cur, inp, block_flags)
             ids = skeleton.clone()
             for f, idx in self.readout.items():  # three LM-head calls: configuration, gripper, duration slots
-                ids[:, idx] = self._pick(h[:, idx], f, allow_end, temperature, generator, heads.get(f))
+                ids[:, idx] = self._pick(h[:, idx], f, allow_end, temperature, generator, heads.get(f), value_bins)
             cur.times.append(time.perf_counter() - t0)
             if keep_logits:  # full-vocabulary logits of the value slots, for checks
                 logits_kept.append(self.backbone.logits(h[:, self.value_pos]))
