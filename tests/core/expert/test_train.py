@@ -73,16 +73,28 @@ def test_first_window_share_of_the_planner_batch(demo_root: Path):
     assert planner_batch(data, cfg, 0, 0, 1) == batch_indices(len(data.train["planner"]), 6, 0, cfg.seed, 0, 1)
 
 
-def test_object_loss_needs_labels_trains_and_is_not_saved(demo_root: Path, tmp_path: Path, capsys, monkeypatch):
+def one_object(k: int) -> dict:
+    return {"initial_positions_m": {"a": [0.1 * k, -0.1, 0.02]}}
+
+
+def two_objects(k: int) -> dict:
+    return {"initial_positions_m": {"a": [0.1 * k, -0.1, 0.02], "b": [-0.2, 0.05 * k, 0.02]}}
+
+
+def labelled_copy(demo_root: Path, dest: Path, labels=one_object) -> Path:
+    """The demos copied to ``dest``, episode k's objects.json being ``labels(k)`` (positions that differ by episode)."""
     import shutil
 
+    shutil.copytree(demo_root, dest, ignore=shutil.ignore_patterns(".wayvla_cache"))
+    for k, ep in enumerate(sorted(p for p in dest.iterdir() if (p / "episode.json").exists())):
+        (ep / "objects.json").write_text(json.dumps(labels(k)))
+    return dest
+
+
+def test_object_loss_needs_labels_trains_and_is_not_saved(demo_root: Path, tmp_path: Path, capsys, monkeypatch):
     assert run(demo_root, tmp_path / "none", "--steps", "1", "--object-weight", "1.0") == 2
     assert "wayvla-sim-demos --annotate" in capsys.readouterr().err
-    data = tmp_path / "data"
-    shutil.copytree(demo_root, data, ignore=shutil.ignore_patterns(".wayvla_cache"))
-    for k, ep in enumerate(sorted(p for p in data.iterdir() if (p / "episode.json").exists())):
-        (ep / "objects.json").write_text(json.dumps({"initial_positions_m": {"a": [0.1 * k, -0.1, 0.02],
-                                                                             "b": [-0.2, 0.05 * k, 0.02]}}))
+    data = labelled_copy(demo_root, tmp_path / "data", two_objects)
     out = tmp_path / "ck"
     assert run(data, out, "--steps", "30", "--lr", "3e-3", "--warmup", "3", "--object-weight", "1.0") == 0
     log = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
@@ -120,11 +132,7 @@ def test_object_loss_needs_labels_trains_and_is_not_saved(demo_root: Path, tmp_p
 def test_read_out_heads_start_from_the_init_runs_where_asked(demo_root: Path, tmp_path: Path, capsys) -> None:
     import shutil
 
-    data = tmp_path / "data"
-    shutil.copytree(demo_root, data, ignore=shutil.ignore_patterns(".wayvla_cache"))
-    for k, ep in enumerate(sorted(p for p in data.iterdir() if (p / "episode.json").exists())):
-        (ep / "objects.json").write_text(json.dumps({"initial_positions_m": {"a": [0.1 * k, -0.1, 0.02],
-                                                                             "b": [-0.2, 0.05 * k, 0.02]}}))
+    data = labelled_copy(demo_root, tmp_path / "data", two_objects)
     parent = tmp_path / "parent"
     assert run(data, parent, "--steps", "30", "--lr", "3e-3", "--warmup", "3", "--object-weight", "1.0") == 0
 
@@ -454,15 +462,6 @@ def write_pool(path: Path, n: int = 200) -> tuple[np.ndarray, np.ndarray]:
     objects = [json.dumps({"initial_positions_m": {"a": [float(x), float(y), 0.02]}}) for x, y in xy]
     save_layouts(path, images, ["pick"] * n, range(n), objects)
     return images, xy
-
-
-def labelled_copy(demo_root: Path, dest: Path) -> Path:
-    import shutil
-
-    shutil.copytree(demo_root, dest, ignore=shutil.ignore_patterns(".wayvla_cache"))
-    for k, ep in enumerate(sorted(p for p in dest.iterdir() if (p / "episode.json").exists())):
-        (ep / "objects.json").write_text(json.dumps({"initial_positions_m": {"a": [0.1 * k, -0.1, 0.02]}}))
-    return dest
 
 
 def test_object_frames_pool_feeds_half_the_frames_and_logs_the_held_out_read_out(demo_root: Path,
