@@ -207,7 +207,7 @@ def test_tuning_seeds_and_inference_settings_are_the_ones_asked_for(capsys):
         RolloutConfig(temperature=-1.0)
     with pytest.raises(ValueError, match="expert_samples must be in 1..64"):
         RolloutConfig(expert_samples=0)
-    with pytest.raises(ValueError, match="value_bins must be 'mode' or 'median'"):
+    with pytest.raises(ValueError, match="value_bins must be one of"):
         RolloutConfig(value_bins="mean")
 
 

@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+VALUE_BINS = ("mode", "median")  # how a greedy plan decode picks a value slot's bin: most probable or median
+
 
 @dataclass
 class Waypoint:

@@ -42,6 +42,7 @@ import numpy as np
 
 from wayvla_core.metrics import success_summary, utility
 from wayvla_core.policy_spec import PolicyInfo, PolicySpecError, load_policy
+from wayvla_core.types import VALUE_BINS
 from wayvla_sim.rollout import EXECUTORS, PATH, PLANNERS, REPLAN, EpisodeRunner, RolloutConfig
 
 # --- many episodes, across processes -------------------------------------------------------------------------
@@ -230,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="move the expert's actions this fraction of their endpoint error toward each waypoint (0..1)")
     ap.add_argument("--expert-samples", type=int, default=1,
                     help="flow samples averaged per expert call (default 1: the paper's single draw)")
-    ap.add_argument("--value-bins", default="mode", choices=("mode", "median"),
+    ap.add_argument("--value-bins", default="mode", choices=VALUE_BINS,
                     help="the planner's greedy value bins: the most probable (argmax) or the median")
     a = ap.parse_args(argv)
     from wayvla_sim.tasks import TASKS

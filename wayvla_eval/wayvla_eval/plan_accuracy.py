@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from wayvla_core.policy_spec import PolicySpecError, load_policy
 from wayvla_core.policy_spec import parse as parse_spec
-from wayvla_core.types import Observation, Waypoint
+from wayvla_core.types import VALUE_BINS, Observation, Waypoint
 from wayvla_eval.evaluate import episode_list
 from wayvla_sim.rollout import oracle_waypoints
 
@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed-start", type=int, default=None,
                     help="N tuning seeds from this one instead of the evaluation seeds")
     ap.add_argument("--image-size", type=int, default=224, help="rendered camera size, px (the demos' size)")
-    ap.add_argument("--value-bins", default="mode", choices=("mode", "median"),
+    ap.add_argument("--value-bins", default="mode", choices=VALUE_BINS,
                     help="the planner's greedy value bins: the most probable (argmax) or the median")
     a = ap.parse_args(argv)
     try:

@@ -19,9 +19,8 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import String
 
-from wayvla_core.models.planner import VALUE_BINS
 from wayvla_core.profiles import get_profile
-from wayvla_core.types import Observation, Plan
+from wayvla_core.types import VALUE_BINS, Observation, Plan
 from wayvla_msgs.msg import PlanRequest, WaypointPlan
 from wayvla_ros.convert import ConversionError, image_to_rgb, joint_positions, seconds_from_stamp
 from wayvla_ros.fast_exit import load_interruptibly, main_fast

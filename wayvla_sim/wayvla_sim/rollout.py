@@ -27,7 +27,7 @@ from wayvla_core.control.controller import Controller, ControllerConfig, ExpertJ
 from wayvla_core.control.validation import PlanLimits
 from wayvla_core.metrics import erase_endpoint
 from wayvla_core.robots import dual_ar5_5 as robot
-from wayvla_core.types import Observation, Plan
+from wayvla_core.types import VALUE_BINS, Observation, Plan
 
 REPLAN = ("plan", "receding")
 PLANNERS = ("policy", "scripted")  # the checkpoint's planner, or the oracle plan of the scripted expert
@@ -68,8 +68,8 @@ class RolloutConfig:
             raise ValueError(f"waypoint_pull must be in [0, 1], got {self.waypoint_pull}")
         if not 1 <= self.expert_samples <= 64:
             raise ValueError(f"expert_samples must be in 1..64, got {self.expert_samples}")
-        if self.value_bins not in ("mode", "median"):
-            raise ValueError(f"value_bins must be 'mode' or 'median', got {self.value_bins!r}")
+        if self.value_bins not in VALUE_BINS:
+            raise ValueError(f"value_bins must be one of {VALUE_BINS}, got {self.value_bins!r}")
 
 
 def interpolate_actions(state: np.ndarray, waypoint, horizon: int, profile) -> np.ndarray:

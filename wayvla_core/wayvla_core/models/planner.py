@@ -38,10 +38,9 @@ from wayvla_core.models.text import ByteTokenizer, TextTokenizer
 from wayvla_core.models.vision import preprocess_image
 from wayvla_core.profiles import get_profile
 from wayvla_core.tokenizer import END_CODE, WaypointTokenizer
-from wayvla_core.types import Observation, Plan
+from wayvla_core.types import VALUE_BINS, Observation, Plan
 
 DECODERS = ("block_ar", "token_ar")
-VALUE_BINS = ("mode", "median")  # how a greedy decode picks a value slot's bin
 
 
 def median_bin(logits: torch.Tensor) -> torch.Tensor:

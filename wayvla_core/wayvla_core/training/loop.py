@@ -37,8 +37,6 @@ from wayvla_core.training.model import (
 from wayvla_core.training.objectives import OBJECT_LOG, joint_loss, validation, vision_only_loss
 from wayvla_core.training.plots import plot_losses
 
-STATE = TRAIN_STATE
-
 
 def setup_distributed(device_arg: str) -> tuple[int, int, torch.device]:
     """(rank, world, device). torchrun sets RANK / WORLD_SIZE / LOCAL_RANK; a plain run is rank 0 of 1."""
@@ -127,7 +125,7 @@ def train(cfg: TrainConfig, provenance: dict | None = None) -> Path:
     opt = torch.optim.AdamW(params, lr=opt_cfg.lr, betas=(0.9, 0.95), weight_decay=opt_cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg.warmup, sch.steps, opt_cfg.min_lr_ratio))
     start, log = 0, []
-    state_file = out / STATE
+    state_file = out / TRAIN_STATE
     if cfg.resume:
         if not state_file.is_file():
             raise FileNotFoundError(f"--resume: {state_file} does not exist (no interrupted run in {out})")
@@ -168,7 +166,7 @@ def train(cfg: TrainConfig, provenance: dict | None = None) -> Path:
         val = next((r for r in reversed(log) if "val_loss" in r), {})
         save_checkpoint(out, model, fp16=cfg.fp16, state_dict=merged_state_dict(model) if lora else None,
                         metadata={**meta, "step": step, "train": last, "validation": val})
-        tmp = out / (STATE + ".tmp")
+        tmp = out / (TRAIN_STATE + ".tmp")
         torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                     "step": step, "log": log, "rng": rng, "config": cfg.to_dict()}, tmp)
         tmp.replace(state_file)

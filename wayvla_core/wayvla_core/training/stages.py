@@ -13,8 +13,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from wayvla_core.training import recipes
-from wayvla_core.training.config import ConfigError, TrainConfig, apply_fields
-from wayvla_core.training.loop import STATE, reached_step
+from wayvla_core.training.config import TRAIN_STATE, ConfigError, TrainConfig, apply_fields
+from wayvla_core.training.loop import reached_step
 from wayvla_core.training.recipes import Segment, Stage
 
 
@@ -76,7 +76,7 @@ def segment_config(stage: Stage, seg: Segment, runs: Path, data_root: Path | Non
         ck = (export_dir if init.from_export else run_dir)(runs, init.parent)
         init = replace(init, checkpoint=ck)
     data = cfg.data if cfg.data.root is not None or data_root is None else replace(cfg.data, root=Path(data_root))
-    return replace(cfg, out=out, init=init, data=data, resume=(out / STATE).is_file())
+    return replace(cfg, out=out, init=init, data=data, resume=(out / TRAIN_STATE).is_file())
 
 
 def export_fp16(src: Path, dst: Path, extra: dict | None = None, root: Path | None = None) -> Path:
