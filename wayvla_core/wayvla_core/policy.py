@@ -201,6 +201,17 @@ class Executor(_PolicyBase):
     def horizon(self) -> int:
         return self.model.cfg.action_horizon
 
+    def compile(self, enable: bool = True) -> None:
+        """The expert's Euler steps through ``torch.compile`` (``ActionExpert.compile_denoise``): the next call
+        compiles (seconds, once per process; cached on disk) and checks it against the eager step, falling back to
+        eager where it cannot. ``compile_status`` says which runs."""
+        self.model.expert.compile_denoise(enable)
+
+    @property
+    def compile_status(self) -> str:
+        c = self.model.expert.compiled
+        return "eager (not asked to compile)" if c is None else c.status
+
     def _waypoint(self, waypoint: Waypoint) -> tuple[np.ndarray, np.ndarray, int]:
         p = self.profile
         q = np.asarray(waypoint.q, dtype=np.float64).reshape(-1)

@@ -36,7 +36,14 @@ from std_srvs.srv import SetBool
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from wayvla_core.control.controller import REPLAN_MODES, Controller, ControllerConfig, ExpertJob, ExpertResult
-from wayvla_core.control.expert_worker import ExpertWorker, ExpertWorkerError, WorkerJob, WorkerSpec, raise_priority
+from wayvla_core.control.expert_worker import (
+    ExpertWorker,
+    ExpertWorkerError,
+    WorkerJob,
+    WorkerSpec,
+    raise_priority,
+    warm_up,
+)
 from wayvla_core.control.validation import PlanLimits
 from wayvla_core.profiles import get_profile
 from wayvla_core.types import Observation
@@ -83,6 +90,9 @@ PARAMS = policy_params("expert") + [
           "holds this loop's GIL); false = a thread of this process"),
     Param("expert_timeout_s", 2.0, "an expert answer later than this is a stalled worker process: hold, kill and "
           "restart it", min=0.05, max=600.0),
+    Param("expert_compile", True, "run the expert's Euler steps through torch.compile (fused C++ loops: "
+          "1.2 x less time a segment here; compiled once at start, seconds, cached on disk); falls back to eager, "
+          "with the reason in the log, where it cannot"),
     Param("expert_nice", 0, "niceness of the expert worker process (0: a user's own jobs; the control loop is raised "
           "above it where the OS allows: control_nice / control_rt_priority)", min=0, max=19),
     Param("control_nice", -5, "niceness of the control loop where the OS allows it (< 0 needs CAP_SYS_NICE); "
@@ -110,7 +120,7 @@ class ExecutorNode(Node):
             nice = p["expert_nice"]
             self.worker = ExpertWorker(
                 WorkerSpec(p["checkpoint"], p["profile"], p["seed"], p["torch_threads"], p["denoise_steps"],
-                           nice, self.delay if self.delay.active else None),
+                           nice, self.delay if self.delay.active else None, compile=p["expert_compile"]),
                 timeout_s=p["expert_timeout_s"], log=lambda line: self.get_logger().info(line))
             try:
                 info = load_interruptibly(lambda: self.worker.start(should_stop=lambda: not self.context.ok()),
@@ -128,6 +138,10 @@ class ExecutorNode(Node):
                 else:
                     self.get_logger().warning(f"denoise_steps {p['denoise_steps']} ignored: the policy "
                                               f"{type(self.expert).__name__} has no Euler steps to set")
+            if p["expert_compile"] and policy is None and hasattr(self.expert, "compile"):
+                self.expert.compile()  # compiled by a warm-up call here, not on the first segment (a shared
+                warm_up(self.expert, self.profile)  # policy is left as its owner set it up)
+                self.get_logger().info(f"expert denoising: {self.expert.compile_status}")
         p["cameras"] = resolve_cameras(self.expert, p["cameras"])
         self.dt = 1.0 / p["control_rate_hz"]
         cfg = ControllerConfig(dt=self.dt, replan_mode=p["replan_mode"], lookahead_ticks=p["lookahead_ticks"],

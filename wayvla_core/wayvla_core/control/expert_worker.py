@@ -62,6 +62,7 @@ class WorkerSpec:
     nice: int = 10  # the worker's niceness (absolute; never above the priority it inherits): below the control loop
     delay: Any = None  # an object with sleep_after(work_s) -> ms (wayvla_ros.latency.LatencyInjection), or None
     warmup: bool = True  # one expert call on a blank observation before saying ready
+    compile: bool = False  # the expert's Euler steps through torch.compile (compiled by the warm-up call)
 
 
 @dataclass
@@ -114,15 +115,17 @@ def _die_with_parent() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
 
 
-def _blank(policy: Any, profile: Any) -> tuple[Observation, Waypoint] | None:
+def warm_up(policy: Any, profile: Any) -> None:
+    """One expert call on a blank observation (a model's policy; others have nothing to warm): the first call's
+    allocations, and the compilation where ``policy.compile()`` was asked for, happen here, not on a segment."""
     cfg = getattr(getattr(policy, "model", None), "cfg", None)
     if cfg is None:
-        return None
+        return
     s = np.zeros(profile.action_dim)
     s[profile.n_config:] = profile.gripper_widths(np.zeros(profile.n_gripper, dtype=bool))
     img = np.zeros((cfg.image_size, cfg.image_size, 3), dtype=np.uint8)
-    return (Observation({c: img for c in cfg.cameras}, s, "warm up"),
-            Waypoint(s[: profile.n_config], np.zeros(profile.n_gripper, dtype=bool), 8))
+    policy.actions(Observation({c: img for c in cfg.cameras}, s, "warm up"), None, s,
+                   Waypoint(s[: profile.n_config], np.zeros(profile.n_gripper, dtype=bool), 8))
 
 
 def _worker_main(conn: Any, spec: WorkerSpec) -> None:
@@ -141,11 +144,13 @@ def _worker_main(conn: Any, spec: WorkerSpec) -> None:
             policy.steps = spec.steps
         profile = get_profile(spec.profile)
         cameras = getattr(policy, "cameras", None) or getattr(getattr(policy, "model", None), "cfg", None).cameras
-        blank = _blank(policy, profile) if spec.warmup else None
-        if blank is not None:
-            policy.actions(blank[0], None, blank[0].state, blank[1])
+        if spec.compile and hasattr(policy, "compile"):
+            policy.compile()
+        if spec.warmup:
+            warm_up(policy, profile)
         conn.send(("ready", {"pid": os.getpid(), "cameras": list(cameras), "steps": getattr(policy, "steps", None),
-                             "policy": type(policy).__name__, "nice": os.nice(0)}))
+                             "policy": type(policy).__name__, "nice": os.nice(0),
+                             "compiled": getattr(policy, "compile_status", "n/a (no model)")}))
     except BaseException as e:  # noqa: BLE001 - reported to the parent, which decides
         with contextlib.suppress(Exception):
             conn.send(("fatal", repr(e)))
@@ -337,7 +342,8 @@ class ExpertWorker:
             self._ready.set()
             self._ready_once.set()
             self._event(f"expert worker pid {self.info.get('pid')} ready in "
-                        f"{time.monotonic() - self._started_s:.1f} s (nice {self.info.get('nice')})")
+                        f"{time.monotonic() - self._started_s:.1f} s (nice {self.info.get('nice')}; denoising "
+                        f"{self.info.get('compiled', 'n/a')})")
             return
         if kind == "fatal":
             self._fatal = str(msg[1])

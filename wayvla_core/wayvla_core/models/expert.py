@@ -13,6 +13,9 @@ All actions, states and goals here are in the normalized domain ([-1, 1] per dim
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import torch
 import torch.nn as nn
@@ -252,12 +255,11 @@ class ActionExpert(nn.Module):
         w_all = torch.cat([n.dense.weight for n in norms])
         b_all = torch.cat([n.dense.bias for n in norms])
         mods = F.linear(cond, w_all, b_all).view(steps, B, len(norms), 3, 1, c.width)  # (scale, shift, gate)
-        off = float(self.gate_offset)
-        scale1 = (1.0 + mods[:, :, :, 0]).unbind(0)  # per step [B, n_norms, 1, w]
-        shift = mods[:, :, :, 1].unbind(0)
-        gate = (mods[:, :, :, 2] + off).unbind(0)
-        per_step = [[(scale1[k][:, j], shift[k][:, j], gate[k][:, j]) for j in range(len(norms))]
-                    for k in range(steps)]
+        off = torch.tensor([1.0, 0.0, float(self.gate_offset)], device=dev, dtype=mods.dtype)[:, None, None, None]
+        mods = (mods.permute(0, 2, 3, 1, 4, 5) + off).contiguous()  # [steps, n_norms, 3, B, 1, w]: (1 + s, t, g)
+        # the eager step reads its (1 + scale, shift, gate) from lists (indexing a tensor costs an op); the compiled
+        # one takes the step's tensor and indexes it inside its graph (one guarded input, not 3 x n_norms)
+        per_step = [[tuple(m.unbind(0)) for m in mk.unbind(0)] for mk in mods.unbind(0)]
         stack = FastStack.of(self, self.blocks)
         P, S = prefix_kv[0][0].shape[2], mask.shape[1]
         kv0 = prefix_kv[0][0]
@@ -266,14 +268,98 @@ class ActionExpert(nn.Module):
         cs = rope_tables_full(positions, c.head_dim, c.rope_base)
         bias = attention_bias(mask, x.dtype)
         act_bias = self.action_in.bias + self.type_embed[N_COND_TOKENS]  # the action tokens' input bias, once
-        fin = len(norms) - 1
+        out = (self.action_in.weight, act_bias, self.action_out, self.final_norm.eps)
         for k in range(steps):
-            h = torch.cat([ctok, F.linear(x, self.action_in.weight, act_bias)], dim=1)
-            h = stack.run_modulated(h, cs, bias, cache, P, per_step[k])
-            s1, t1, _ = per_step[k][fin]
-            y = torch.addcmul(t1, rms(h[:, N_COND_TOKENS:], None, self.final_norm.eps), s1)
-            x = x - dt * self.action_out(y)
+            step = euler_step if self.compiled is None else self.compiled.step_for(CompiledStep.key(x, dt))
+            if step is euler_step:
+                x = euler_step(stack, x, ctok, cs, bias, cache, per_step[k], out, dt)
+            else:  # the cache as its two stacked tensors: in-place writes to one input each, not to 2 x depth views
+                x = step(stack, x, ctok, cs, bias, StackedCache(cache.k, cache.v), mods[k], out, dt)
         return x
+
+    # --- compiled inference -----------------------------------------------------------------------------------
+    def compile_denoise(self, enable: bool = True) -> None:
+        """Run every Euler step of ``sample(fast=True)`` through ``torch.compile`` (inductor: the step's elementwise
+        ops fused into C++ loops around the same matrix products). The first call compiles for its shapes (seconds;
+        the compiled code is cached on disk for later processes) and is checked against the eager step; a failure
+        to compile or a mismatch leaves the eager step in use (``compiled.status`` says why). Later calls never
+        recompile: other shapes run the eager step."""
+        self.__dict__["compiled"] = CompiledStep() if enable else None
+
+    compiled: CompiledStep | None = None  # a plain attribute: never in the state dict
+
+
+def euler_step(stack: FastStack, x: torch.Tensor, ctok: torch.Tensor, cs: tuple[torch.Tensor, torch.Tensor],
+               bias: torch.Tensor, cache: KVCache | StackedCache, mods: Sequence[tuple[torch.Tensor, ...]],
+               out: tuple, dt: float) -> torch.Tensor:
+    """One Euler step of the inference path: x [B, D, A] at t -> x at t - dt. The cache holds the prefix and
+    room for the suffix, last (its capacity is P + 4 + D). ``mods``: this step's (1 + scale, shift, gate) of every
+    norm, the final norm's last; ``out``: (action_in weight, its bias + the action type embedding, the action_out
+    module, the final norm's eps)."""
+    w_in, b_in, action_out, eps = out
+    h = torch.cat([ctok, F.linear(x, w_in, b_in)], dim=1)  # [B, 4 + D, w]
+    h = stack.run_modulated(h, cs, bias, cache, cache.ks[0].shape[-2] - h.shape[1], mods[:-1])
+    s1, t1, _ = mods[-1]
+    y = torch.addcmul(t1, rms(h[:, N_COND_TOKENS:], None, eps), s1)
+    return x - dt * action_out(y)
+
+
+class StackedCache(NamedTuple):
+    """A ``KVCache``'s K and V as the compiled step takes them: [depth, B, KVH, capacity, hd] each (``ks[i]`` is
+    layer i's, as in ``KVCache``)."""
+
+    ks: torch.Tensor
+    vs: torch.Tensor
+
+
+OPTS: dict = {}
+
+
+class CompiledStep:
+    """``euler_step`` through ``torch.compile`` for the shapes of its first call, with the eager step as reference
+    and fallback (``ActionExpert.compile_denoise``)."""
+
+    TOLERANCE = 1e-4  # max |compiled - eager| of the first step, normalized action units (float32 rounding: ~1e-7)
+
+    def __init__(self) -> None:
+        self.fn: Callable | None = None
+        self.shapes: tuple | None = None  # (x, ctok, cache) shapes and dtype it was compiled for
+        self.status = "not compiled yet (the first call compiles)"
+        self.compile_s = 0.0
+
+    @staticmethod
+    def key(x: torch.Tensor, dt: float) -> tuple:
+        """What the compiled code is specialized on besides the weights (dynamo's guards): the chunk's shape
+        and dtype, and the step size. The prefix length is a dynamic dimension (it follows the instruction)."""
+        return tuple(x.shape), x.dtype, x.device, dt
+
+    def step_for(self, key: tuple) -> Callable:
+        if self.fn is not None:
+            return self.fn if key == self.shapes else euler_step  # another shape: eager, never a recompile
+        return euler_step if self.status.startswith("eager") else self._first
+
+    def _first(self, *args) -> torch.Tensor:
+        """Compile, run and compare with the eager step on the same inputs (the cache's suffix is rewritten by
+        either: each writes the same positions before reading them)."""
+        t0 = time.perf_counter()
+        _, x, _, _, bias, cache, _, _, dt = args
+        try:
+            for t, dim in ((bias, -1), (cache.ks, -2), (cache.vs, -2)):  # P + S: any prefix length, one compile
+                torch._dynamo.mark_dynamic(t, t.dim() + dim)
+            fn = torch.compile(euler_step, fullgraph=True, options=OPTS)
+            got = fn(*args)
+        except Exception as e:  # noqa: BLE001 - no compiler, an unsupported platform: the eager step still works
+            self.status = f"eager: torch.compile failed ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
+            return euler_step(*args)
+        self.compile_s = time.perf_counter() - t0
+        ref = euler_step(*args)
+        err = float((got.float() - ref.float()).abs().max())
+        if not err <= self.TOLERANCE:
+            self.status = f"eager: the compiled step differs from the eager one by {err:.2e} (> {self.TOLERANCE})"
+            return ref
+        self.fn, self.shapes = fn, self.key(x, dt)
+        self.status = f"compiled for x {tuple(x.shape)} in {self.compile_s:.1f} s (max diff {err:.1e})"
+        return ref
 
 
 OPENPI_NAMES = {"action_in_proj": "action_in", "action_out_proj": "action_out", "time_mlp_in": "time_in",
