@@ -9,10 +9,10 @@ plan's first segment. `*_cpu_time` is the process's CPU time per segment (with -
 time would be on an otherwise idle core; wall times on a shared machine include waiting for the CPU; the load
 average is printed). Beside the latencies their floors (``bench/_floor.py``: the segment's matrix products alone, run
 in the same rounds): ``*_floor`` and ``*_over_floor`` (median / median; wall and CPU time). Then the ngm expert with
-its Euler steps compiled (``Executor.compile``: torch.compile, the executor node's ``expert_compile`` default),
+its Euler steps compiled (``Executor.compile``: torch.compile, the executor node's ``expert_compile:=true``),
 alternated call by call with the eager one: ``ngm_compiled_*`` and the eager/compiled ratio of those pairs
-(``--no-compile`` skips them). Prints `name: value unit` lines, the headline (small, ngm, compiled, wall-clock
-median; eager with --no-compile) last.
+(``--no-compile`` skips them). Prints `name: value unit` lines, the headline (small, ngm, eager as the nodes run it
+by default, wall-clock median) last.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--no-compile", dest="compile", action="store_false",
-                    help="skip the compiled denoising rows (torch.compile; the executor node's default)")
+                    help="skip the compiled denoising rows (torch.compile: the executor node's expert_compile)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     dev = torch.device(a.device)
@@ -125,7 +125,7 @@ def main() -> None:
     print(f"load average: {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} CPUs")
     print(f"config: {a.config} ({a.profile}), expert {n_params / 1e6:.2f}M params, {a.steps} Euler steps, "
           f"{a.threads} thread(s), device {dev}, {a.repeats} repeats")
-    head = "ngm_compiled_total" if a.compile else "ngm_total"
+    head = "ngm_total"
     order = [k for k in results if k != head] + [head]
     for k in order:
         if k == head and a.compile:

@@ -226,3 +226,23 @@ def test_executor_node_keeps_ticking_and_holds_while_its_worker_is_stopped(tmp_p
             assert "stalled" in executor.output()
         finally:
             stop_all(procs)
+
+
+def test_a_worker_asked_to_compile_compiles_its_expert_before_it_is_ready():
+    """WorkerSpec.compile (the node's expert_compile): the warm-up call compiles the model's Euler step, the ready
+    info says so, and its answer is the eager worker's (same weights, same seed, same noise)."""
+    answers, statuses = [], []
+    for compile_ in (True, False):
+        w = ExpertWorker(WorkerSpec("random:tiny:ngm", compile=compile_), start_timeout_s=170.0, log=lambda _: None)
+        try:
+            info = w.start()
+            statuses.append(info["compiled"])
+            job = WorkerJob({c: np.full((32, 32, 3), 90, np.uint8) for c in info["cameras"]}, "go", HOME,
+                            Waypoint(HOME[:14] + 0.1, np.array([True, False]), 6))
+            answers.append(w.submit(job).result(60).actions)
+        finally:
+            w.close()
+    assert statuses[0].startswith("compiled for x (1, 32, 16)"), statuses[0]
+    assert statuses[1] == "eager (not asked to compile)"
+    assert answers[0].shape == (32, 16)
+    np.testing.assert_allclose(answers[0], answers[1], atol=1e-5, rtol=0)

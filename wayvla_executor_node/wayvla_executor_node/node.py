@@ -90,9 +90,10 @@ PARAMS = policy_params("expert") + [
           "holds this loop's GIL); false = a thread of this process"),
     Param("expert_timeout_s", 2.0, "an expert answer later than this is a stalled worker process: hold, kill and "
           "restart it", min=0.05, max=600.0),
-    Param("expert_compile", True, "run the expert's Euler steps through torch.compile (fused C++ loops: "
-          "1.2 x less time a segment here; compiled once at start, seconds, cached on disk); falls back to eager, "
-          "with the reason in the log, where it cannot"),
+    Param("expert_compile", False, "run the expert's Euler steps through torch.compile (fused C++ loops: 1.1 x "
+          "less time a segment here), compiled in the worker's warm-up (~5 s with inductor's disk cache, ~20 s "
+          "without on an idle machine, minutes on a loaded one); falls back to eager, with the reason in the log, "
+          "where it cannot"),
     Param("expert_nice", 0, "niceness of the expert worker process (0: a user's own jobs; the control loop is raised "
           "above it where the OS allows: control_nice / control_rt_priority)", min=0, max=19),
     Param("control_nice", -5, "niceness of the control loop where the OS allows it (< 0 needs CAP_SYS_NICE); "
