@@ -312,18 +312,16 @@ class StackedCache(NamedTuple):
     vs: torch.Tensor
 
 
-OPTS: dict = {}
-
-
 class CompiledStep:
     """``euler_step`` through ``torch.compile`` for the shapes of its first call, with the eager step as reference
     and fallback (``ActionExpert.compile_denoise``)."""
 
-    TOLERANCE = 1e-4  # max |compiled - eager| of the first step, normalized action units (float32 rounding: ~1e-7)
+    TOLERANCE = 1e-4  # max |compiled - eager| of the first step, normalized action units (float32 rounding: ~1e-7);
+    # a bf16 / fp16 expert: 4 units in the last place of the step's largest value (fusion rounds once, eager per op)
 
     def __init__(self) -> None:
         self.fn: Callable | None = None
-        self.shapes: tuple | None = None  # (x, ctok, cache) shapes and dtype it was compiled for
+        self.shapes: tuple | None = None  # the key (x shape, dtype, device, step size) it was compiled for
         self.status = "not compiled yet (the first call compiles)"
         self.compile_s = 0.0
 
@@ -346,7 +344,7 @@ class CompiledStep:
         try:
             for t, dim in ((bias, -1), (cache.ks, -2), (cache.vs, -2)):  # P + S: any prefix length, one compile
                 torch._dynamo.mark_dynamic(t, t.dim() + dim)
-            fn = torch.compile(euler_step, fullgraph=True, options=OPTS)
+            fn = torch.compile(euler_step, fullgraph=True)
             got = fn(*args)
         except Exception as e:  # noqa: BLE001 - no compiler, an unsupported platform: the eager step still works
             self.status = f"eager: torch.compile failed ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
@@ -354,8 +352,9 @@ class CompiledStep:
         self.compile_s = time.perf_counter() - t0
         ref = euler_step(*args)
         err = float((got.float() - ref.float()).abs().max())
-        if not err <= self.TOLERANCE:
-            self.status = f"eager: the compiled step differs from the eager one by {err:.2e} (> {self.TOLERANCE})"
+        tol = max(self.TOLERANCE, 4 * torch.finfo(ref.dtype).eps * float(ref.float().abs().max()))
+        if not err <= tol:
+            self.status = f"eager: the compiled step differs from the eager one by {err:.2e} (> {tol:.1e})"
             return ref
         self.fn, self.shapes = fn, self.key(x, dt)
         self.status = f"compiled for x {tuple(x.shape)} in {self.compile_s:.1f} s (max diff {err:.1e})"
