@@ -139,9 +139,9 @@ class ExecutorNode(Node):
                 else:
                     self.get_logger().warning(f"denoise_steps {p['denoise_steps']} ignored: the policy "
                                               f"{type(self.expert).__name__} has no Euler steps to set")
-            if p["expert_compile"] and policy is None and hasattr(self.expert, "compile"):
-                self.expert.compile()  # compiled by a warm-up call here, not on the first segment (a shared
-                warm_up(self.expert, self.profile)  # policy is left as its owner set it up)
+            if p["expert_compile"] and hasattr(self.expert, "compile"):
+                self.expert.compile()  # the expert's steps only (a shared model's planner is untouched), compiled
+                warm_up(self.expert, self.profile)  # by a warm-up call here, not on the first segment
                 self.get_logger().info(f"expert denoising: {self.expert.compile_status}")
         p["cameras"] = resolve_cameras(self.expert, p["cameras"])
         self.dt = 1.0 / p["control_rate_hz"]
