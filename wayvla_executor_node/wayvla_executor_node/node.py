@@ -91,8 +91,8 @@ PARAMS = policy_params("expert") + [
     Param("expert_timeout_s", 2.0, "an expert answer later than this is a stalled worker process: hold, kill and "
           "restart it", min=0.05, max=600.0),
     Param("expert_compile", False, "run the expert's Euler steps through torch.compile (fused C++ loops: 1.1 x "
-          "less time a segment here), compiled in the worker's warm-up (~5 s with inductor's disk cache, ~20 s "
-          "without on an idle machine, minutes on a loaded one); falls back to eager, with the reason in the log, "
+          "less time a segment here), compiled in the worker's warm-up (~5 s with inductor's disk cache; without it "
+          "21 s idle, 39 s beside two busy loops); falls back to eager, with the reason in the log, "
           "where it cannot"),
     Param("expert_nice", 0, "niceness of the expert worker process (0: a user's own jobs; the control loop is raised "
           "above it where the OS allows: control_nice / control_rt_priority)", min=0, max=19),
