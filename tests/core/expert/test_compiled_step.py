@@ -113,6 +113,7 @@ def test_a_compiled_step_that_disagrees_is_not_used(monkeypatch):
     monkeypatch.setattr(expert_module.torch, "compile", lambda fn, **_kw: lambda *a: fn(*a) + 1e-2)
     ex.compile()
     got = ex.actions(o, None, o.state, w, noise=n)
-    assert ex.compile_status.startswith("eager: the compiled step differs from the eager one by 1.00e-02 (> 1.0e-04)")
+    assert ex.compile_status.startswith("eager: the compiled function differs from the eager one by 1.00e-02 "
+                                        "(> 1.0e-04)")
     assert ex.model.expert.compiled.fn is None
     np.testing.assert_allclose(got, expected, atol=1e-6, rtol=0)

@@ -13,9 +13,7 @@ All actions, states and goals here are in the normalized domain ([-1, 1] per dim
 from __future__ import annotations
 
 import math
-import time
-from collections.abc import Callable, Sequence
-from typing import NamedTuple
+from collections.abc import Sequence
 
 import torch
 import torch.nn as nn
@@ -23,6 +21,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from wayvla_core.models import masks
+from wayvla_core.models.compiled import Compiled, StackedCache
 from wayvla_core.models.gemma import (
     AdaRMSNorm,
     Block,
@@ -270,7 +269,7 @@ class ActionExpert(nn.Module):
         act_bias = self.action_in.bias + self.type_embed[N_COND_TOKENS]  # the action tokens' input bias, once
         out = (self.action_in.weight, act_bias, self.action_out, self.final_norm.eps)
         for k in range(steps):
-            step = euler_step if self.compiled is None else self.compiled.step_for(CompiledStep.key(x, dt))
+            step = euler_step if self.compiled is None else self.compiled.pick((tuple(x.shape), x.dtype, x.device, dt))
             if step is euler_step:
                 x = euler_step(stack, x, ctok, cs, bias, cache, per_step[k], out, dt)
             else:  # the cache as its two stacked tensors: in-place writes to one input each, not to 2 x depth views
@@ -283,10 +282,14 @@ class ActionExpert(nn.Module):
         ops fused into C++ loops around the same matrix products). The first call compiles for its shapes (seconds;
         the compiled code is cached on disk for later processes) and is checked against the eager step; a failure
         to compile or a mismatch leaves the eager step in use (``compiled.status`` says why). Later calls never
-        recompile: other shapes run the eager step."""
-        self.__dict__["compiled"] = CompiledStep() if enable else None
+        recompile: other shapes or step sizes run the eager step. The prefix length is a dynamic dimension (it
+        follows the instruction), so one compilation serves every instruction."""
+        self.__dict__["compiled"] = Compiled(
+            euler_step, describe=lambda key: f"x {key[0]}",
+            dynamic=lambda a: [(a[4], -1), (a[5].ks, -2), (a[5].vs, -2)],  # bias and cache: P + S keys
+        ) if enable else None
 
-    compiled: CompiledStep | None = None  # a plain attribute: never in the state dict
+    compiled: Compiled | None = None  # a plain attribute: never in the state dict
 
 
 def euler_step(stack: FastStack, x: torch.Tensor, ctok: torch.Tensor, cs: tuple[torch.Tensor, torch.Tensor],
@@ -302,63 +305,6 @@ def euler_step(stack: FastStack, x: torch.Tensor, ctok: torch.Tensor, cs: tuple[
     s1, t1, _ = mods[-1]
     y = torch.addcmul(t1, rms(h[:, N_COND_TOKENS:], None, eps), s1)
     return x - dt * action_out(y)
-
-
-class StackedCache(NamedTuple):
-    """A ``KVCache``'s K and V as the compiled step takes them: [depth, B, KVH, capacity, hd] each (``ks[i]`` is
-    layer i's, as in ``KVCache``)."""
-
-    ks: torch.Tensor
-    vs: torch.Tensor
-
-
-class CompiledStep:
-    """``euler_step`` through ``torch.compile`` for the shapes of its first call, with the eager step as reference
-    and fallback (``ActionExpert.compile_denoise``)."""
-
-    TOLERANCE = 1e-4  # max |compiled - eager| of the first step, normalized action units (float32 rounding: ~1e-7);
-    # a bf16 / fp16 expert: 4 units in the last place of the step's largest value (fusion rounds once, eager per op)
-
-    def __init__(self) -> None:
-        self.fn: Callable | None = None
-        self.shapes: tuple | None = None  # the key (x shape, dtype, device, step size) it was compiled for
-        self.status = "not compiled yet (the first call compiles)"
-        self.compile_s = 0.0
-
-    @staticmethod
-    def key(x: torch.Tensor, dt: float) -> tuple:
-        """What the compiled code is specialized on besides the weights (dynamo's guards): the chunk's shape
-        and dtype, and the step size. The prefix length is a dynamic dimension (it follows the instruction)."""
-        return tuple(x.shape), x.dtype, x.device, dt
-
-    def step_for(self, key: tuple) -> Callable:
-        if self.fn is not None:
-            return self.fn if key == self.shapes else euler_step  # another shape: eager, never a recompile
-        return euler_step if self.status.startswith("eager") else self._first
-
-    def _first(self, *args) -> torch.Tensor:
-        """Compile, run and compare with the eager step on the same inputs (the cache's suffix is rewritten by
-        either: each writes the same positions before reading them)."""
-        t0 = time.perf_counter()
-        _, x, _, _, bias, cache, _, _, dt = args
-        try:
-            for t, dim in ((bias, -1), (cache.ks, -2), (cache.vs, -2)):  # P + S: any prefix length, one compile
-                torch._dynamo.mark_dynamic(t, t.dim() + dim)
-            fn = torch.compile(euler_step, fullgraph=True)
-            got = fn(*args)
-        except Exception as e:  # noqa: BLE001 - no compiler, an unsupported platform: the eager step still works
-            self.status = f"eager: torch.compile failed ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
-            return euler_step(*args)
-        self.compile_s = time.perf_counter() - t0
-        ref = euler_step(*args)
-        err = float((got.float() - ref.float()).abs().max())
-        tol = max(self.TOLERANCE, 4 * torch.finfo(ref.dtype).eps * float(ref.float().abs().max()))
-        if not err <= tol:
-            self.status = f"eager: the compiled step differs from the eager one by {err:.2e} (> {tol:.1e})"
-            return ref
-        self.fn, self.shapes = fn, self.key(x, dt)
-        self.status = f"compiled for x {tuple(x.shape)} in {self.compile_s:.1f} s (max diff {err:.1e})"
-        return ref
 
 
 OPENPI_NAMES = {"action_in_proj": "action_in", "action_out_proj": "action_out", "time_mlp_in": "time_in",
