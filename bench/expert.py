@@ -9,10 +9,10 @@ plan's first segment. `*_cpu_time` is the process's CPU time per segment (with -
 time would be on an otherwise idle core; wall times on a shared machine include waiting for the CPU; the load
 average is printed). Beside the latencies their floors (``bench/_floor.py``: the segment's matrix products alone, run
 in the same rounds): ``*_floor`` and ``*_over_floor`` (median / median; wall and CPU time). Then the ngm expert with
-its Euler steps compiled (``Executor.compile``: torch.compile, the executor node's ``expert_compile:=true``),
-alternated call by call with the eager one: ``ngm_compiled_*`` and the eager/compiled ratio of those pairs
-(``--no-compile`` skips them). Prints `name: value unit` lines, the headline (small, ngm, eager as the nodes run it
-by default, wall-clock median) last.
+its Euler steps compiled (``Executor.compile``: torch.compile, the executor node's ``expert_compile``), one step
+(``step``) and all steps as one graph (``loop``), each alternated call by call with the eager one:
+``ngm_compiled_<mode>_*`` and the eager/compiled ratio of those pairs (``--no-compile`` skips them). Prints `name:
+value unit` lines, the headline (small, ngm, eager as the nodes run it by default, wall-clock median) last.
 """
 
 from __future__ import annotations
@@ -40,7 +40,8 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--no-compile", dest="compile", action="store_false",
-                    help="skip the compiled denoising rows (torch.compile: the executor node's expert_compile)")
+                    help="skip the compiled denoising rows (torch.compile: the executor node's expert_compile step / "
+                         "loop)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     dev = torch.device(a.device)
@@ -48,6 +49,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     results: dict[str, list[float]] = {}
     floors: dict[str, tuple] = {}
+    compiled: dict[str, tuple[float, str]] = {}  # mode -> (compile s, status)
     for mode in ("suffix", "naive", "ngm"):
         model = random_init(a.config, a.profile, conditioning=mode)
         planner = Planner(model, device=dev)
@@ -94,33 +96,9 @@ def main() -> None:
                 sync()
                 reuse.append(time.perf_counter() - t0)
             results["ngm_first_segment_reused_prefix"] = reuse
-            if a.compile:  # the executor node's default (expert_compile): eager and compiled calls alternated
-                ex.compile()
-                t0 = time.perf_counter()
-                ex.actions(obs, None, state, wp)  # compiles (cached on disk after the first run on a machine)
-                compile_s = time.perf_counter() - t0
-                print(f"compiled denoising: {ex.compile_status}")
-                step = model.expert.compiled
-                tot_e, tot_c, den_c, cpu_c = [], [], [], []
-                for i in range(a.warmup + a.repeats):
-                    for arm, out in ((None, tot_e), (step, tot_c)):
-                        model.expert.__dict__["compiled"] = arm
-                        t0, c0 = time.perf_counter(), time.process_time()
-                        ex.actions(obs, None, state, wp)
-                        if i >= a.warmup:
-                            out.append(time.perf_counter() - t0)
-                            if arm is not None:
-                                cpu_c.append(time.process_time() - c0)
-                                den_c.append(ex.last_timing["denoise_s"])
-                    for k, f in fl.items():  # the floors of these rounds
-                        t0 = time.perf_counter()
-                        f.run()
-                        if i >= a.warmup:
-                            fl_t[f"compiled_{k}"] = [*fl_t.get(f"compiled_{k}", []), time.perf_counter() - t0]
-                results["ngm_compiled_denoise"], results["ngm_compiled_total_cpu_time"] = den_c, cpu_c
-                results["ngm_eager_total_alternated"], results["ngm_compiled_total"] = tot_e, tot_c
-                for k in ("total", "denoise"):
-                    fl[f"compiled_{k}"] = fl[k]
+            if a.compile:  # the executor node's expert_compile: each mode's calls alternated with eager ones
+                for cmode in ("step", "loop"):
+                    compiled[cmode] = compiled_rows(ex, obs, state, wp, cmode, fl, fl_t, results, a)
     n_params = sum(p.numel() for p in model.expert.parameters())
     print(f"load average: {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} CPUs")
     print(f"config: {a.config} ({a.profile}), expert {n_params / 1e6:.2f}M params, {a.steps} Euler steps, "
@@ -128,12 +106,14 @@ def main() -> None:
     head = "ngm_total"
     order = [k for k in results if k != head] + [head]
     for k in order:
-        if k == head and a.compile:
-            e, c = np.asarray(results["ngm_eager_total_alternated"]), np.asarray(results["ngm_compiled_total"])
-            r = e / c  # pairs measured back to back
-            print(f"expert_{a.config}_ngm eager/compiled ratio: {np.median(r):.2f} x "
-                  f"(p10..p90 {np.percentile(r, 10):.2f}..{np.percentile(r, 90):.2f})")
-            print(f"expert_{a.config}_ngm compile time: {compile_s:.1f} s (first call of this process)")
+        if k == head:
+            for cmode, (compile_s, status) in compiled.items():
+                r = np.asarray(results[f"ngm_eager_vs_{cmode}_total"]) / np.asarray(
+                    results[f"ngm_compiled_{cmode}_total"])  # pairs measured back to back
+                print(f"expert_{a.config}_ngm eager/compiled_{cmode} ratio: {np.median(r):.2f} x "
+                      f"(p10..p90 {np.percentile(r, 10):.2f}..{np.percentile(r, 90):.2f})")
+                print(f"expert_{a.config}_ngm compiled_{cmode} compile time: {compile_s:.1f} s (first call of this "
+                      f"process; {status})")
         v = np.asarray(results[k]) * 1e3
         med = statistics.median(v)
         print(f"expert_{a.config}_{k}_p10_p90: {np.percentile(v, 10):.2f}..{np.percentile(v, 90):.2f} ms")
@@ -144,6 +124,40 @@ def main() -> None:
             _floor.report(f"expert_{a.config}_{k}", results[k], fl_t[part], fl[part].flops)
         if fl is not None and part.endswith("total_cpu_time") and a.threads == 1:
             _floor.report(f"expert_{a.config}_{k}", results[k], fl_c["total"], fl["total"].flops)
+
+
+def compiled_rows(ex: Executor, obs: Observation, state: np.ndarray, wp: Waypoint, cmode: str, fl: dict,
+                  fl_t: dict, results: dict, a: argparse.Namespace) -> tuple[float, str]:
+    """The ngm expert with its Euler steps compiled (``cmode``), each call beside an eager one and the floors:
+    ``ngm_compiled_<cmode>_*`` rows (total, denoise, CPU time) and the eager totals of the same pairs."""
+    model = ex.model
+    ex.compile(cmode)
+    t0 = time.perf_counter()
+    ex.actions(obs, None, state, wp)  # compiles (cached on disk after the first run on a machine)
+    compile_s = time.perf_counter() - t0
+    compiled = model.expert.compiled
+    tot_e, tot_c, den_c, cpu_c = [], [], [], []
+    for i in range(a.warmup + a.repeats):
+        for arm, out in ((None, tot_e), (compiled, tot_c)) if i % 2 else ((compiled, tot_c), (None, tot_e)):
+            model.expert.__dict__["compiled"] = arm
+            t0, c0 = time.perf_counter(), time.process_time()
+            ex.actions(obs, None, state, wp)
+            if i >= a.warmup:
+                out.append(time.perf_counter() - t0)
+                if arm is not None:
+                    cpu_c.append(time.process_time() - c0)
+                    den_c.append(ex.last_timing["denoise_s"])
+        for k in ("total", "denoise"):  # the floors of these rounds
+            t0 = time.perf_counter()
+            fl[k].run()
+            if i >= a.warmup:
+                fl_t.setdefault(f"compiled_{cmode}_{k}", []).append(time.perf_counter() - t0)
+    model.expert.__dict__["compiled"] = None
+    for k in ("total", "denoise"):
+        fl[f"compiled_{cmode}_{k}"] = fl[k]
+    results[f"ngm_compiled_{cmode}_denoise"], results[f"ngm_compiled_{cmode}_total_cpu_time"] = den_c, cpu_c
+    results[f"ngm_eager_vs_{cmode}_total"], results[f"ngm_compiled_{cmode}_total"] = tot_e, tot_c
+    return compile_s, compiled.status
 
 
 if __name__ == "__main__":

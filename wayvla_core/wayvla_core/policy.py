@@ -201,11 +201,11 @@ class Executor(_PolicyBase):
     def horizon(self) -> int:
         return self.model.cfg.action_horizon
 
-    def compile(self, enable: bool = True) -> None:
-        """The expert's Euler steps through ``torch.compile`` (``ActionExpert.compile_denoise``): the next call
-        compiles (seconds, once per process; cached on disk) and checks it against the eager step, falling back to
-        eager where it cannot. ``compile_status`` says which runs."""
-        self.model.expert.compile_denoise(enable)
+    def compile(self, mode: str = "step") -> None:
+        """The expert's Euler steps through ``torch.compile`` (``ActionExpert.compile_denoise``: ``"step"``,
+        ``"loop"`` or ``"off"``): the next call compiles (seconds, once per process; cached on disk) and checks it
+        against the eager steps, falling back to eager where it cannot. ``compile_status`` says which runs."""
+        self.model.expert.compile_denoise(mode)
 
     @property
     def compile_status(self) -> str:

@@ -46,7 +46,7 @@ from wayvla_core.control.expert_worker import (
 )
 from wayvla_core.control.validation import PlanLimits
 from wayvla_core.profiles import get_profile
-from wayvla_core.types import Observation
+from wayvla_core.types import COMPILE_MODES, Observation
 from wayvla_msgs.msg import ExecutorState, PlanRejection, PlanRequest, WaypointPlan
 from wayvla_ros.convert import ConversionError, image_to_rgb, joint_positions, seconds_from_stamp
 from wayvla_ros.fast_exit import load_interruptibly, main_fast
@@ -90,10 +90,11 @@ PARAMS = policy_params("expert") + [
           "holds this loop's GIL); false = a thread of this process"),
     Param("expert_timeout_s", 2.0, "an expert answer later than this is a stalled worker process: hold, kill and "
           "restart it", min=0.05, max=600.0),
-    Param("expert_compile", False, "run the expert's Euler steps through torch.compile (fused C++ loops: 1.1 x "
-          "less time a segment here), compiled in the worker's warm-up (~5 s with inductor's disk cache; without it "
-          "21 s idle, 39 s beside two busy loops); falls back to eager, with the reason in the log, "
-          "where it cannot"),
+    Param("expert_compile", "off", "the expert's Euler steps through torch.compile (fused C++ loops), compiled "
+          "before the expert is ready and checked against eager (falls back to it, with the reason in the log, where "
+          "it cannot): step = one step compiled (1.1 x less time a segment here; ~5 s a start with inductor's disk "
+          "cache, 21 s the first time), loop = all steps as one graph (1.2 x; ~11 s, 66 s the first time); off",
+          choices=COMPILE_MODES),
     Param("expert_nice", 0, "niceness of the expert worker process (0: a user's own jobs; the control loop is raised "
           "above it where the OS allows: control_nice / control_rt_priority)", min=0, max=19),
     Param("control_nice", -5, "niceness of the control loop where the OS allows it (< 0 needs CAP_SYS_NICE); "
@@ -122,7 +123,9 @@ class ExecutorNode(Node):
             self.worker = ExpertWorker(
                 WorkerSpec(p["checkpoint"], p["profile"], p["seed"], p["torch_threads"], p["denoise_steps"],
                            nice, self.delay if self.delay.active else None, compile=p["expert_compile"]),
-                timeout_s=p["expert_timeout_s"], log=lambda line: self.get_logger().info(line))
+                timeout_s=p["expert_timeout_s"], log=lambda line: self.get_logger().info(line),
+                # a first compile on a loaded machine is minutes of progress, not a hung start
+                start_timeout_s=180.0 if p["expert_compile"] == "off" else 900.0)
             try:
                 info = load_interruptibly(lambda: self.worker.start(should_stop=lambda: not self.context.ok()),
                                           self.context)
@@ -139,9 +142,11 @@ class ExecutorNode(Node):
                 else:
                     self.get_logger().warning(f"denoise_steps {p['denoise_steps']} ignored: the policy "
                                               f"{type(self.expert).__name__} has no Euler steps to set")
-            if p["expert_compile"] and hasattr(self.expert, "compile"):
-                self.expert.compile()  # the expert's steps only (a shared model's planner is untouched), compiled
-                warm_up(self.expert, self.profile)  # by a warm-up call here, not on the first segment
+            if p["expert_compile"] != "off" and hasattr(self.expert, "compile"):
+                # the expert's steps only (a shared model's planner is untouched), compiled by a warm-up call here,
+                # not on the first segment
+                self.expert.compile(p["expert_compile"])
+                warm_up(self.expert, self.profile)
                 self.get_logger().info(f"expert denoising: {self.expert.compile_status}")
         p["cameras"] = resolve_cameras(self.expert, p["cameras"])
         self.dt = 1.0 / p["control_rate_hz"]

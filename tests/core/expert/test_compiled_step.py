@@ -1,7 +1,7 @@
-"""The expert's compiled Euler step (``ActionExpert.compile_denoise``, the executor node's ``expert_compile``) against
-the eager step it compiles: the same actions within float32 rounding, for the instruction it was compiled with and
-for another (another prefix length: one compilation serves both), eager for shapes it was not compiled for (never a
-recompile on a live segment), and eager with the reason where torch.compile cannot run."""
+"""The expert's compiled Euler steps (``ActionExpert.compile_denoise``, the executor node's ``expert_compile``: one
+step, or the whole loop) against the eager steps: the same actions within float32 rounding, for the instruction it
+was compiled with and for another (another prefix length: one compilation serves both), eager for shapes it was not
+compiled for (never a recompile on a live segment), and eager with the reason where torch.compile cannot run."""
 
 from __future__ import annotations
 
@@ -44,12 +44,13 @@ class CountingStep:
         return self.fn(*args)
 
 
-def test_compiled_denoising_gives_the_eager_actions_for_any_instruction():
+@pytest.mark.parametrize("mode,steps", [("step", 10), ("loop", 3)])  # the loop compiles its steps unrolled
+def test_compiled_denoising_gives_the_eager_actions_for_any_instruction(mode: str, steps: int):
     torch.manual_seed(0)
-    ex = Executor(random_init("tiny", "dual_arm", conditioning="ngm"), steps=10, seed=0)
+    ex = Executor(random_init("tiny", "dual_arm", conditioning="ngm"), steps=steps, seed=0)
     short, long_ = scene(ex, "warm up"), scene(ex, "put the pepper on the shelf, then the banana in the bowl", 1)
     eager = [ex.actions(o, None, o.state, w, noise=n) for o, w, n in (short, long_)]
-    ex.compile()
+    ex.compile(mode)
     assert ex.compile_status.startswith("not compiled yet")
     o, w, n = short
     first = ex.actions(o, None, o.state, w, noise=n)  # compiles, checks against eager, answers eager's result
@@ -57,7 +58,8 @@ def test_compiled_denoising_gives_the_eager_actions_for_any_instruction():
     counted = CountingStep(ex.model.expert.compiled.fn)
     ex.model.expert.compiled.fn = counted
     got = [ex.actions(o, None, o.state, w, noise=n) for o, w, n in (short, long_)]
-    assert counted.calls == 2 * 10  # every Euler step of both calls ran compiled (another prefix length too)
+    # every Euler step of both calls ran compiled (another prefix length too): one call a step, or one a loop
+    assert counted.calls == 2 * (steps if mode == "step" else 1)
     np.testing.assert_allclose(first, eager[0], atol=ACTION_ATOL, rtol=0)
     for g, e in zip(got, eager, strict=True):
         np.testing.assert_allclose(g, e, atol=ACTION_ATOL, rtol=0)
@@ -76,7 +78,7 @@ def test_shapes_it_was_not_compiled_for_run_the_eager_step():
     ex.generator.manual_seed(5)
     got = ex.actions(o, None, o.state, w)
     assert counted.calls == 0
-    ex.model.expert.compile_denoise(False)
+    ex.model.expert.compile_denoise("off")
     ex.generator.manual_seed(5)
     np.testing.assert_allclose(got, ex.actions(o, None, o.state, w), atol=1e-6, rtol=0)
     ex.model.expert.__dict__["compiled"] = compiled
@@ -117,3 +119,10 @@ def test_a_compiled_step_that_disagrees_is_not_used(monkeypatch):
                                         "(> 1.0e-04)")
     assert ex.model.expert.compiled.fn is None
     np.testing.assert_allclose(got, expected, atol=1e-6, rtol=0)
+
+
+def test_an_unknown_compile_mode_is_refused():
+    ex = Executor(random_init("tiny", "dual_arm"), steps=2, seed=0)
+    with pytest.raises(ValueError, match=r"compile mode must be one of \('off', 'step', 'loop'\), got 'fast'"):
+        ex.compile("fast")
+    assert ex.compile_status == "eager (not asked to compile)"

@@ -62,7 +62,7 @@ class WorkerSpec:
     nice: int = 10  # the worker's niceness (absolute; never above the priority it inherits): below the control loop
     delay: Any = None  # an object with sleep_after(work_s) -> ms (wayvla_ros.latency.LatencyInjection), or None
     warmup: bool = True  # one expert call on a blank observation before saying ready
-    compile: bool = False  # the expert's Euler steps through torch.compile (compiled by the warm-up call)
+    compile: str = "off"  # the expert's Euler steps through torch.compile: off / step / loop (compiled by the warm-up)
 
 
 @dataclass
@@ -144,8 +144,8 @@ def _worker_main(conn: Any, spec: WorkerSpec) -> None:
             policy.steps = spec.steps
         profile = get_profile(spec.profile)
         cameras = getattr(policy, "cameras", None) or getattr(getattr(policy, "model", None), "cfg", None).cameras
-        if spec.compile and hasattr(policy, "compile"):
-            policy.compile()
+        if spec.compile != "off" and hasattr(policy, "compile"):
+            policy.compile(spec.compile)
         if spec.warmup:
             warm_up(policy, profile)
         conn.send(("ready", {"pid": os.getpid(), "cameras": list(cameras), "steps": getattr(policy, "steps", None),

@@ -34,6 +34,7 @@ from wayvla_core.models.gemma import (
     rope_tables_full,
 )
 from wayvla_core.models.ngm import Goal, GoalModulation, check_mode, modulated_condition, perturb_goal
+from wayvla_core.types import COMPILE_MODES
 
 KV = list[tuple[torch.Tensor, torch.Tensor]]  # per layer (k, v): [B, num_kv_heads, T_prefix, head_dim]
 N_COND_TOKENS = 4  # s_i, q_i, g_i, d_i
@@ -268,8 +269,14 @@ class ActionExpert(nn.Module):
         bias = attention_bias(mask, x.dtype)
         act_bias = self.action_in.bias + self.type_embed[N_COND_TOKENS]  # the action tokens' input bias, once
         out = (self.action_in.weight, act_bias, self.action_out, self.final_norm.eps)
+        compiled, key = self.compiled, (tuple(x.shape), x.dtype, x.device, dt)
+        if compiled is not None and compiled.eager is euler_loop:  # every step in one compiled call
+            loop = compiled.pick(key)
+            if loop is not euler_loop:
+                return loop(stack, x, ctok, cs, bias, StackedCache(cache.k, cache.v), mods, out, dt)
+            compiled = None  # not compiled for this key: the eager steps below
         for k in range(steps):
-            step = euler_step if self.compiled is None else self.compiled.pick((tuple(x.shape), x.dtype, x.device, dt))
+            step = euler_step if compiled is None else compiled.pick(key)
             if step is euler_step:
                 x = euler_step(stack, x, ctok, cs, bias, cache, per_step[k], out, dt)
             else:  # the cache as its two stacked tensors: in-place writes to one input each, not to 2 x depth views
@@ -277,17 +284,21 @@ class ActionExpert(nn.Module):
         return x
 
     # --- compiled inference -----------------------------------------------------------------------------------
-    def compile_denoise(self, enable: bool = True) -> None:
-        """Run every Euler step of ``sample(fast=True)`` through ``torch.compile`` (inductor: the step's elementwise
-        ops fused into C++ loops around the same matrix products). The first call compiles for its shapes (seconds;
-        the compiled code is cached on disk for later processes) and is checked against the eager step; a failure
-        to compile or a mismatch leaves the eager step in use (``compiled.status`` says why). Later calls never
-        recompile: other shapes or step sizes run the eager step. The prefix length is a dynamic dimension (it
-        follows the instruction), so one compilation serves every instruction."""
-        self.__dict__["compiled"] = Compiled(
-            euler_step, describe=lambda key: f"x {key[0]}",
+    def compile_denoise(self, mode: str = "step") -> None:
+        """Run ``sample(fast=True)``'s Euler steps through ``torch.compile`` (inductor: the step's elementwise ops
+        fused into C++ loops around the same matrix products): ``"step"`` compiles one step (called ``steps``
+        times), ``"loop"`` all the steps as one graph (faster, a longer compile), ``"off"`` runs eager. The first
+        call compiles for its shapes (seconds; the compiled code is cached on disk for later processes) and is
+        checked against eager; a failure to compile or a mismatch leaves the eager steps in use (``compiled.status``
+        says why). Later calls never recompile: other shapes or step sizes run the eager steps. The prefix length is
+        a dynamic dimension (it follows the instruction), so one compilation serves every instruction."""
+        if mode not in COMPILE_MODES:
+            raise ValueError(f"compile mode must be one of {COMPILE_MODES}, got {mode!r}")
+        fn = {"step": euler_step, "loop": euler_loop}.get(mode)
+        self.__dict__["compiled"] = None if fn is None else Compiled(
+            fn, describe=lambda key: f"x {key[0]}, {'one step' if fn is euler_step else 'all steps'}",
             dynamic=lambda a: [(a[4], -1), (a[5].ks, -2), (a[5].vs, -2)],  # bias and cache: P + S keys
-        ) if enable else None
+        )
 
     compiled: Compiled | None = None  # a plain attribute: never in the state dict
 
@@ -305,6 +316,16 @@ def euler_step(stack: FastStack, x: torch.Tensor, ctok: torch.Tensor, cs: tuple[
     s1, t1, _ = mods[-1]
     y = torch.addcmul(t1, rms(h[:, N_COND_TOKENS:], None, eps), s1)
     return x - dt * action_out(y)
+
+
+def euler_loop(stack: FastStack, x: torch.Tensor, ctok: torch.Tensor, cs: tuple[torch.Tensor, torch.Tensor],
+               bias: torch.Tensor, cache: KVCache | StackedCache, mods: torch.Tensor, out: tuple,
+               dt: float) -> torch.Tensor:
+    """Every Euler step (``mods`` [steps, n_norms, 3, B, 1, w]): ``euler_step`` ``steps`` times, one function to
+    compile as one graph."""
+    for k in range(mods.shape[0]):
+        x = euler_step(stack, x, ctok, cs, bias, cache, mods[k], out, dt)
+    return x
 
 
 OPENPI_NAMES = {"action_in_proj": "action_in", "action_out_proj": "action_out", "time_mlp_in": "time_in",
