@@ -48,7 +48,10 @@ stop_stack() {
 }
 trap stop_stack EXIT
 trap 'exit 130' INT TERM
-python "$root/bringup_scripts/run_episode.py" --timeout "$timeout" --result "$run_dir/episode.json"
+# the executor may take minutes to be up (a first torch.compile on a loaded machine); a stack that stopped ends the
+# wait at once
+python "$root/bringup_scripts/run_episode.py" --timeout "$timeout" --startup-timeout 900 --stack-pid "$stack" \
+  --result "$run_dir/episode.json"
 trap - EXIT
 stop_stack
 trap - INT TERM

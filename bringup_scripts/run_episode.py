@@ -1,10 +1,13 @@
-"""run_episode.py [--timeout S] [--startup-timeout S] [--result JSON]: follow the running sim task until it succeeds
-or its step budget is spent (polling /sim/task_status), printing progress; writes the outcome as JSON.
+"""run_episode.py [--timeout S] [--startup-timeout S] [--stack-pid PID] [--result JSON]: follow the running sim task
+until it succeeds or its step budget is spent (polling /sim/task_status), printing progress; writes the outcome as
+JSON.
 
 The episode starts when the stack is up: at the executor's first state the task is reset to its own task and seed
 (/sim/reset), so the sim time spent while the models load (long on a loaded machine) costs no step budget, and the
 wall-clock limit starts then; the wait for the executor is bounded by --startup-timeout (--no-reset keeps the sim's
-clock running from its start)."""
+clock running from its start). With --stack-pid (the process that runs the stack, e.g. sim_stack.sh), the wait and the
+episode end as soon as that process is gone: a node that failed to start stops the stack, and nothing waits for it.
+"""
 
 from __future__ import annotations
 
@@ -45,12 +48,23 @@ def restart_task(node) -> bool:
     return True
 
 
+def alive(pid: int | None) -> bool:
+    """Whether process ``pid`` still runs (None: not watched). A zombie (exited, not yet reaped) is gone."""
+    if pid is None:
+        return True
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--timeout", type=float, default=300.0, help="wall-clock limit, s")
     ap.add_argument("--startup-timeout", type=float, default=180.0,
                     help="wall-clock limit for the executor's first state, s")
     ap.add_argument("--no-reset", action="store_true", help="do not reset the task when the executor is up")
+    ap.add_argument("--stack-pid", type=int, help="stop waiting when this process (the stack's) is gone")
     ap.add_argument("--result", type=Path, help="write the outcome here as JSON")
     a = ap.parse_args()
     rclpy.init()
@@ -67,6 +81,10 @@ def main() -> int:
         t_start = time.monotonic()
         while not states and time.monotonic() - t_start < a.startup_timeout:
             rclpy.spin_once(node, timeout_sec=0.1)
+            if not alive(a.stack_pid):
+                print(f"run_episode: the stack (pid {a.stack_pid}) stopped before the executor was up: a node failed "
+                      "to start; see the logs in the run directory", file=sys.stderr)
+                return 1
         if not states:
             print(f"run_episode: no /wayvla/executor_state within {a.startup_timeout:.0f} s (is the executor up? "
                   "see its log)", file=sys.stderr)
@@ -102,6 +120,9 @@ def main() -> int:
                 if time.monotonic() - last_print >= 5.0:
                     last_print = time.monotonic()
                     print(f"episode: {st.task}/{st.seed} step {st.steps}/{st.step_budget}", flush=True)
+            if not alive(a.stack_pid):
+                outcome["reason"] = "the stack stopped during the episode (a process exited: see the run's logs)"
+                break
             time.sleep(0.5)
         else:
             outcome["reason"] = f"wall-clock limit of {a.timeout:.0f} s"

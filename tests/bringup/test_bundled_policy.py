@@ -10,6 +10,7 @@ import json
 import re
 import shlex
 import subprocess
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -241,3 +242,17 @@ def test_demo_refuses_an_unknown_task_before_starting_anything() -> None:
                          text=True, timeout=60, stdin=subprocess.DEVNULL, cwd=ROOT)
     assert out.returncode == 2 and "demo: unknown --task pepper_salad" in out.stderr
     assert "sim_stack" not in out.stdout
+
+
+@pytest.mark.integration
+def test_demo_with_a_node_that_cannot_start_fails_at_once_naming_it() -> None:
+    """A node that exits at start (here a bad executor parameter) stops the stack; the demo says so at once instead
+    of waiting out its startup limit (900 s, for a first compile on a loaded machine)."""
+    t0 = time.monotonic()
+    out = subprocess.run([str(ROOT / "bringup_scripts" / "demo.sh"), "--executor-param", "expert_compile:=fast"],
+                         capture_output=True, text=True, timeout=200, stdin=subprocess.DEVNULL, cwd=ROOT)
+    assert out.returncode == 1, out.stdout[-2000:] + out.stderr[-2000:]
+    assert "stopped before the executor was up: a node failed to start" in out.stderr
+    assert time.monotonic() - t0 < 150
+    run_dir = ROOT / out.stdout.split(" run in ")[1].split()[0]
+    assert "expert_compile" in (run_dir / "executor.log").read_text()

@@ -232,7 +232,7 @@ def test_a_worker_asked_to_compile_compiles_its_expert_before_it_is_ready():
     """WorkerSpec.compile (the node's expert_compile): the warm-up call compiles the model's Euler step, the ready
     info says so, and its answer is the eager worker's (same weights, same seed, same noise)."""
     answers, statuses = [], []
-    for compile_ in ("step", "off"):
+    for compile_ in ("step", "eager"):
         w = ExpertWorker(WorkerSpec("random:tiny:ngm", compile=compile_), start_timeout_s=170.0, log=lambda _: None)
         try:
             info = w.start()

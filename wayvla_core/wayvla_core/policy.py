@@ -203,7 +203,7 @@ class Executor(_PolicyBase):
 
     def compile(self, mode: str = "step") -> None:
         """The expert's Euler steps through ``torch.compile`` (``ActionExpert.compile_denoise``: ``"step"``,
-        ``"loop"`` or ``"off"``): the next call compiles (seconds, once per process; cached on disk) and checks it
+        ``"loop"`` or ``"eager"``): the next call compiles (seconds, once per process; cached on disk) and checks it
         against the eager steps, falling back to eager where it cannot. ``compile_status`` says which runs."""
         self.model.expert.compile_denoise(mode)
 

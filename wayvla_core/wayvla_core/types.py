@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 VALUE_BINS = ("mode", "median")  # how a greedy plan decode picks a value slot's bin: most probable or median
-COMPILE_MODES = ("off", "step", "loop")  # the expert's Euler steps: eager, one compiled step, one compiled loop
+COMPILE_MODES = ("eager", "step", "loop")  # the expert's Euler steps: eager, one step compiled, all steps compiled
 
 
 @dataclass

@@ -90,10 +90,10 @@ PARAMS = policy_params("expert") + [
           "holds this loop's GIL); false = a thread of this process"),
     Param("expert_timeout_s", 2.0, "an expert answer later than this is a stalled worker process: hold, kill and "
           "restart it", min=0.05, max=600.0),
-    Param("expert_compile", "off", "the expert's Euler steps through torch.compile (fused C++ loops), compiled "
-          "before the expert is ready and checked against eager (falls back to it, with the reason in the log, where "
-          "it cannot): step = one step compiled (1.1 x less time a segment here; ~5 s a start with inductor's disk "
-          "cache, 21 s the first time), loop = all steps as one graph (1.2 x; ~11 s, 66 s the first time); off",
+    Param("expert_compile", "eager", "the expert's Euler steps: eager, or through torch.compile (fused C++ loops), "
+          "compiled before the expert is ready and checked against eager (which runs instead, with the reason in the "
+          "log, where it cannot): step = one step compiled (1.1 x less time a segment here; a start ~5 s longer, 21 "
+          "s the first time on a machine), loop = all steps as one graph (1.17 x; 5-19 s, 2-4 min the first time)",
           choices=COMPILE_MODES),
     Param("expert_nice", 0, "niceness of the expert worker process (0: a user's own jobs; the control loop is raised "
           "above it where the OS allows: control_nice / control_rt_priority)", min=0, max=19),
@@ -125,7 +125,7 @@ class ExecutorNode(Node):
                            nice, self.delay if self.delay.active else None, compile=p["expert_compile"]),
                 timeout_s=p["expert_timeout_s"], log=lambda line: self.get_logger().info(line),
                 # a first compile on a loaded machine is minutes of progress, not a hung start
-                start_timeout_s=180.0 if p["expert_compile"] == "off" else 900.0)
+                start_timeout_s=180.0 if p["expert_compile"] == "eager" else 900.0)
             try:
                 info = load_interruptibly(lambda: self.worker.start(should_stop=lambda: not self.context.ok()),
                                           self.context)
@@ -142,7 +142,7 @@ class ExecutorNode(Node):
                 else:
                     self.get_logger().warning(f"denoise_steps {p['denoise_steps']} ignored: the policy "
                                               f"{type(self.expert).__name__} has no Euler steps to set")
-            if p["expert_compile"] != "off" and hasattr(self.expert, "compile"):
+            if p["expert_compile"] != "eager" and hasattr(self.expert, "compile"):
                 # the expert's steps only (a shared model's planner is untouched), compiled by a warm-up call here,
                 # not on the first segment
                 self.expert.compile(p["expert_compile"])

@@ -78,7 +78,7 @@ def test_shapes_it_was_not_compiled_for_run_the_eager_step():
     ex.generator.manual_seed(5)
     got = ex.actions(o, None, o.state, w)
     assert counted.calls == 0
-    ex.model.expert.compile_denoise("off")
+    ex.model.expert.compile_denoise("eager")
     ex.generator.manual_seed(5)
     np.testing.assert_allclose(got, ex.actions(o, None, o.state, w), atol=1e-6, rtol=0)
     ex.model.expert.__dict__["compiled"] = compiled
@@ -123,6 +123,6 @@ def test_a_compiled_step_that_disagrees_is_not_used(monkeypatch):
 
 def test_an_unknown_compile_mode_is_refused():
     ex = Executor(random_init("tiny", "dual_arm"), steps=2, seed=0)
-    with pytest.raises(ValueError, match=r"compile mode must be one of \('off', 'step', 'loop'\), got 'fast'"):
+    with pytest.raises(ValueError, match=r"compile mode must be one of \('eager', 'step', 'loop'\), got 'fast'"):
         ex.compile("fast")
     assert ex.compile_status == "eager (not asked to compile)"

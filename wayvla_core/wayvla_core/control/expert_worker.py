@@ -62,7 +62,7 @@ class WorkerSpec:
     nice: int = 10  # the worker's niceness (absolute; never above the priority it inherits): below the control loop
     delay: Any = None  # an object with sleep_after(work_s) -> ms (wayvla_ros.latency.LatencyInjection), or None
     warmup: bool = True  # one expert call on a blank observation before saying ready
-    compile: str = "off"  # the expert's Euler steps through torch.compile: off / step / loop (compiled by the warm-up)
+    compile: str = "eager"  # the expert's Euler steps: eager / step / loop (torch.compile, in the warm-up)
 
 
 @dataclass
@@ -144,7 +144,7 @@ def _worker_main(conn: Any, spec: WorkerSpec) -> None:
             policy.steps = spec.steps
         profile = get_profile(spec.profile)
         cameras = getattr(policy, "cameras", None) or getattr(getattr(policy, "model", None), "cfg", None).cameras
-        if spec.compile != "off" and hasattr(policy, "compile"):
+        if spec.compile != "eager" and hasattr(policy, "compile"):
             policy.compile(spec.compile)
         if spec.warmup:
             warm_up(policy, profile)

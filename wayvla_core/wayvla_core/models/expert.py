@@ -287,7 +287,7 @@ class ActionExpert(nn.Module):
     def compile_denoise(self, mode: str = "step") -> None:
         """Run ``sample(fast=True)``'s Euler steps through ``torch.compile`` (inductor: the step's elementwise ops
         fused into C++ loops around the same matrix products): ``"step"`` compiles one step (called ``steps``
-        times), ``"loop"`` all the steps as one graph (faster, a longer compile), ``"off"`` runs eager. The first
+        times), ``"loop"`` all the steps as one graph (faster, a longer compile), ``"eager"`` runs eager. The first
         call compiles for its shapes (seconds; the compiled code is cached on disk for later processes) and is
         checked against eager; a failure to compile or a mismatch leaves the eager steps in use (``compiled.status``
         says why). Later calls never recompile: other shapes or step sizes run the eager steps. The prefix length is
