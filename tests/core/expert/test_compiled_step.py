@@ -16,12 +16,7 @@ from wayvla_core.types import Observation, Waypoint
 ACTION_ATOL = 1e-5  # rad / m: float32 rounding of a different summation order
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/core/conftest.py
 
 
 def scene(ex: Executor, text: str, seed: int = 0) -> tuple[Observation, Waypoint, np.ndarray]:

@@ -31,12 +31,7 @@ LOGIT_ATOL = 1e-4
 ACTION_ATOL = 1e-4
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/core/conftest.py
 
 
 def planner(config: str, profile: str, seed: int = 0) -> PlannerModel:

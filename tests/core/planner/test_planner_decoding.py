@@ -12,14 +12,7 @@ from wayvla_core.profiles import get_profile
 from wayvla_core.tokenizer import NormStats, WaypointTokenizer
 from wayvla_core.types import Observation, Waypoint
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """The machine's 2 cores are shared by parallel jobs; more threads only contend."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/core/conftest.py
 
 
 def make_model(profile: str, seed: int = 0) -> PlannerModel:
