@@ -1,14 +1,25 @@
-"""reset_task.py TASK SEED [--timeout S]: call /sim/reset and print the task's instruction (exit 1 on failure)."""
+"""reset_task.py TASK SEED [--timeout S] [--watch NAME=PID ...]: call /sim/reset and print the task's instruction
+(exit 1 on failure). A watched process that is gone while waiting (a node that failed to start) ends the wait at
+once, naming it."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 import time
+from pathlib import Path
 
 import rclpy
 
 from wayvla_msgs.srv import ResetTask
+
+
+def alive(pid: int) -> bool:
+    """Whether process ``pid`` still runs; a zombie (exited, not yet reaped) is gone."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
 
 
 def main() -> int:
@@ -16,14 +27,23 @@ def main() -> int:
     ap.add_argument("task")
     ap.add_argument("seed", type=int)
     ap.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the sim bridge")
+    ap.add_argument("--watch", nargs="*", default=[], metavar="NAME=PID",
+                    help="processes of the stack: stop waiting when one is gone")
     a = ap.parse_args()
+    watched = [(w.split("=", 1)[0], int(w.split("=", 1)[1])) for w in a.watch]
     rclpy.init()
     node = rclpy.create_node("reset_task")
     try:
         cli = node.create_client(ResetTask, "/sim/reset")
-        if not cli.wait_for_service(timeout_sec=a.timeout):
-            print(f"reset_task: /sim/reset did not appear within {a.timeout:.0f} s", file=sys.stderr)
-            return 1
+        t0 = time.monotonic()
+        while not cli.wait_for_service(timeout_sec=0.5):
+            gone = [f"{name} (pid {pid})" for name, pid in watched if not alive(pid)]
+            if gone:
+                print(f"reset_task: {', '.join(gone)} exited before /sim/reset was up; see its log", file=sys.stderr)
+                return 1
+            if time.monotonic() - t0 > a.timeout:
+                print(f"reset_task: /sim/reset did not appear within {a.timeout:.0f} s", file=sys.stderr)
+                return 1
         fut = cli.call_async(ResetTask.Request(task=a.task, seed=a.seed))
         deadline = time.monotonic() + a.timeout
         while not fut.done() and time.monotonic() < deadline:

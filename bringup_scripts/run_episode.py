@@ -75,9 +75,15 @@ def main() -> int:
     outcome = {"success": False, "reason": "no answer from /sim/task_status"}
     last_print = -10.0
     try:
-        if not cli.wait_for_service(timeout_sec=60.0):
-            print("run_episode: /sim/task_status did not appear within 60 s", file=sys.stderr)
-            return 1
+        t_start = time.monotonic()
+        while not cli.wait_for_service(timeout_sec=0.5):
+            if not alive(a.stack_pid):
+                print(f"run_episode: the stack (pid {a.stack_pid}) stopped before the sim was up: a node failed to "
+                      "start; see the logs in the run directory", file=sys.stderr)
+                return 1
+            if time.monotonic() - t_start > 60.0:
+                print("run_episode: /sim/task_status did not appear within 60 s", file=sys.stderr)
+                return 1
         t_start = time.monotonic()
         while not states and time.monotonic() - t_start < a.startup_timeout:
             rclpy.spin_once(node, timeout_sec=0.1)

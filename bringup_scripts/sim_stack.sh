@@ -135,7 +135,9 @@ else
   start planner wayvla_planner_node planner --ros-args "${planner_args[@]}"
   start executor wayvla_executor_node executor --ros-args "${executor_args[@]}"
 fi
-python "$root/bringup_scripts/reset_task.py" "$task" "$seed" || { echo "sim_stack: task reset failed; see $logs" >&2; exit 1; }
+watch=(); for i in "${!pids[@]}"; do watch+=("${names[$i]}=${pids[$i]}"); done
+python "$root/bringup_scripts/reset_task.py" "$task" "$seed" --watch "${watch[@]}" \
+  || { echo "sim_stack: task reset failed; see $logs" >&2; exit 1; }
 echo "sim_stack: running$([ -n "$duration" ] && echo " for $duration s" || echo "; Ctrl-C stops everything")"
 if [ -n "$duration" ]; then
   sleep "$duration" & timer=$!

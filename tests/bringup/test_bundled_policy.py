@@ -245,14 +245,18 @@ def test_demo_refuses_an_unknown_task_before_starting_anything() -> None:
 
 
 @pytest.mark.integration
-def test_demo_with_a_node_that_cannot_start_fails_at_once_naming_it() -> None:
-    """A node that exits at start (here a bad executor parameter) stops the stack; the demo says so at once instead
-    of waiting out its startup limit (900 s, for a first compile on a loaded machine)."""
+@pytest.mark.parametrize("flag,value,log", [("--executor-param", "expert_compile:=fast", "executor"),
+                                            ("--sim-param", "image_size:=5", "sim_bridge")])
+def test_demo_with_a_node_that_cannot_start_fails_at_once_naming_it(flag: str, value: str, log: str) -> None:
+    """A node that exits at start (a bad parameter) stops the stack; the demo says so at once instead of waiting
+    out its startup limits (60 s for the sim's services, 900 s for the executor: a first compile on a loaded
+    machine)."""
     t0 = time.monotonic()
-    out = subprocess.run([str(ROOT / "bringup_scripts" / "demo.sh"), "--executor-param", "expert_compile:=fast"],
-                         capture_output=True, text=True, timeout=200, stdin=subprocess.DEVNULL, cwd=ROOT)
+    out = subprocess.run([str(ROOT / "bringup_scripts" / "demo.sh"), flag, value], capture_output=True, text=True,
+                         timeout=200, stdin=subprocess.DEVNULL, cwd=ROOT)
     assert out.returncode == 1, out.stdout[-2000:] + out.stderr[-2000:]
-    assert "stopped before the executor was up: a node failed to start" in out.stderr
-    assert time.monotonic() - t0 < 150
+    # the stack may stop before or after the sim bridge's services are up
+    assert re.search(r"stopped before the (sim|executor) was up: a node failed to start", out.stderr), out.stderr
+    assert time.monotonic() - t0 < 45
     run_dir = ROOT / out.stdout.split(" run in ")[1].split()[0]
-    assert "expert_compile" in (run_dir / "executor.log").read_text()
+    assert value.split(":=")[0] in (run_dir / f"{log}.log").read_text()
