@@ -7,19 +7,11 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import rclpy
 
 from wayvla_msgs.srv import ResetTask
-
-
-def alive(pid: int) -> bool:
-    """Whether process ``pid`` still runs; a zombie (exited, not yet reaped) is gone."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return False
+from wayvla_ros.processes import running
 
 
 def main() -> int:
@@ -37,7 +29,7 @@ def main() -> int:
         cli = node.create_client(ResetTask, "/sim/reset")
         t0 = time.monotonic()
         while not cli.wait_for_service(timeout_sec=0.5):
-            gone = [f"{name} (pid {pid})" for name, pid in watched if not alive(pid)]
+            gone = [f"{name} (pid {pid})" for name, pid in watched if not running(pid)]
             if gone:
                 print(f"reset_task: {', '.join(gone)} exited before /sim/reset was up; see its log", file=sys.stderr)
                 return 1

@@ -22,6 +22,7 @@ from rclpy.qos import qos_profile_sensor_data
 
 from wayvla_msgs.msg import ExecutorState
 from wayvla_msgs.srv import ResetTask, TaskStatus
+from wayvla_ros.processes import running
 
 
 def call(node, client, request, timeout_s: float = 10.0):
@@ -48,16 +49,6 @@ def restart_task(node) -> bool:
     return True
 
 
-def alive(pid: int | None) -> bool:
-    """Whether process ``pid`` still runs (None: not watched). A zombie (exited, not yet reaped) is gone."""
-    if pid is None:
-        return True
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return False
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--timeout", type=float, default=300.0, help="wall-clock limit, s")
@@ -67,6 +58,10 @@ def main() -> int:
     ap.add_argument("--stack-pid", type=int, help="stop waiting when this process (the stack's) is gone")
     ap.add_argument("--result", type=Path, help="write the outcome here as JSON")
     a = ap.parse_args()
+
+    def stack_gone() -> bool:
+        return a.stack_pid is not None and not running(a.stack_pid)
+
     rclpy.init()
     node = rclpy.create_node("run_episode")
     cli = node.create_client(TaskStatus, "/sim/task_status")
@@ -77,7 +72,7 @@ def main() -> int:
     try:
         t_start = time.monotonic()
         while not cli.wait_for_service(timeout_sec=0.5):
-            if not alive(a.stack_pid):
+            if stack_gone():
                 print(f"run_episode: the stack (pid {a.stack_pid}) stopped before the sim was up: a node failed to "
                       "start; see the logs in the run directory", file=sys.stderr)
                 return 1
@@ -87,7 +82,7 @@ def main() -> int:
         t_start = time.monotonic()
         while not states and time.monotonic() - t_start < a.startup_timeout:
             rclpy.spin_once(node, timeout_sec=0.1)
-            if not alive(a.stack_pid):
+            if stack_gone():
                 print(f"run_episode: the stack (pid {a.stack_pid}) stopped before the executor was up: a node failed "
                       "to start; see the logs in the run directory", file=sys.stderr)
                 return 1
@@ -126,7 +121,7 @@ def main() -> int:
                 if time.monotonic() - last_print >= 5.0:
                     last_print = time.monotonic()
                     print(f"episode: {st.task}/{st.seed} step {st.steps}/{st.step_budget}", flush=True)
-            if not alive(a.stack_pid):
+            if stack_gone():
                 outcome["reason"] = "the stack stopped during the episode (a process exited: see the run's logs)"
                 break
             time.sleep(0.5)
