@@ -1,13 +1,13 @@
 """One inference function through ``torch.compile``, with the eager function as its reference and fallback.
 
-The inference paths' small calls (an expert's Euler step, a decoder's backbone pass) spend more time in eager
-PyTorch's per-op work than in their matrix products; inductor fuses their elementwise ops into C++ loops around the
-same GEMMs. ``Compiled`` compiles on its first call (seconds; inductor caches the code on disk for later
+Small inference calls (the expert's Euler steps: ``ActionExpert.compile_denoise``) spend more time in eager PyTorch's
+per-op work than in their matrix products; inductor fuses their elementwise ops into C++ loops around the same
+GEMMs. ``Compiled`` compiles on its first call (seconds; inductor caches the code on disk for later
 processes), runs it, runs the eager function on the same inputs and keeps the compiled one only if they agree; a
 failure to compile (no C++ compiler, an unsupported platform) or a mismatch leaves the eager function, and
 ``status`` says why. Afterwards a call whose key differs from the first one's runs eager: a live segment or plan
 never waits for a recompile. Dimensions that vary between calls of one key (a prefix that follows the instruction's
-length, keys that grow with each block) are marked dynamic, so one compilation serves them all.
+length) are marked dynamic, so one compilation serves them all.
 
 The functions must write the same outputs, in place or returned, whichever of the two runs (both are given the same
 inputs on the first call: each must write before it reads what it writes).
@@ -45,13 +45,14 @@ class Compiled:
         self.fn: Callable | None = None
         self.key: Hashable | None = None  # what it was compiled for
         self.status = "not compiled yet (the first call compiles)"
+        self.eager_only = False  # compiling failed or disagreed: ``fn`` from now on
         self.compile_s = 0.0
 
     def pick(self, key: Hashable) -> Callable:
         """The function to call for ``key``: the compiled one, the first call's (which compiles), or ``fn``."""
         if self.fn is not None:
             return self.fn if key == self.key else self.eager
-        if self.status.startswith("eager"):
+        if self.eager_only:
             return self.eager
         return lambda *args: self._first(key, *args)
 
@@ -63,6 +64,7 @@ class Compiled:
             fn = torch.compile(self.eager, fullgraph=True)
             got = fn(*args)
         except Exception as e:  # noqa: BLE001 - no compiler, an unsupported platform: the eager function still works
+            self.eager_only = True
             self.status = f"eager: torch.compile failed ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
             return self.eager(*args)
         self.compile_s = time.perf_counter() - t0
@@ -70,6 +72,7 @@ class Compiled:
         err = float((got.float() - ref.float()).abs().max())
         tol = max(self.TOLERANCE, 4 * torch.finfo(ref.dtype).eps * float(ref.float().abs().max()))
         if not err <= tol:
+            self.eager_only = True
             self.status = f"eager: the compiled function differs from the eager one by {err:.2e} (> {tol:.1e})"
             return ref
         self.fn, self.key = fn, key

@@ -257,9 +257,6 @@ class ActionExpert(nn.Module):
         mods = F.linear(cond, w_all, b_all).view(steps, B, len(norms), 3, 1, c.width)  # (scale, shift, gate)
         off = torch.tensor([1.0, 0.0, float(self.gate_offset)], device=dev, dtype=mods.dtype)[:, None, None, None]
         mods = (mods.permute(0, 2, 3, 1, 4, 5) + off).contiguous()  # [steps, n_norms, 3, B, 1, w]: (1 + s, t, g)
-        # the eager step reads its (1 + scale, shift, gate) from lists (indexing a tensor costs an op); the compiled
-        # one takes the step's tensor and indexes it inside its graph (one guarded input, not 3 x n_norms)
-        per_step = [[tuple(m.unbind(0)) for m in mk.unbind(0)] for mk in mods.unbind(0)]
         stack = FastStack.of(self, self.blocks)
         P, S = prefix_kv[0][0].shape[2], mask.shape[1]
         kv0 = prefix_kv[0][0]
@@ -277,8 +274,10 @@ class ActionExpert(nn.Module):
             compiled = None  # not compiled for this key: the eager steps below
         for k in range(steps):
             step = euler_step if compiled is None else compiled.pick(key)
-            if step is euler_step:
-                x = euler_step(stack, x, ctok, cs, bias, cache, per_step[k], out, dt)
+            if step is euler_step:  # its (1 + scale, shift, gate) as lists: indexing a tensor costs an op each; the
+                # compiled code takes the step's tensor and indexes it inside its graph (one input, not 3 x n_norms)
+                mk = [tuple(m.unbind(0)) for m in mods[k].unbind(0)]
+                x = euler_step(stack, x, ctok, cs, bias, cache, mk, out, dt)
             else:  # the cache as its two stacked tensors: in-place writes to one input each, not to 2 x depth views
                 x = step(stack, x, ctok, cs, bias, StackedCache(cache.k, cache.v), mods[k], out, dt)
         return x
