@@ -29,7 +29,7 @@ def scene(ex: Executor, text: str, seed: int = 0) -> tuple[Observation, Waypoint
 
 
 class CountingStep:
-    """Counts the compiled step's calls (it replaces ``CompiledStep.fn``)."""
+    """Counts the compiled step's calls (it replaces ``Compiled.fn``)."""
 
     def __init__(self, fn):
         self.fn, self.calls = fn, 0
