@@ -9,9 +9,10 @@ plan's first segment. `*_cpu_time` is the process's CPU time per segment (with -
 time would be on an otherwise idle core; wall times on a shared machine include waiting for the CPU; the load
 average is printed). Beside the latencies their floors (``bench/_floor.py``: the segment's matrix products alone, run
 in the same rounds): ``*_floor`` and ``*_over_floor`` (median / median; wall and CPU time). Then the ngm expert with
-its Euler steps compiled (``Executor.compile``: torch.compile, the executor node's ``expert_compile``), one step
-(``step``) and all steps as one graph (``loop``), each alternated call by call with the eager one:
-``ngm_compiled_<mode>_*`` and the eager/compiled ratio of those pairs (``--no-compile`` skips them). Prints `name:
+its Euler steps compiled (``Executor.compile``, the executor node's ``expert_compile``): torch.compile of one step
+(``step``) and of all steps as one graph (``loop``), and one step exported to ONNX and run by ONNX Runtime
+(``onnx``), each alternated call by call with the eager one: ``ngm_compiled_<mode>_*`` and the eager/compiled ratio
+of those pairs (``--compile-modes`` picks them, ``--no-compile`` skips them). Prints `name:
 value unit` lines, the headline (small, ngm, eager as the nodes run it by default, wall-clock median) last.
 """
 
@@ -27,7 +28,7 @@ import numpy as np
 import torch
 
 from wayvla_core.policy import Executor, Planner, random_init
-from wayvla_core.types import Observation, Waypoint
+from wayvla_core.types import COMPILE_MODES, Observation, Waypoint
 
 
 def main() -> None:
@@ -41,7 +42,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--no-compile", dest="compile", action="store_false",
                     help="skip the compiled denoising rows (torch.compile: the executor node's expert_compile step / "
-                         "loop)")
+                         "loop / onnx)")
+    ap.add_argument("--compile-modes", nargs="+", default=["step", "loop", "onnx"], choices=COMPILE_MODES[1:],
+                    help="which compiled modes to measure (loop's first compile on a machine takes minutes)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     dev = torch.device(a.device)
@@ -97,7 +100,7 @@ def main() -> None:
                 reuse.append(time.perf_counter() - t0)
             results["ngm_first_segment_reused_prefix"] = reuse
             if a.compile:  # the executor node's expert_compile: each mode's calls alternated with eager ones
-                for cmode in ("step", "loop"):
+                for cmode in a.compile_modes:
                     compiled[cmode] = compiled_rows(ex, obs, state, wp, cmode, fl, fl_t, results, a)
     n_params = sum(p.numel() for p in model.expert.parameters())
     print(f"load average: {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} CPUs")
@@ -133,7 +136,7 @@ def compiled_rows(ex: Executor, obs: Observation, state: np.ndarray, wp: Waypoin
     model = ex.model
     ex.compile(cmode)
     t0 = time.perf_counter()
-    ex.actions(obs, None, state, wp)  # compiles (cached on disk after the first run on a machine)
+    ex.actions(obs, None, state, wp)  # compiles (torch.compile: cached on disk after the first run on a machine)
     compile_s = time.perf_counter() - t0
     compiled = model.expert.compiled
     tot_e, tot_c, den_c, cpu_c = [], [], [], []

@@ -202,9 +202,10 @@ class Executor(_PolicyBase):
         return self.model.cfg.action_horizon
 
     def compile(self, mode: str = "step") -> None:
-        """The expert's Euler steps through ``torch.compile`` (``ActionExpert.compile_denoise``: ``"step"``,
-        ``"loop"`` or ``"eager"``): the next call compiles (seconds, once per process; cached on disk) and checks it
-        against the eager steps, falling back to eager where it cannot. ``compile_status`` says which runs."""
+        """The expert's Euler steps through ``torch.compile`` or ONNX Runtime (``ActionExpert.compile_denoise``:
+        ``"step"``, ``"loop"``, ``"onnx"`` or ``"eager"``): the next call compiles or exports (seconds, once per
+        process) and checks it against the eager steps, falling back to eager where it cannot. ``compile_status``
+        says which runs."""
         self.model.expert.compile_denoise(mode)
 
     @property

@@ -7,7 +7,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 VALUE_BINS = ("mode", "median")  # how a greedy plan decode picks a value slot's bin: most probable or median
-COMPILE_MODES = ("eager", "step", "loop")  # the expert's Euler steps: eager, one step compiled, all steps compiled
+# the expert's Euler steps: eager, one step or all steps through torch.compile, one step exported to ONNX Runtime
+COMPILE_MODES = ("eager", "step", "loop", "onnx")
 
 
 @dataclass

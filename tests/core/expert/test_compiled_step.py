@@ -118,6 +118,7 @@ def test_a_compiled_step_that_disagrees_is_not_used(monkeypatch):
 
 def test_an_unknown_compile_mode_is_refused():
     ex = Executor(random_init("tiny", "dual_arm"), steps=2, seed=0)
-    with pytest.raises(ValueError, match=r"compile mode must be one of \('eager', 'step', 'loop'\), got 'fast'"):
+    with pytest.raises(ValueError, match=r"compile mode must be one of \('eager', 'step', 'loop', 'onnx'\), "
+                                         r"got 'fast'"):
         ex.compile("fast")
     assert ex.compile_status == "eager (not asked to compile)"

@@ -62,7 +62,7 @@ class WorkerSpec:
     nice: int = 10  # the worker's niceness (absolute; never above the priority it inherits): below the control loop
     delay: Any = None  # an object with sleep_after(work_s) -> ms (wayvla_ros.latency.LatencyInjection), or None
     warmup: bool = True  # one expert call on a blank observation before saying ready
-    compile: str = "eager"  # the expert's Euler steps: eager / step / loop (torch.compile, in the warm-up)
+    compile: str = "eager"  # the expert's Euler steps: eager / step / loop (torch.compile) / onnx, in the warm-up
 
 
 @dataclass

@@ -21,13 +21,14 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from wayvla_core.models import masks
-from wayvla_core.models.compiled import Compiled, StackedCache
+from wayvla_core.models.compiled import Compiled, Exported, PrefixKV, StackedCache
 from wayvla_core.models.gemma import (
     AdaRMSNorm,
     Block,
     FastStack,
     GemmaConfig,
     KVCache,
+    _signature,
     attention_bias,
     init_weights,
     rms,
@@ -258,15 +259,30 @@ class ActionExpert(nn.Module):
         off = torch.tensor([1.0, 0.0, float(self.gate_offset)], device=dev, dtype=mods.dtype)[:, None, None, None]
         mods = (mods.permute(0, 2, 3, 1, 4, 5) + off).contiguous()  # [steps, n_norms, 3, B, 1, w]: (1 + s, t, g)
         stack = FastStack.of(self, self.blocks)
-        P, S = prefix_kv[0][0].shape[2], mask.shape[1]
-        kv0 = prefix_kv[0][0]
-        cache = KVCache(c.depth, B, c.num_kv_heads, P + S, c.head_dim, kv0.dtype, kv0.device)
-        cache.put([(k.expand(B, -1, -1, -1), v.expand(B, -1, -1, -1)) for k, v in prefix_kv])
         cs = rope_tables_full(positions, c.head_dim, c.rope_base)
         bias = attention_bias(mask, x.dtype)
         act_bias = self.action_in.bias + self.type_embed[N_COND_TOKENS]  # the action tokens' input bias, once
         out = (self.action_in.weight, act_bias, self.action_out, self.final_norm.eps)
         compiled, key = self.compiled, (tuple(x.shape), x.dtype, x.device, dt)
+        if isinstance(compiled, Exported):  # ONNX Runtime, its weights baked in: they are part of the key
+            # the graph's constants: the blocks' derived weights (a new FastStack when they change) and the action
+            # projections (``parameters()`` would cost 0.5 ms a call)
+            key = (*key, stack.signature, _signature([self.action_in.weight, self.action_in.bias, self.type_embed,
+                                                      *self.action_out.parameters()]))
+            if compiled.pick(key, lambda: EulerStepGraph(stack, out, dt)) is not None:
+                ks = torch.stack([k.expand(B, -1, -1, -1) for k, _ in prefix_kv])  # [depth, B, KVH, P, hd]
+                vs = torch.stack([v.expand(B, -1, -1, -1) for _, v in prefix_kv])
+                for k in range(steps):  # picked each step: the first call's first step exports
+                    run = compiled.pick(key, lambda: EulerStepGraph(stack, out, dt))
+                    if run is None:  # the export failed or disagreed at the first step: eager from here on
+                        run = EulerStepGraph(stack, out, dt)
+                    x = run(x, ctok, cs[0], cs[1], bias, ks, vs, mods[k])
+                return x
+            compiled = None  # not exported for this key: the eager steps below
+        P, S = prefix_kv[0][0].shape[2], mask.shape[1]
+        kv0 = prefix_kv[0][0]
+        cache = KVCache(c.depth, B, c.num_kv_heads, P + S, c.head_dim, kv0.dtype, kv0.device)
+        cache.put([(k.expand(B, -1, -1, -1), v.expand(B, -1, -1, -1)) for k, v in prefix_kv])
         if compiled is not None and compiled.eager is euler_loop:  # every step in one compiled call
             loop = compiled.pick(key)
             if loop is not euler_loop:
@@ -286,29 +302,38 @@ class ActionExpert(nn.Module):
     def compile_denoise(self, mode: str = "step") -> None:
         """Run ``sample(fast=True)``'s Euler steps through ``torch.compile`` (inductor: the step's elementwise ops
         fused into C++ loops around the same matrix products): ``"step"`` compiles one step (called ``steps``
-        times), ``"loop"`` all the steps as one graph (faster, a longer compile), ``"eager"`` runs eager. The first
-        call compiles for its shapes (seconds; the compiled code is cached on disk for later processes) and is
-        checked against eager; a failure to compile or a mismatch leaves the eager steps in use (``compiled.status``
-        says why). Later calls never recompile: other shapes or step sizes run the eager steps. The prefix length is
-        a dynamic dimension (it follows the instruction), so one compilation serves every instruction."""
+        times), ``"loop"`` all the steps as one graph (faster, a longer compile); or ``"onnx"``: one step exported
+        to ONNX (``EulerStepGraph``) and run by ONNX Runtime; ``"eager"`` runs eager. The first call compiles or
+        exports for its shapes (seconds; torch.compile's code is cached on disk for later processes) and is checked
+        against eager; a failure or a mismatch leaves the eager steps in use (``compiled.status`` says why). Later
+        calls never recompile: other shapes or step sizes (and, for ``onnx``, changed weights) run the eager steps.
+        The prefix length is a dynamic dimension (it follows the instruction), so one compilation serves every
+        instruction."""
         if mode not in COMPILE_MODES:
             raise ValueError(f"compile mode must be one of {COMPILE_MODES}, got {mode!r}")
+        if mode == "onnx":
+            P = torch.export.Dim("prefix", min=1, max=4096)
+            self.__dict__["compiled"] = Exported(
+                describe=lambda key: f"x {key[0]}, one step",
+                dynamic=lambda a: {"bias": {3: P + a[4].shape[2]}, "ks": {3: P}, "vs": {3: P}},  # P + S keys
+            )
+            return
         fn = {"step": euler_step, "loop": euler_loop}.get(mode)
         self.__dict__["compiled"] = None if fn is None else Compiled(
             fn, describe=lambda key: f"x {key[0]}, {'one step' if fn is euler_step else 'all steps'}",
             dynamic=lambda a: [(a[4], -1), (a[5].ks, -2), (a[5].vs, -2)],  # bias and cache: P + S keys
         )
 
-    compiled: Compiled | None = None  # a plain attribute: never in the state dict
+    compiled: Compiled | Exported | None = None  # a plain attribute: never in the state dict
 
 
 def euler_step(stack: FastStack, x: torch.Tensor, ctok: torch.Tensor, cs: tuple[torch.Tensor, torch.Tensor],
-               bias: torch.Tensor, cache: KVCache | StackedCache, mods: Sequence[tuple[torch.Tensor, ...]],
-               out: tuple, dt: float) -> torch.Tensor:
+               bias: torch.Tensor, cache: KVCache | StackedCache | PrefixKV,
+               mods: Sequence[tuple[torch.Tensor, ...]], out: tuple, dt: float) -> torch.Tensor:
     """One Euler step of the inference path: x [B, D, A] at t -> x at t - dt. The cache holds the prefix and
-    room for the suffix, last (its capacity is P + 4 + D). ``mods``: this step's (1 + scale, shift, gate) of every
-    norm, the final norm's last; ``out``: (action_in weight, its bias + the action type embedding, the action_out
-    module, the final norm's eps)."""
+    room for the suffix, last (its capacity is P + 4 + D), or (``PrefixKV``) the prefix alone. ``mods``: this
+    step's (1 + scale, shift, gate) of every norm, the final norm's last; ``out``: (action_in weight, its bias + the
+    action type embedding, the action_out module, the final norm's eps)."""
     w_in, b_in, action_out, eps = out
     h = torch.cat([ctok, F.linear(x, w_in, b_in)], dim=1)  # [B, 4 + D, w]
     h = stack.run_modulated(h, cs, bias, cache, cache.ks[0].shape[-2] - h.shape[1], mods[:-1])
@@ -325,6 +350,24 @@ def euler_loop(stack: FastStack, x: torch.Tensor, ctok: torch.Tensor, cs: tuple[
     for k in range(mods.shape[0]):
         x = euler_step(stack, x, ctok, cs, bias, cache, mods[k], out, dt)
     return x
+
+
+class EulerStepGraph(nn.Module):
+    """``euler_step`` over a ``PrefixKV`` with its weights and step size bound: the tensors-only function that
+    ``Exported`` hands to the ONNX exporter (``x`` [B, D, A], cos / sin [B, S, 1, hd], bias [B, 1, S, P + S], ks /
+    vs [depth, B, KVH, P, hd], mods: this step's [n_norms, 3, B, 1, w])."""
+
+    def __init__(self, stack: FastStack, out: tuple, dt: float) -> None:
+        super().__init__()
+        w_in, b_in, self.action_out, self.eps = out
+        self.stack, self.dt = stack, dt
+        with torch.inference_mode(False):  # constants of a graph, not inference tensors
+            self.w_in, self.b_in = w_in.detach().clone(), b_in.detach().clone()
+
+    def forward(self, x: Tensor, ctok: Tensor, cos: Tensor, sin: Tensor, bias: Tensor, ks: Tensor, vs: Tensor,
+                mods: Tensor) -> Tensor:
+        out = (self.w_in, self.b_in, self.action_out, self.eps)
+        return euler_step(self.stack, x, ctok, (cos, sin), bias, PrefixKV(ks, vs), mods, out, self.dt)
 
 
 OPENPI_NAMES = {"action_in_proj": "action_in", "action_out_proj": "action_out", "time_mlp_in": "time_in",

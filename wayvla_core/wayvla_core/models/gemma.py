@@ -31,6 +31,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from wayvla_core.models.compiled import PrefixKV
+
 KV = tuple[torch.Tensor, torch.Tensor]  # (k, v), each [B, num_kv_heads, T, head_dim]
 
 
@@ -466,15 +468,19 @@ class FastStack:
         return q.transpose(1, 2), k.transpose(1, 2), torch.matmul(a, b.v).view(B, T, KVH, hd).transpose(1, 2)
 
     def _attend(self, b: FastBlock, i: int, a: torch.Tensor, cs: Rope, bias: torch.Tensor | None,
-                cache: KVCache, start: int) -> torch.Tensor:
-        """Attention of the T new tokens over cache positions [0, start + T) (their K/V written at start)."""
+                cache: KVCache | PrefixKV, start: int) -> torch.Tensor:
+        """Attention of the T new tokens over cache positions [0, start + T) (their K/V written at start); over a
+        ``PrefixKV``, over the prefix and themselves (concatenated: nothing written, ``start`` unused)."""
         c = self.cfg
         B, T, _ = a.shape
         q, k, v = self._qkv(b, a, cs)
-        end = start + T
-        cache.ks[i].narrow(2, start, T).copy_(k)
-        cache.vs[i].narrow(2, start, T).copy_(v)
-        kk, vv = cache.ks[i].narrow(2, 0, end), cache.vs[i].narrow(2, 0, end)
+        if isinstance(cache, PrefixKV):
+            kk, vv = torch.cat([cache.ks[i], k], 2), torch.cat([cache.vs[i], v], 2)
+        else:
+            end = start + T
+            cache.ks[i].narrow(2, start, T).copy_(k)
+            cache.vs[i].narrow(2, start, T).copy_(v)
+            kk, vv = cache.ks[i].narrow(2, 0, end), cache.vs[i].narrow(2, 0, end)
         out = F.scaled_dot_product_attention(q, kk, vv, attn_mask=bias, scale=c.head_dim**-0.5,
                                              enable_gqa=c.num_heads != c.num_kv_heads)
         return torch.matmul(out.transpose(1, 2).reshape(B, T, c.num_heads * c.head_dim), b.o)
@@ -496,7 +502,7 @@ class FastStack:
             x = x + self._mlp(b, rms(x, b.norm2, b.eps2))
         return x
 
-    def run_modulated(self, x: torch.Tensor, cs: Rope, bias: torch.Tensor | None, cache: KVCache, start: int,
+    def run_modulated(self, x: torch.Tensor, cs: Rope, bias: torch.Tensor | None, cache: KVCache | PrefixKV, start: int,
                       mods: Sequence[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]) -> torch.Tensor:
         """AdaRMS blocks (the expert): ``mods`` holds (1 + scale, shift, gate) [B, 1, W] of both norms of every
         block, in order (2 per block), precomputed for this call."""

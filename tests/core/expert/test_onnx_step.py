@@ -1,0 +1,94 @@
+"""The expert's Euler step exported to ONNX and run by ONNX Runtime (``ActionExpert.compile_denoise("onnx")``, the
+executor node's ``expert_compile:=onnx``) against the eager steps: the same actions within float32 rounding, for the
+instruction it was exported with and for another (another prefix length: one export serves both), eager for
+shapes it was not exported for and for weights changed since (its graph holds the old ones), and eager with the
+reason where the export or ONNX Runtime fails or disagrees."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+import torch
+from test_compiled_step import ACTION_ATOL, CountingStep, scene
+
+from wayvla_core.models.compiled import Exported
+from wayvla_core.policy import Executor, random_init
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/core/conftest.py
+
+
+def test_onnx_runtime_gives_the_eager_actions_for_any_instruction():
+    torch.manual_seed(0)
+    ex = Executor(random_init("tiny", "dual_arm", conditioning="ngm"), steps=6, seed=0)
+    short, long_ = scene(ex, "warm up"), scene(ex, "put the pepper on the shelf, then the banana in the bowl", 1)
+    eager = [ex.actions(o, None, o.state, w, noise=n) for o, w, n in (short, long_)]
+    ex.compile("onnx")
+    assert ex.compile_status.startswith("not exported yet")
+    o, w, n = short
+    first = ex.actions(o, None, o.state, w, noise=n)  # exports, checks against eager, runs the other steps
+    assert ex.compile_status.startswith("ONNX Runtime for x (1, "), ex.compile_status
+    counted = CountingStep(ex.model.expert.compiled.fn)
+    ex.model.expert.compiled.fn = counted
+    got = [ex.actions(o, None, o.state, w, noise=n) for o, w, n in (short, long_)]
+    assert counted.calls == 2 * 6  # every Euler step of both calls, the longer prefix too
+    np.testing.assert_allclose(first, eager[0], atol=ACTION_ATOL, rtol=0)
+    for g, e in zip(got, eager, strict=True):
+        np.testing.assert_allclose(g, e, atol=ACTION_ATOL, rtol=0)
+    assert not np.allclose(got[0], got[1], atol=1e-3)  # two scenes, two answers: the comparison can fail
+
+
+def test_other_shapes_and_changed_weights_run_the_eager_step():
+    torch.manual_seed(1)
+    ex = Executor(random_init("tiny", "dual_arm", conditioning="suffix"), steps=4, seed=0)
+    o, w, n = scene(ex, "warm up")
+    ex.compile("onnx")
+    ex.actions(o, None, o.state, w, noise=n)  # exported for one chunk and 4 steps
+    compiled = ex.model.expert.compiled
+    counted = compiled.fn = CountingStep(compiled.fn)
+    ex.samples = 3  # three flow samples: a batch of 3
+    ex.generator.manual_seed(5)
+    got = ex.actions(o, None, o.state, w)
+    assert counted.calls == 0
+    ex.model.expert.compile_denoise("eager")
+    ex.generator.manual_seed(5)
+    np.testing.assert_allclose(got, ex.actions(o, None, o.state, w), atol=1e-6, rtol=0)
+    ex.samples = 1
+    with torch.no_grad():  # what an optimizer step or load_state_dict does: the exported graph holds the old values
+        ex.model.expert.action_out.weight.mul_(1.5)
+        ex.model.expert.blocks[0].mlp.down_proj.weight.mul_(0.5)
+    changed = ex.actions(o, None, o.state, w, noise=n)
+    ex.model.expert.__dict__["compiled"] = compiled
+    np.testing.assert_allclose(ex.actions(o, None, o.state, w, noise=n), changed, atol=1e-6, rtol=0)
+    assert counted.calls == 0
+
+
+def test_an_export_that_fails_leaves_the_eager_step_and_says_why(monkeypatch):
+    torch.manual_seed(2)
+    ex = Executor(random_init("tiny", "dual_arm", conditioning="ngm"), steps=3, seed=0)
+    o, w, n = scene(ex, "warm up")
+    expected = ex.actions(o, None, o.state, w, noise=n)
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # not installed
+    ex.compile("onnx")
+    got = ex.actions(o, None, o.state, w, noise=n)
+    assert ex.compile_status.startswith("eager: the ONNX export failed (RuntimeError: onnxruntime is not "
+                                        "installed (requirements.txt has it: make setup))"), ex.compile_status
+    np.testing.assert_allclose(got, expected, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(ex.actions(o, None, o.state, w, noise=n), expected, atol=1e-6, rtol=0)
+
+
+def test_an_onnx_runtime_step_that_disagrees_is_not_used(monkeypatch):
+    torch.manual_seed(3)
+    ex = Executor(random_init("tiny", "dual_arm", conditioning="ngm"), steps=3, seed=0)
+    o, w, n = scene(ex, "warm up")
+    expected = ex.actions(o, None, o.state, w, noise=n)
+    export = Exported._export
+    monkeypatch.setattr(Exported, "_export", lambda self, m, a: (lambda run: lambda *t: run(*t) + 1e-2)(
+        export(self, m, a)))
+    ex.compile("onnx")
+    got = ex.actions(o, None, o.state, w, noise=n)
+    assert ex.compile_status.startswith("eager: ONNX Runtime's result differs from the eager one by 1.00e-02 "
+                                        "(> 1.0e-04)"), ex.compile_status
+    assert ex.model.expert.compiled.fn is None
+    np.testing.assert_allclose(got, expected, atol=1e-6, rtol=0)
