@@ -9,7 +9,11 @@ prefill and per-pass times, where Block-AR's time goes, with ``--threads 1`` als
 Beside each latency its floor (``bench/_floor.py``): the call's matrix products alone, run back to back in the
 same rounds (interleaved with the plans, so under the same load); ``*_over_floor`` = median latency / median floor.
 
-    python bench/planning_cost.py [--config small] [--repeats 15] [--threads 1]
+Then the same plans with the decode passes through ONNX Runtime (``PlannerModel.compile_passes("onnx")``, the planner
+node's ``planner_compile:=onnx``), both decoders alike, in the same rounds: ``*_onnx_*`` rows, the eager/onnx ratio
+of each decoder and the Token-AR / Block-AR ratio with both on ONNX Runtime (``--no-onnx`` skips them).
+
+    python bench/planning_cost.py [--config small] [--repeats 15] [--threads 1] [--no-onnx]
 """
 
 from __future__ import annotations
@@ -83,10 +87,13 @@ def floors(model: PlannerModel, prefix_len: int) -> dict[str, tuple[_floor.Floor
     return {k: (_floor.Floor(g), _floor.flops(g)) for k, g in calls.items()}
 
 
-def run(config: str, profile: str, repeats: int, warmup: int) -> float:
+def run(config: str, profile: str, repeats: int, warmup: int, onnx: bool) -> float:
     model, obs = build(config, profile)
     x = model.prepare([obs])
-    decoders = ("token_ar", "block_ar")
+    decoders = ("token_ar", "block_ar", "token_ar_onnx", "block_ar_onnx") if onnx else ("token_ar", "block_ar")
+    model.compile_passes("onnx")
+    exported, model.__dict__["compiled_passes"] = model.compiled_passes, None
+    export_s: dict[str, float] = {}
     lat: dict[str, list[float]] = {d: [] for d in decoders}
     cpu: dict[str, list[float]] = {d: [] for d in decoders}  # this thread's CPU time: robust to a busy machine
     prefill: dict[str, list[float]] = {d: [] for d in decoders}
@@ -100,16 +107,18 @@ def run(config: str, profile: str, repeats: int, warmup: int) -> float:
     pre_cpu: list[float] = []  # the prefill's thread CPU time (alone)
     for r in range(warmup + repeats):
         for d in decoders if r % 2 == 0 else decoders[::-1]:  # interleaved, alternating order
+            model.__dict__["compiled_passes"] = exported if d.endswith("_onnx") else None
             t0, c0 = time.perf_counter(), time.thread_time()
-            res = model.decode(x, d, allow_end=False)
+            res = model.decode(x, d.removesuffix("_onnx"), allow_end=False)
             dt, dc = time.perf_counter() - t0, time.thread_time() - c0
+            export_s.setdefault(d, dt)  # the first plan of a variant: its passes' export
             if r >= warmup:
                 lat[d].append(dt)
                 cpu[d].append(dc)
                 prefill[d].append(res.pass_times_s[0])
                 per_pass[d].extend(res.pass_times_s[1:])
                 passes[d] = res.passes
-                if d == "block_ar":
+                if d == "block_ar":  # eager
                     shares.append((res.pass_times_s[0] / dt, sum(res.pass_times_s[1:]) / dt))
         for k, (f, _) in fl.items():  # the floors in the same round, under the same load
             t0, c0 = time.perf_counter(), time.thread_time()
@@ -134,14 +143,16 @@ def run(config: str, profile: str, repeats: int, warmup: int) -> float:
     both = prefill["token_ar"] + prefill["block_ar"]
     _floor.report(f"prefill_{tag}", both, fl_t["prefill"], fl["prefill"][1])
     for d in decoders:
-        _floor.report(f"pass_{d}_{tag}", per_pass[d], fl_t[f"pass_{d}"], fl[f"pass_{d}"][1])
-        _floor.report(f"plan_latency_{d}_{tag}", lat[d], fl_t[f"plan_{d}"], fl[f"plan_{d}"][1])
+        f = d.removesuffix("_onnx")  # the same floors: the same matrix products
+        _floor.report(f"pass_{d}_{tag}", per_pass[d], fl_t[f"pass_{f}"], fl[f"pass_{f}"][1])
+        _floor.report(f"plan_latency_{d}_{tag}", lat[d], fl_t[f"plan_{f}"], fl[f"plan_{f}"][1])
     if torch.get_num_threads() == 1:  # CPU time: what the call costs on a core of its own (a shared machine)
         _floor.report(f"prefill_cpu_time_{tag}", pre_cpu, fl_c["prefill"], fl["prefill"][1])
         for d in decoders:
+            f = d.removesuffix("_onnx")
             pass_cpu = (np.array(cpu[d]) - np.median(pre_cpu)) / (passes[d] - 1)
-            _floor.report(f"pass_cpu_time_{d}_{tag}", pass_cpu, fl_c[f"pass_{d}"], fl[f"pass_{d}"][1])
-            _floor.report(f"plan_cpu_time_{d}_{tag}", cpu[d], fl_c[f"plan_{d}"], fl[f"plan_{d}"][1])
+            _floor.report(f"pass_cpu_time_{d}_{tag}", pass_cpu, fl_c[f"pass_{f}"], fl[f"pass_{f}"][1])
+            _floor.report(f"plan_cpu_time_{d}_{tag}", cpu[d], fl_c[f"plan_{f}"], fl[f"plan_{f}"][1])
     b = float(np.median(lat["block_ar"]))
     sh = np.median(np.array(shares), axis=0)
     print(f"block_ar_share_prefill_{tag}: {100 * sh[0]:.0f} %")
@@ -152,6 +163,15 @@ def run(config: str, profile: str, repeats: int, warmup: int) -> float:
             print(f"plan_cpu_time_{d}_{tag}: {np.median(cpu[d]) * 1e3:.1f} ms (IQR {iqr(cpu[d]) * 1e3:.1f} ms)")
         cr = np.median(cpu["token_ar"]) / np.median(cpu["block_ar"])
         print(f"cpu_time_ratio_token_ar_over_block_ar_{tag}: {cr:.1f} x")
+    if onnx:
+        model.__dict__["compiled_passes"] = exported
+        print(f"onnx_export_{tag}: {model.compile_status}")
+        for d in ("token_ar", "block_ar"):
+            r = np.median(lat[d]) / np.median(lat[f"{d}_onnx"])
+            print(f"plan_latency_eager_over_onnx_{d}_{tag}: {r:.2f} x (first plan, with its export: "
+                  f"{export_s[f'{d}_onnx']:.1f} s)")
+        r = np.median(lat["token_ar_onnx"]) / np.median(lat["block_ar_onnx"])
+        print(f"latency_ratio_token_ar_over_block_ar_onnx_{tag}: {r:.1f} x")
     ratio = float(np.median(lat["token_ar"])) / b
     print(f"latency_ratio_token_ar_over_block_ar_{tag}: {ratio:.1f} x")
     return ratio
@@ -164,6 +184,8 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1,
                     help="torch CPU threads (1: on a shared 2-core machine a second thread spins against other jobs)")
+    ap.add_argument("--no-onnx", dest="onnx", action="store_false",
+                    help="skip the plans with their passes through ONNX Runtime (planner_compile:=onnx)")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     print(f"threads: {a.threads}")
@@ -172,7 +194,7 @@ def main() -> None:
     ratios = {}
     with torch.inference_mode():
         for profile in ("libero", "dual_arm"):
-            ratios[profile] = run(a.config, profile, a.repeats, a.warmup)
+            ratios[profile] = run(a.config, profile, a.repeats, a.warmup, a.onnx)
     print(f"latency_ratio_libero_{a.config}: {ratios['libero']:.1f} x")
     print(f"latency_ratio_dual_arm_{a.config}: {ratios['dual_arm']:.1f} x")
 

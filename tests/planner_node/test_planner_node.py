@@ -127,3 +127,26 @@ def test_nodes_feed_the_checkpoints_own_cameras_unless_told_and_refuse_a_mismatc
     with pytest.raises(ParameterError, match="set cameras"):
         resolve_cameras(Unsaid(), [])
     assert resolve_cameras(Unsaid(), ["external"]) == ["external"]
+
+
+@pytest.mark.integration
+def test_a_planner_asked_for_onnx_passes_exports_them_at_start_and_plans(tmp_path: Path) -> None:
+    with ros_test_node() as (n, env):
+        rec = Recorder(n)
+        pub = n.create_publisher(PlanRequest, "/wayvla/plan_request", RELIABLE)
+        procs = [fake_sim(env, tmp_path / "sim.log", static=True),
+                 node("wayvla_planner_node", "planner", ["checkpoint:=random:tiny", "planner_compile:=onnx"], env,
+                      tmp_path / "planner.log")]
+        try:
+            for rid in range(1, 60):  # the start exports first: requests go unanswered until it is done
+                pub.publish(PlanRequest(request_id=rid))
+                if rec.wait_for(lambda: bool(rec.plans), timeout=3.0):
+                    break
+            assert rec.plans, procs[1].output()
+        finally:
+            stop_all(procs)
+    log = procs[1].output()
+    # exported by the warm-up plan, before the first request: Block-AR's one pass length
+    assert "planner passes: ONNX Runtime for 19-token passes, exported in" in log, log
+    assert log.index("planner passes:") < log.index("planner serving"), log
+    assert rec.plans[0][1].decoder == "block_ar" and rec.plans[0][1].backbone_passes >= 2

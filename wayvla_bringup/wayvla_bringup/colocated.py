@@ -67,6 +67,7 @@ def build(args: list[str] | None = None) -> tuple[PlannerNode, ExecutorNode, Sha
         policies["planner"].temperature = p["temperature"]
     if hasattr(policies["planner"], "value_bins"):
         policies["planner"].value_bins = p["value_bins"]
+    planner_node._compile(p["planner_compile"])  # the shared model's decode passes (its expert: executor_node's)
     executor_node = ExecutorNode(policy=policies["executor"], name="executor")
     prefixes = SharedPrefixes()
 

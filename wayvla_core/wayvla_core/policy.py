@@ -142,6 +142,16 @@ class Planner(_PolicyBase):
     def from_checkpoint(cls, path: Path | str, device: str | torch.device = "cpu", **kw) -> Planner:
         return cls(load_checkpoint(path, device), device, **kw)
 
+    def compile(self, mode: str = "onnx") -> None:
+        """The decode passes after the prefill through ONNX Runtime (``PlannerModel.compile_passes``: ``"onnx"``
+        or ``"eager"``), Token-AR's and Block-AR's alike: each pass length exports on its first pass (seconds) and
+        is checked against eager, which runs where it cannot. ``compile_status`` says which runs."""
+        self.model.planner.compile_passes(mode)
+
+    @property
+    def compile_status(self) -> str:
+        return self.model.planner.compile_status
+
     def plan(self, observation: Observation, instruction: str | None = None, decoder: str | None = None) -> Plan:
         """Decode a plan for ``observation`` (robot units; waypoint q in the profile's config order)."""
         decoder = self._check(decoder or self.decoder)

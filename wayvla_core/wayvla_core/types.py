@@ -9,6 +9,7 @@ import numpy as np
 VALUE_BINS = ("mode", "median")  # how a greedy plan decode picks a value slot's bin: most probable or median
 # the expert's Euler steps: eager, one step or all steps through torch.compile, one step exported to ONNX Runtime
 COMPILE_MODES = ("eager", "step", "loop", "onnx")
+PLANNER_COMPILE_MODES = ("eager", "onnx")  # the planner's decode passes: eager, or through ONNX Runtime
 
 
 @dataclass

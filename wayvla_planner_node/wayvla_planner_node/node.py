@@ -19,8 +19,9 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import String
 
+from wayvla_core.control.expert_worker import blank_observation
 from wayvla_core.profiles import get_profile
-from wayvla_core.types import VALUE_BINS, Observation, Plan
+from wayvla_core.types import PLANNER_COMPILE_MODES, VALUE_BINS, Observation, Plan
 from wayvla_msgs.msg import PlanRequest, WaypointPlan
 from wayvla_ros.convert import ConversionError, image_to_rgb, joint_positions, seconds_from_stamp
 from wayvla_ros.fast_exit import load_interruptibly, main_fast
@@ -41,6 +42,10 @@ PARAMS = policy_params("planner") + [
           choices=MODES),
     Param("command_topic", "/wayvla/joint_command", "the executor's sensor_msgs/JointState commands: the planner "
           "reads the commanded gripper state from them (a gripper closed on an object measures open)"),
+    Param("planner_compile", "eager", "the decode passes after the prefill: eager, or onnx = each pass length "
+          "exported to ONNX Runtime by a warm-up plan at start (~7 s each; Block-AR plans 1.2 x less time here, "
+          "Token-AR 1.3 x), checked against eager, which runs instead where it cannot (the reason in the log)",
+          choices=PLANNER_COMPILE_MODES),
 ]
 
 
@@ -57,6 +62,7 @@ class PlannerNode(Node):
             self.planner.value_bins = p["value_bins"]
         if not getattr(self.planner, "deferred", False):  # co-located: resolved once the shared model is built
             p["cameras"] = resolve_cameras(self.planner, p["cameras"])
+            self._compile(p["planner_compile"])
         self.delay = LatencyInjection(p["injected_delay_ms"], p["injected_delay_jitter_ms"], p["injected_delay_mode"],
                                       p["seed"])
         self.on_plan_decoded = None  # co-located mode: called with (request_id, Plan, Observation | None)
@@ -89,6 +95,15 @@ class PlannerNode(Node):
                                + (f", injected delay {p['injected_delay_ms']:.0f}+-"
                                   f"{p['injected_delay_jitter_ms']:.0f} ms ({p['injected_delay_mode']})"
                                   if self.delay.active else "") + ")")
+
+    def _compile(self, mode: str) -> None:
+        """The passes through ONNX Runtime where asked: exported by a warm-up plan now, not on the first request."""
+        if mode == "eager" or not hasattr(self.planner, "compile"):
+            return
+        self.planner.compile(mode)
+        cfg = self.planner.model.cfg
+        self.planner.plan(blank_observation(cfg, self.profile), decoder=self.params["decoder"])
+        self.get_logger().info(f"planner passes: {self.planner.compile_status}")
 
     # ------------------------------------------------------------------ callbacks (never block)
     def _on_joint_state(self, msg: JointState) -> None:

@@ -115,17 +115,23 @@ def _die_with_parent() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
 
 
+def blank_observation(cfg: Any, profile: Any) -> Observation:
+    """Black images of a model's cameras, the zero configuration with open grippers, "warm up": a warm-up input."""
+    s = np.zeros(profile.action_dim)
+    s[profile.n_config:] = profile.gripper_widths(np.zeros(profile.n_gripper, dtype=bool))
+    img = np.zeros((cfg.image_size, cfg.image_size, 3), dtype=np.uint8)
+    return Observation({c: img for c in cfg.cameras}, s, "warm up")
+
+
 def warm_up(policy: Any, profile: Any) -> None:
     """One expert call on a blank observation (a model's policy; others have nothing to warm): the first call's
     allocations, and the compilation where ``policy.compile()`` was asked for, happen here, not on a segment."""
     cfg = getattr(getattr(policy, "model", None), "cfg", None)
     if cfg is None:
         return
-    s = np.zeros(profile.action_dim)
-    s[profile.n_config:] = profile.gripper_widths(np.zeros(profile.n_gripper, dtype=bool))
-    img = np.zeros((cfg.image_size, cfg.image_size, 3), dtype=np.uint8)
-    policy.actions(Observation({c: img for c in cfg.cameras}, s, "warm up"), None, s,
-                   Waypoint(s[: profile.n_config], np.zeros(profile.n_gripper, dtype=bool), 8))
+    obs = blank_observation(cfg, profile)
+    policy.actions(obs, None, obs.state, Waypoint(obs.state[: profile.n_config],
+                                                  np.zeros(profile.n_gripper, dtype=bool), 8))
 
 
 def _worker_main(conn: Any, spec: WorkerSpec) -> None:

@@ -42,17 +42,22 @@ class StackedCache(NamedTuple):
 
 
 class PrefixKV(NamedTuple):
-    """The prefix's K and V alone, [depth, B, KVH, P, hd] each: a pass concatenates its own tokens' K/V to them and
+    """The K and V cached so far, [depth, B, KVH, P, hd] each: a pass concatenates its own tokens' K/V to them and
     writes nothing in place (what an exported graph takes: an in-place write becomes a scatter over the whole cache,
-    which cost ONNX Runtime more than the step's matrix products)."""
+    which cost ONNX Runtime more than the step's matrix products). ``new``, where given, collects each layer's
+    (k, v) of the pass's tokens, for the caller to write into its cache."""
 
     ks: torch.Tensor
     vs: torch.Tensor
+    new: list[tuple[torch.Tensor, torch.Tensor]] | None = None
 
 
-def _close(got: torch.Tensor, ref: torch.Tensor, tolerance: float) -> tuple[bool, float, float]:
-    err = float((got.float() - ref.float()).abs().max())
-    tol = max(tolerance, 4 * torch.finfo(ref.dtype).eps * float(ref.float().abs().max()))
+def _close(got: torch.Tensor | tuple, ref: torch.Tensor | tuple, tolerance: float) -> tuple[bool, float, float]:
+    """Whether ``got`` is ``ref`` within ``tolerance`` (or 4 ulps of ref's largest value), output by output."""
+    if isinstance(ref, torch.Tensor):
+        got, ref = (got,), (ref,)
+    err = max(float((g.float() - r.float()).abs().max()) for g, r in zip(got, ref, strict=True))
+    tol = max(max(tolerance, 4 * torch.finfo(r.dtype).eps * float(r.float().abs().max())) for r in ref)
     return err <= tol, err, tol
 
 
@@ -106,8 +111,8 @@ class Compiled:
 
 
 class Exported:
-    """A tensors-only module exported to ONNX for the key of its first call and run by ONNX Runtime (CPU), checked
-    against its eager forward: ``Compiled``'s contract (see the module docstring).
+    """A tensors-only module (one output or a tuple) exported to ONNX for the key of its first call and run by ONNX
+    Runtime (CPU), checked against its eager forward: ``Compiled``'s contract (see the module docstring).
 
     ``pick(key, build)`` returns the function to call with the module's tensor inputs, or None where the caller's
     eager path should run (another key, or the export failed or disagreed: ``status`` says why); ``build()`` makes the
@@ -182,8 +187,9 @@ class Exported:
         if inputs != names:
             raise RuntimeError(f"the exported graph takes {inputs}, not {names}")
 
-        def run(*tensors: torch.Tensor) -> torch.Tensor:
+        def run(*tensors: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, ...]:
             feed = {n: np.ascontiguousarray(t.detach().numpy()) for n, t in zip(names, tensors, strict=True)}
-            return torch.from_numpy(sess.run(None, feed)[0])
+            outs = [torch.from_numpy(o) for o in sess.run(None, feed)]
+            return outs[0] if len(outs) == 1 else tuple(outs)
 
         return run

@@ -476,6 +476,8 @@ class FastStack:
         q, k, v = self._qkv(b, a, cs)
         if isinstance(cache, PrefixKV):
             kk, vv = torch.cat([cache.ks[i], k], 2), torch.cat([cache.vs[i], v], 2)
+            if cache.new is not None:
+                cache.new.append((k, v))
         else:
             end = start + T
             cache.ks[i].narrow(2, start, T).copy_(k)

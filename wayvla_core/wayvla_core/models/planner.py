@@ -31,14 +31,24 @@ import torch.nn.functional as F
 from torch import nn
 
 from wayvla_core.models import masks
+from wayvla_core.models.compiled import Exported, PrefixKV
 from wayvla_core.models.configs import OWN_VOCAB, WayvlaConfig
 from wayvla_core.models.conv_vision import make_encoder
-from wayvla_core.models.gemma import KV, FastStack, Gemma, KVCache, attention_bias, rope_tables_full
+from wayvla_core.models.gemma import (
+    KV,
+    FastStack,
+    Gemma,
+    KVCache,
+    _signature,
+    attention_bias,
+    rms,
+    rope_tables_full,
+)
 from wayvla_core.models.text import ByteTokenizer, TextTokenizer
 from wayvla_core.models.vision import preprocess_image
 from wayvla_core.profiles import get_profile
 from wayvla_core.tokenizer import END_CODE, WaypointTokenizer
-from wayvla_core.types import VALUE_BINS, Observation, Plan
+from wayvla_core.types import PLANNER_COMPILE_MODES, VALUE_BINS, Observation, Plan
 
 DECODERS = ("block_ar", "token_ar")
 
@@ -118,6 +128,28 @@ class _FastCursor:
     cs: tuple[torch.Tensor, torch.Tensor]  # rope_tables_full of the plan positions, [B, T_plan, 1, hd]
     heads: dict[str, torch.Tensor]  # family -> [W, n_family] (the tied head's rows, transposed)
     times: list[float]
+
+
+CACHED = torch.export.Dim("cached", min=1, max=8192)  # cache positions a decode pass attends to before its own
+
+
+class PassGraph(nn.Module):
+    """One decode pass over n new positions attending to the K/V cached so far, with the final norm: the
+    tensors-only function that ``Exported`` hands to the ONNX exporter (emb [B, n, W], cos / sin [B, n, 1, hd], bias
+    [B, 1, n, S + n], ks / vs [depth, B, KVH, S, hd]) -> (hidden [B, n, W], the n positions' K and V [depth, B,
+    KVH, n, hd], for the caller's cache)."""
+
+    def __init__(self, stack: FastStack, backbone: Gemma) -> None:
+        super().__init__()
+        self.stack, self.eps = stack, backbone.norm.eps
+        with torch.inference_mode(False):  # a constant of the graph, not an inference tensor
+            self.norm = 1.0 + backbone.norm.weight.detach().clone()
+
+    def forward(self, emb: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, bias: torch.Tensor, ks: torch.Tensor,
+                vs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        new: list[tuple[torch.Tensor, torch.Tensor]] = []
+        x = self.stack.run(emb, (cos, sin), bias, PrefixKV(ks, vs, new), ks.shape[3])
+        return rms(x, self.norm, self.eps), torch.stack([k for k, _ in new]), torch.stack([v for _, v in new])
 
 
 class PlannerModel(nn.Module):
@@ -320,9 +352,40 @@ class PlannerModel(nn.Module):
         start = cur.P + t0
         bias = cur.bias[:, :, t0 : t0 + n, : start + n]
         cs = (cur.cs[0][:, t0 : t0 + n], cur.cs[1][:, t0 : t0 + n])
-        h, _ = self.backbone(emb, cs, bias, cache=cur.kv, start=start, stack=cur.stack)
         cur.done = t0 + n
+        exported = None if self.compiled_passes is None else self.compiled_passes.setdefault(n, Exported(
+            describe=lambda key: f"{key[0][1]}-token passes", dynamic=lambda a: {
+                "bias": {3: CACHED + a[0].shape[1]}, "ks": {3: CACHED}, "vs": {3: CACHED}}))
+        if exported is not None:  # ONNX Runtime; the weights baked in are part of the key
+            key = (tuple(emb.shape), emb.dtype, emb.device, cur.stack.signature,
+                   _signature([self.backbone.norm.weight]))
+            run = exported.pick(key, lambda: PassGraph(cur.stack, self.backbone))
+            if run is not None:
+                h, k, v = run(emb, cs[0], cs[1], bias, cur.kv.k[:, :, :, :start], cur.kv.v[:, :, :, :start])
+                cur.kv.k[:, :, :, start : start + n].copy_(k)
+                cur.kv.v[:, :, :, start : start + n].copy_(v)
+                return h
+        h, _ = self.backbone(emb, cs, bias, cache=cur.kv, start=start, stack=cur.stack)
         return h
+
+    def compile_passes(self, mode: str = "onnx") -> None:
+        """Run the decode passes after the prefill (Token-AR's and Block-AR's alike) through ONNX Runtime
+        (``"onnx"``: each pass length exported on its first pass, checked against eager, eager with the reason where
+        the export fails or disagrees, and for other shapes or weights changed since) or eager (``"eager"``). The
+        cached length is a dynamic dimension: one export serves every pass of that length."""
+        if mode not in PLANNER_COMPILE_MODES:
+            raise ValueError(f"planner compile mode must be one of {PLANNER_COMPILE_MODES}, got {mode!r}")
+        self.__dict__["compiled_passes"] = {} if mode == "onnx" else None
+
+    compiled_passes: dict[int, Exported] | None = None  # pass length -> its export; a plain attribute
+
+    @property
+    def compile_status(self) -> str:
+        if self.compiled_passes is None:
+            return "eager (not asked to compile)"
+        if not self.compiled_passes:
+            return "not exported yet (each pass length exports on its first pass)"
+        return "; ".join(e.status for _, e in sorted(self.compiled_passes.items()))
 
     def _cached_pass(self, cur: _Cursor, emb: torch.Tensor, ar: torch.Tensor) -> torch.Tensor:
         """One backbone pass over n new inputs emb [B, n, W] (causal flags ar [B, n], no padding) attending to
