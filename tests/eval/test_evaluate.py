@@ -211,6 +211,26 @@ def test_tuning_seeds_and_inference_settings_are_the_ones_asked_for(capsys):
         RolloutConfig(value_bins="mean")
 
 
+def test_onnx_inference_plays_the_eager_episode(capsys):
+    from wayvla_eval import evaluate
+
+    runs = {}
+    for mode in ("eager", "onnx"):
+        assert main(["--checkpoint", "random:tiny", "--task", TASK, "--seeds", "1", "--step-budget", "40",
+                     "--workers", "1", "--compile", mode, "--json"]) == 0
+        runs[mode] = json.loads(capsys.readouterr().out)
+    w = evaluate._WORKER  # the onnx run's planner passes and expert step ran through ONNX Runtime
+    assert w.planner.compile_status.startswith("ONNX Runtime for 19-token passes"), w.planner.compile_status
+    assert w.executor.compile_status.startswith("ONNX Runtime for x (1, "), w.executor.compile_status
+    assert runs["onnx"]["config"]["compile"] == "onnx"
+    eager, onnx = runs["eager"]["episodes"][0], runs["onnx"]["episodes"][0]
+    # within float rounding: the same plans, the same commands, so the same episode
+    for k in ("steps", "plans", "segments", "max_command_step_ratio", "closest_tcp_m", "stages"):
+        assert onnx[k] == pytest.approx(eager[k], abs=1e-4), k
+    with pytest.raises(ValueError, match=r"compile must be one of \('eager', 'onnx'\)"):
+        RolloutConfig(compile="loop")
+
+
 def test_bad_arguments_are_explained(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit, match="unknown task"):
         main(["--checkpoint", "random:tiny", "--task", "nope", "--seeds", "1"])

@@ -42,7 +42,7 @@ import numpy as np
 
 from wayvla_core.metrics import success_summary, utility
 from wayvla_core.policy_spec import PolicyInfo, PolicySpecError, load_policy
-from wayvla_core.types import VALUE_BINS
+from wayvla_core.types import PLANNER_COMPILE_MODES, VALUE_BINS
 from wayvla_sim.rollout import EXECUTORS, PATH, PLANNERS, REPLAN, EpisodeRunner, RolloutConfig
 
 # --- many episodes, across processes -------------------------------------------------------------------------
@@ -72,6 +72,10 @@ def _init_worker(spec: str, decoder: str | None, cfg: RolloutConfig, threads: in
     planner.value_bins = cfg.value_bins
     executor.waypoint_pull = cfg.waypoint_pull
     executor.samples = cfg.expert_samples
+    if cfg.compile != "eager":  # a model's policies: exported on their first calls, checked against eager there
+        for policy in (planner, executor):
+            if hasattr(policy, "compile"):
+                policy.compile(cfg.compile)
     _WORKER = EpisodeRunner(planner, executor, cfg)
 
 
@@ -206,6 +210,9 @@ def add_common_args(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--image-size", type=int, default=224, help="rendered camera size, px (the demos' size)")
     ap.add_argument("--denoise-steps", type=int, default=None,
                     help="the expert's Euler steps (default: the checkpoint's num_denoise_steps)")
+    ap.add_argument("--compile", default="eager", choices=PLANNER_COMPILE_MODES,
+                    help="onnx: the planner's decode passes and the expert's Euler step through ONNX Runtime, as the "
+                         "nodes run them by default (the same results within float rounding; eager: the reference)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -238,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
 
     tasks = list(TASKS) if a.task == ["all"] else a.task
     cfg = RolloutConfig(a.replan, a.erase_endpoint, a.step_budget, a.image_size, a.planner, a.executor,
-                     a.denoise_steps, a.temperature, a.waypoint_pull, a.expert_samples, a.value_bins)
+                     a.denoise_steps, a.temperature, a.waypoint_pull, a.expert_samples, a.value_bins, a.compile)
     episodes = episode_list(tasks, a.seeds, a.seed_start)
     try:  # fails fast on a bad checkpoint, before any worker starts
         _, _, info = load_policy(a.checkpoint, a.decoder)

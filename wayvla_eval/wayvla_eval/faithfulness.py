@@ -186,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
             kw = dict(workers=a.workers, decoder=info.decoder)
             def rollout(erase: bool) -> RolloutConfig:
                 return RolloutConfig(a.replan, erase, a.step_budget, a.image_size, a.planner,
-                                     denoise_steps=a.denoise_steps)
+                                     denoise_steps=a.denoise_steps, compile=a.compile)
 
             intact = evaluate(info.spec, episodes, rollout(False), **kw, desc=f"{label}: intact")
             erased = evaluate(info.spec, episodes, rollout(True), **kw, desc=f"{label}: erased")

@@ -90,11 +90,11 @@ PARAMS = policy_params("expert") + [
           "holds this loop's GIL); false = a thread of this process"),
     Param("expert_timeout_s", 2.0, "an expert answer later than this is a stalled worker process: hold, kill and "
           "restart it", min=0.05, max=600.0),
-    Param("expert_compile", "eager", "the expert's Euler steps: eager, through torch.compile (fused C++ loops) or "
-          "ONNX Runtime, compiled before the expert is ready and checked against eager (which runs instead, with the "
-          "reason in the log, where it cannot): step = one step compiled (1.1 x less time a segment here; a start ~5 "
-          "s longer, 21 s the first time on a machine), loop = all steps as one graph (1.17 x; 5-19 s, 2-4 min the "
-          "first time), onnx = one step exported to ONNX Runtime (1.3 x; ~8 s at every start)",
+    Param("expert_compile", "onnx", "the expert's Euler steps: onnx = one step exported to ONNX Runtime (a segment "
+          "1.25 x less time than eager here; ~8 s at every start), or through torch.compile (fused C++ loops): step "
+          "= one step compiled (1.1 x; a start ~5 s longer, 21 s the first time on a machine), loop = all steps as "
+          "one graph (1.17 x; 5-19 s, 2-4 min the first time), or eager; compiled before the expert is ready and "
+          "checked against eager, which runs instead, with the reason in the log, where it cannot",
           choices=COMPILE_MODES),
     Param("expert_nice", 0, "niceness of the expert worker process (0: a user's own jobs; the control loop is raised "
           "above it where the OS allows: control_nice / control_rt_priority)", min=0, max=19),
@@ -126,7 +126,7 @@ class ExecutorNode(Node):
                            nice, self.delay if self.delay.active else None, compile=p["expert_compile"]),
                 timeout_s=p["expert_timeout_s"], log=lambda line: self.get_logger().info(line),
                 # a first compile on a loaded machine is minutes of progress, not a hung start
-                start_timeout_s=180.0 if p["expert_compile"] == "eager" else 900.0)
+                start_timeout_s={"eager": 180.0, "onnx": 300.0}.get(p["expert_compile"], 900.0))
             try:
                 info = load_interruptibly(lambda: self.worker.start(should_stop=lambda: not self.context.ok()),
                                           self.context)

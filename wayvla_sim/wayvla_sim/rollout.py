@@ -27,7 +27,7 @@ from wayvla_core.control.controller import Controller, ControllerConfig, ExpertJ
 from wayvla_core.control.validation import PlanLimits
 from wayvla_core.metrics import erase_endpoint
 from wayvla_core.robots import dual_ar5_5 as robot
-from wayvla_core.types import VALUE_BINS, Observation, Plan
+from wayvla_core.types import PLANNER_COMPILE_MODES, VALUE_BINS, Observation, Plan
 
 REPLAN = ("plan", "receding")
 PLANNERS = ("policy", "scripted")  # the checkpoint's planner, or the oracle plan of the scripted expert
@@ -50,6 +50,7 @@ class RolloutConfig:
     waypoint_pull: float = 0.0  # the expert's endpoint pulled this far to its waypoint (policy.pull_to_waypoint)
     expert_samples: int = 1  # flow samples averaged per expert call (Executor.samples)
     value_bins: str = "mode"  # the planner's greedy value bins: "mode" (argmax) or "median"
+    compile: str = "eager"  # the planner's passes and the expert's step: "eager" or "onnx" (ONNX Runtime)
 
     def __post_init__(self) -> None:
         if self.replan not in REPLAN:
@@ -70,6 +71,8 @@ class RolloutConfig:
             raise ValueError(f"expert_samples must be in 1..64, got {self.expert_samples}")
         if self.value_bins not in VALUE_BINS:
             raise ValueError(f"value_bins must be one of {VALUE_BINS}, got {self.value_bins!r}")
+        if self.compile not in PLANNER_COMPILE_MODES:
+            raise ValueError(f"compile must be one of {PLANNER_COMPILE_MODES}, got {self.compile!r}")
 
 
 def interpolate_actions(state: np.ndarray, waypoint, horizon: int, profile) -> np.ndarray:

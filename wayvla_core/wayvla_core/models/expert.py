@@ -269,14 +269,12 @@ class ActionExpert(nn.Module):
             # projections (``parameters()`` would cost 0.5 ms a call)
             key = (*key, stack.signature, _signature([self.action_in.weight, self.action_in.bias, self.type_embed,
                                                       *self.action_out.parameters()]))
-            if compiled.pick(key, lambda: EulerStepGraph(stack, out, dt)) is not None:
+            graph = lambda: EulerStepGraph(stack, out, dt)  # noqa: E731
+            if compiled.pick(key, graph) is not None:
                 ks = torch.stack([k.expand(B, -1, -1, -1) for k, _ in prefix_kv])  # [depth, B, KVH, P, hd]
                 vs = torch.stack([v.expand(B, -1, -1, -1) for _, v in prefix_kv])
-                for k in range(steps):  # picked each step: the first call's first step exports
-                    run = compiled.pick(key, lambda: EulerStepGraph(stack, out, dt))
-                    if run is None:  # the export failed or disagreed at the first step: eager from here on
-                        run = EulerStepGraph(stack, out, dt)
-                    x = run(x, ctok, cs[0], cs[1], bias, ks, vs, mods[k])
+                for k in range(steps):  # picked each step: the first call's first step exports (or falls back)
+                    x = (compiled.pick(key, graph) or graph())(x, ctok, cs[0], cs[1], bias, ks, vs, mods[k])
                 return x
             compiled = None  # not exported for this key: the eager steps below
         P, S = prefix_kv[0][0].shape[2], mask.shape[1]
