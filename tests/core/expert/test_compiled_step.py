@@ -50,22 +50,29 @@ def test_compiled_denoising_gives_the_eager_actions_for_any_instruction(mode: st
     o, w, n = short
     first = ex.actions(o, None, o.state, w, noise=n)  # compiles, checks against eager, answers eager's result
     assert ex.compile_status.startswith("compiled"), ex.compile_status
+    # every Euler step of both calls ran compiled (another prefix length too): one call a step, or one a loop
+    assert kept_function_matches_eager(ex, (short, long_), eager, first) == 2 * (steps if mode == "step" else 1)
+
+
+def kept_function_matches_eager(ex: Executor, scenes: tuple, eager: list, first: np.ndarray) -> int:
+    """Runs ``scenes`` through the expert's kept compiled / exported step (its calls counted) and checks their
+    actions, and the first call's, against ``eager``'s; -> how many calls the kept function took."""
     counted = CountingStep(ex.model.expert.compiled.fn)
     ex.model.expert.compiled.fn = counted
-    got = [ex.actions(o, None, o.state, w, noise=n) for o, w, n in (short, long_)]
-    # every Euler step of both calls ran compiled (another prefix length too): one call a step, or one a loop
-    assert counted.calls == 2 * (steps if mode == "step" else 1)
+    got = [ex.actions(o, None, o.state, w, noise=n) for o, w, n in scenes]
     np.testing.assert_allclose(first, eager[0], atol=ACTION_ATOL, rtol=0)
     for g, e in zip(got, eager, strict=True):
         np.testing.assert_allclose(g, e, atol=ACTION_ATOL, rtol=0)
     assert not np.allclose(got[0], got[1], atol=1e-3)  # two scenes, two answers: the comparison can fail
+    return counted.calls
 
 
-def test_shapes_it_was_not_compiled_for_run_the_eager_step():
+@pytest.mark.parametrize("mode", ["step", "onnx"])  # torch.compile, and ONNX Runtime (test_onnx_step.py)
+def test_shapes_it_was_not_compiled_for_run_the_eager_step(mode: str):
     torch.manual_seed(1)
     ex = Executor(random_init("tiny", "dual_arm", conditioning="suffix"), steps=4, seed=0)
     o, w, n = scene(ex, "warm up")
-    ex.compile()
+    ex.compile(mode)
     ex.actions(o, None, o.state, w, noise=n)  # compiled for one chunk and 4 steps
     compiled = ex.model.expert.compiled
     counted = compiled.fn = CountingStep(compiled.fn)

@@ -1,8 +1,8 @@
 """The expert's Euler step exported to ONNX and run by ONNX Runtime (``ActionExpert.compile_denoise("onnx")``, the
 executor node's ``expert_compile:=onnx``) against the eager steps: the same actions within float32 rounding, for the
 instruction it was exported with and for another (another prefix length: one export serves both), eager for
-shapes it was not exported for and for weights changed since (its graph holds the old ones), and eager with the
-reason where the export or ONNX Runtime fails or disagrees."""
+weights changed since (its graph holds the old ones; for other shapes see test_compiled_step.py), and eager with
+the reason where the export or ONNX Runtime fails or disagrees."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 import torch
-from test_compiled_step import ACTION_ATOL, CountingStep, scene
+from test_compiled_step import CountingStep, kept_function_matches_eager, scene
 
 from wayvla_core.models.compiled import Exported
 from wayvla_core.policy import Executor, random_init
@@ -29,38 +29,25 @@ def test_onnx_runtime_gives_the_eager_actions_for_any_instruction():
     o, w, n = short
     first = ex.actions(o, None, o.state, w, noise=n)  # exports, checks against eager, runs the other steps
     assert ex.compile_status.startswith("ONNX Runtime for x (1, "), ex.compile_status
-    counted = CountingStep(ex.model.expert.compiled.fn)
-    ex.model.expert.compiled.fn = counted
-    got = [ex.actions(o, None, o.state, w, noise=n) for o, w, n in (short, long_)]
-    assert counted.calls == 2 * 6  # every Euler step of both calls, the longer prefix too
-    np.testing.assert_allclose(first, eager[0], atol=ACTION_ATOL, rtol=0)
-    for g, e in zip(got, eager, strict=True):
-        np.testing.assert_allclose(g, e, atol=ACTION_ATOL, rtol=0)
-    assert not np.allclose(got[0], got[1], atol=1e-3)  # two scenes, two answers: the comparison can fail
+    # every Euler step of both calls, the longer prefix too
+    assert kept_function_matches_eager(ex, (short, long_), eager, first) == 2 * 6
 
 
-def test_other_shapes_and_changed_weights_run_the_eager_step():
+def test_weights_changed_since_the_export_run_the_eager_step():
+    # (other batch sizes and step sizes: test_compiled_step.py's shapes test, run for onnx too)
     torch.manual_seed(1)
     ex = Executor(random_init("tiny", "dual_arm", conditioning="suffix"), steps=4, seed=0)
     o, w, n = scene(ex, "warm up")
     ex.compile("onnx")
-    ex.actions(o, None, o.state, w, noise=n)  # exported for one chunk and 4 steps
+    ex.actions(o, None, o.state, w, noise=n)
     compiled = ex.model.expert.compiled
     counted = compiled.fn = CountingStep(compiled.fn)
-    ex.samples = 3  # three flow samples: a batch of 3
-    ex.generator.manual_seed(5)
-    got = ex.actions(o, None, o.state, w)
-    assert counted.calls == 0
-    ex.model.expert.compile_denoise("eager")
-    ex.generator.manual_seed(5)
-    np.testing.assert_allclose(got, ex.actions(o, None, o.state, w), atol=1e-6, rtol=0)
-    ex.samples = 1
     with torch.no_grad():  # what an optimizer step or load_state_dict does: the exported graph holds the old values
         ex.model.expert.action_out.weight.mul_(1.5)
         ex.model.expert.blocks[0].mlp.down_proj.weight.mul_(0.5)
-    changed = ex.actions(o, None, o.state, w, noise=n)
-    ex.model.expert.__dict__["compiled"] = compiled
-    np.testing.assert_allclose(ex.actions(o, None, o.state, w, noise=n), changed, atol=1e-6, rtol=0)
+    got = ex.actions(o, None, o.state, w, noise=n)
+    ex.model.expert.compile_denoise("eager")
+    np.testing.assert_allclose(got, ex.actions(o, None, o.state, w, noise=n), atol=1e-6, rtol=0)
     assert counted.calls == 0
 
 

@@ -61,23 +61,58 @@ def _close(got: torch.Tensor | tuple, ref: torch.Tensor | tuple, tolerance: floa
     return err <= tol, err, tol
 
 
-class Compiled:
+class _CheckedFirstCall:
+    """What ``Compiled`` and ``Exported`` share: the first call makes the fast function, runs it, runs the eager one
+    on the same inputs and keeps the fast one only if they agree; ``status`` says which runs and why."""
+
+    TOLERANCE = 1e-4  # max |fast - eager| of the first call in float32 (rounding: ~1e-7); bf16 / fp16: 4 units
+    # in the last place of the output's largest value (fusion rounds once, eager once per op)
+    FAILED = MISMATCH = KEPT = ""  # the status lines: what failed, what disagreed, what runs
+
+    def __init__(self, describe: Callable[[Hashable], str], status: str) -> None:
+        self.describe, self.status = describe, status
+        self.fn: Callable | None = None
+        self.key: Hashable | None = None  # what it was made for
+        self.eager_only = False  # making it failed or it disagreed: the eager path from now on
+        self.compile_s = 0.0
+
+    def _adopt(self, key: Hashable, make: Callable[[], Callable], eager: Callable, args: tuple) -> Any:
+        """The first call: eager's result, whichever function is kept."""
+        t0 = time.perf_counter()
+        try:
+            fn = make()
+            got = fn(*args)
+        except Exception as e:  # noqa: BLE001 - no compiler, no onnxruntime, an unsupported op: eager still works
+            self.eager_only = True
+            why = (str(e).strip().splitlines() or [""])[0][:200]
+            self.status = self.FAILED.format(why=f"{type(e).__name__}: {why}")
+            return eager(*args)
+        self.compile_s = time.perf_counter() - t0
+        ref = eager(*args)
+        ok, err, tol = _close(got, ref, self.TOLERANCE)
+        if not ok:
+            self.eager_only = True
+            self.status = self.MISMATCH.format(err=err, tol=tol)
+            return ref
+        self.fn, self.key = fn, key
+        self.status = self.KEPT.format(what=self.describe(key), s=self.compile_s, err=err)
+        return ref
+
+
+class Compiled(_CheckedFirstCall):
     """``fn`` through ``torch.compile`` for the key of its first call (see the module docstring).
 
     ``dynamic(args)`` lists the (tensor, dim) of those arguments whose sizes vary within a key; ``describe(key)``
     names the key in ``status``."""
 
-    TOLERANCE = 1e-4  # max |compiled - eager| of the first call in float32 (rounding: ~1e-7); bf16 / fp16: 4 units
-    # in the last place of the output's largest value (fusion rounds once, eager once per op)
+    FAILED = "eager: torch.compile failed ({why})"
+    MISMATCH = "eager: the compiled function differs from the eager one by {err:.2e} (> {tol:.1e})"
+    KEPT = "compiled for {what} in {s:.1f} s (max diff {err:.1e})"
 
     def __init__(self, fn: Callable, dynamic: Callable[[tuple], Sequence[tuple[torch.Tensor, int]]] = lambda a: (),
                  describe: Callable[[Hashable], str] = str) -> None:
-        self.eager, self.dynamic, self.describe = fn, dynamic, describe
-        self.fn: Callable | None = None
-        self.key: Hashable | None = None  # what it was compiled for
-        self.status = "not compiled yet (the first call compiles)"
-        self.eager_only = False  # compiling failed or disagreed: ``fn`` from now on
-        self.compile_s = 0.0
+        super().__init__(describe, "not compiled yet (the first call compiles)")
+        self.eager, self.dynamic = fn, dynamic
 
     def pick(self, key: Hashable) -> Callable:
         """The function to call for ``key``: the compiled one, the first call's (which compiles), or ``fn``."""
@@ -88,29 +123,15 @@ class Compiled:
         return lambda *args: self._first(key, *args)
 
     def _first(self, key: Hashable, *args: Any) -> Any:
-        t0 = time.perf_counter()
-        try:
+        def make() -> Callable:
             for t, dim in self.dynamic(args):
                 torch._dynamo.mark_dynamic(t, dim % t.dim())
-            fn = torch.compile(self.eager, fullgraph=True)
-            got = fn(*args)
-        except Exception as e:  # noqa: BLE001 - no compiler, an unsupported platform: the eager function still works
-            self.eager_only = True
-            self.status = f"eager: torch.compile failed ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
-            return self.eager(*args)
-        self.compile_s = time.perf_counter() - t0
-        ref = self.eager(*args)
-        ok, err, tol = _close(got, ref, self.TOLERANCE)
-        if not ok:
-            self.eager_only = True
-            self.status = f"eager: the compiled function differs from the eager one by {err:.2e} (> {tol:.1e})"
-            return ref
-        self.fn, self.key = fn, key
-        self.status = f"compiled for {self.describe(key)} in {self.compile_s:.1f} s (max diff {err:.1e})"
-        return ref
+            return torch.compile(self.eager, fullgraph=True)
+
+        return self._adopt(key, make, self.eager, args)
 
 
-class Exported:
+class Exported(_CheckedFirstCall):
     """A tensors-only module (one output or a tuple) exported to ONNX for the key of its first call and run by ONNX
     Runtime (CPU), checked against its eager forward: ``Compiled``'s contract (see the module docstring).
 
@@ -119,16 +140,14 @@ class Exported:
     module for ``key`` (only on the first call). ``dynamic(args)`` maps input names to {dim: torch.export.Dim} for
     the sizes that vary within a key; ``threads``: ONNX Runtime's intra-op threads (default: torch's)."""
 
-    TOLERANCE = Compiled.TOLERANCE
+    FAILED = "eager: the ONNX export failed ({why})"
+    MISMATCH = "eager: ONNX Runtime's result differs from the eager one by {err:.2e} (> {tol:.1e})"
+    KEPT = "ONNX Runtime for {what}, exported in {s:.1f} s (max diff {err:.1e})"
 
     def __init__(self, dynamic: Callable[[tuple], dict[str, dict[int, Any]]] = lambda a: {},
                  describe: Callable[[Hashable], str] = str, threads: int | None = None) -> None:
-        self.dynamic, self.describe, self.threads = dynamic, describe, threads
-        self.fn: Callable | None = None
-        self.key: Hashable | None = None
-        self.status = "not exported yet (the first call exports)"
-        self.eager_only = False
-        self.compile_s = 0.0
+        super().__init__(describe, "not exported yet (the first call exports)")
+        self.dynamic, self.threads = dynamic, threads
 
     def pick(self, key: Hashable, build: Callable[[], torch.nn.Module]) -> Callable | None:
         if self.fn is not None:
@@ -137,25 +156,8 @@ class Exported:
             return None
         return lambda *args: self._first(key, build(), *args)
 
-    def _first(self, key: Hashable, module: torch.nn.Module, *args: torch.Tensor) -> torch.Tensor:
-        t0 = time.perf_counter()
-        try:
-            run = self._export(module, args)
-            got = run(*args)
-        except Exception as e:  # noqa: BLE001 - no onnxruntime, an op the exporter lacks: the eager path still works
-            self.eager_only = True
-            self.status = f"eager: the ONNX export failed ({type(e).__name__}: {str(e).strip().splitlines()[0][:200]})"
-            return module(*args)
-        self.compile_s = time.perf_counter() - t0
-        ref = module(*args)
-        ok, err, tol = _close(got, ref, self.TOLERANCE)
-        if not ok:
-            self.eager_only = True
-            self.status = f"eager: ONNX Runtime's result differs from the eager one by {err:.2e} (> {tol:.1e})"
-            return ref
-        self.fn, self.key = run, key
-        self.status = f"ONNX Runtime for {self.describe(key)}, exported in {self.compile_s:.1f} s (max diff {err:.1e})"
-        return ref
+    def _first(self, key: Hashable, module: torch.nn.Module, *args: torch.Tensor) -> Any:
+        return self._adopt(key, lambda: self._export(module, args), module, args)
 
     def _export(self, module: torch.nn.Module, args: tuple[torch.Tensor, ...]) -> Callable[..., torch.Tensor]:
         try:
