@@ -353,9 +353,11 @@ class PlannerModel(nn.Module):
         bias = cur.bias[:, :, t0 : t0 + n, : start + n]
         cs = (cur.cs[0][:, t0 : t0 + n], cur.cs[1][:, t0 : t0 + n])
         cur.done = t0 + n
-        exported = None if self.compiled_passes is None else self.compiled_passes.setdefault(n, Exported(
-            describe=lambda key: f"{key[0][1]}-token passes", dynamic=lambda a: {
-                "bias": {3: CACHED + a[0].shape[1]}, "ks": {3: CACHED}, "vs": {3: CACHED}}))
+        exported = None if self.compiled_passes is None else self.compiled_passes.get(n)
+        if exported is None and self.compiled_passes is not None:  # this pass length's first pass exports it
+            exported = self.compiled_passes[n] = Exported(describe=lambda key: f"{key[0][1]}-token passes",
+                                                          dynamic=lambda a: {"bias": {3: CACHED + a[0].shape[1]},
+                                                                             "ks": {3: CACHED}, "vs": {3: CACHED}})
         if exported is not None:  # ONNX Runtime; the weights baked in are part of the key
             key = (tuple(emb.shape), emb.dtype, emb.device, cur.stack.signature,
                    _signature([self.backbone.norm.weight]))
