@@ -79,3 +79,17 @@ def test_an_onnx_runtime_step_that_disagrees_is_not_used(monkeypatch):
                                         "(> 1.0e-04)"), ex.compile_status
     assert ex.model.expert.compiled.fn is None
     np.testing.assert_allclose(got, expected, atol=1e-6, rtol=0)
+
+
+def test_a_stack_too_large_for_one_onnx_file_runs_eager_without_exporting(monkeypatch):
+    torch.manual_seed(4)
+    ex = Executor(random_init("tiny", "dual_arm", conditioning="ngm"), steps=3, seed=0)
+    o, w, n = scene(ex, "warm up")
+    expected = ex.actions(o, None, o.state, w, noise=n)
+    monkeypatch.setattr(Exported, "MAX_BYTES", 1000)  # a pi05 expert's stack is ~1.2 GB in fp32, its backbone ~8
+    monkeypatch.setattr(torch.onnx, "export", lambda *a, **k: pytest.fail("exported a graph over the limit"))
+    ex.compile("onnx")
+    np.testing.assert_allclose(ex.actions(o, None, o.state, w, noise=n), expected, atol=1e-6, rtol=0)
+    assert ex.compile_status.startswith("eager: the ONNX export failed (RuntimeError: the graph's weights ("), \
+        ex.compile_status
+    assert "exceed ONNX's 2 GB file limit" in ex.compile_status

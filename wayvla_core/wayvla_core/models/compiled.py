@@ -140,6 +140,8 @@ class Exported(_CheckedFirstCall):
     module for ``key`` (only on the first call). ``dynamic(args)`` maps input names to {dim: torch.export.Dim} for
     the sizes that vary within a key; ``threads``: ONNX Runtime's intra-op threads (default: torch's)."""
 
+    MAX_BYTES = 2_000_000_000  # ONNX's protobuf file limit: a pi05-sized stack runs eager rather than try
+
     FAILED = "eager: the ONNX export failed ({why})"
     MISMATCH = "eager: ONNX Runtime's result differs from the eager one by {err:.2e} (> {tol:.1e})"
     KEPT = "ONNX Runtime for {what}, exported in {s:.1f} s (max diff {err:.1e})"
@@ -164,6 +166,12 @@ class Exported(_CheckedFirstCall):
             import onnxruntime as ort
         except ImportError as e:
             raise RuntimeError("onnxruntime is not installed (requirements.txt has it: make setup)") from e
+        devices = sorted({str(a.device) for a in args if a.device.type != "cpu"})
+        if devices:  # the CPU provider; a GPU's passes run eager (bench/gpu.py)
+            raise RuntimeError(f"ONNX Runtime runs on the CPU here; the inputs are on {', '.join(devices)}")
+        size = getattr(module, "nbytes", lambda: 0)()
+        if size > self.MAX_BYTES:
+            raise RuntimeError(f"the graph's weights ({size / 1e9:.1f} GB) exceed ONNX's 2 GB file limit")
         names = list(module.forward.__code__.co_varnames[1: 1 + len(args)])
         shapes = {n: self.dynamic(args).get(n) for n in names}
         # the exporter narrates each phase on stdout and warns of torchvision's missing ops: quiet, a node's log

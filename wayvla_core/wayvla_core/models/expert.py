@@ -362,6 +362,9 @@ class EulerStepGraph(nn.Module):
         with torch.inference_mode(False):  # constants of a graph, not inference tensors
             self.w_in, self.b_in = w_in.detach().clone(), b_in.detach().clone()
 
+    def nbytes(self) -> int:
+        return self.stack.nbytes() + sum(t.numel() * t.element_size() for t in (self.w_in, self.b_in))
+
     def forward(self, x: Tensor, ctok: Tensor, cos: Tensor, sin: Tensor, bias: Tensor, ks: Tensor, vs: Tensor,
                 mods: Tensor) -> Tensor:
         out = (self.w_in, self.b_in, self.action_out, self.eps)

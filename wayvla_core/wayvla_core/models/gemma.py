@@ -445,6 +445,11 @@ class FastStack:
                     eps1=b.input_layernorm.eps, eps2=b.post_attention_layernorm.eps,
                 ))
 
+    def nbytes(self) -> int:
+        """Bytes of the weights a pass reads (what an exported graph of this stack holds)."""
+        return sum(t.numel() * t.element_size() for b in self.blocks for t in vars(b).values()
+                   if isinstance(t, torch.Tensor))
+
     @classmethod
     def of(cls, owner: nn.Module, blocks: Sequence[Block], attr: str = "_fast_stack") -> FastStack:
         cached = owner.__dict__.get(attr)

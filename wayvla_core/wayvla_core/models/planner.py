@@ -145,6 +145,9 @@ class PassGraph(nn.Module):
         with torch.inference_mode(False):  # a constant of the graph, not an inference tensor
             self.norm = 1.0 + backbone.norm.weight.detach().clone()
 
+    def nbytes(self) -> int:
+        return self.stack.nbytes()
+
     def forward(self, emb: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, bias: torch.Tensor, ks: torch.Tensor,
                 vs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         new: list[tuple[torch.Tensor, torch.Tensor]] = []
