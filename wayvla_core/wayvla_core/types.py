@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -44,3 +45,12 @@ class Observation:
     # None: thresholded from the measured widths in ``state``, which reads a gripper closed on an object (held
     # open by it) as open, so only right while nothing is held (e.g. at the start of an episode).
     gripper_closed: np.ndarray | None = None
+
+
+def blank_observation(cfg: Any, profile: Any) -> Observation:
+    """Black images of a model config's cameras (``cfg.cameras``, ``cfg.image_size``), the profile's zero
+    configuration with open grippers, "warm up": the input of a node's warm-up call."""
+    s = np.zeros(profile.action_dim)
+    s[profile.n_config:] = profile.gripper_widths(np.zeros(profile.n_gripper, dtype=bool))
+    img = np.zeros((cfg.image_size, cfg.image_size, 3), dtype=np.uint8)
+    return Observation({c: img for c in cfg.cameras}, s, "warm up")

@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from wayvla_core.control.controller import ExpertResult
-from wayvla_core.types import Observation, Waypoint
+from wayvla_core.types import Observation, Waypoint, blank_observation
 
 
 class ExpertWorkerError(RuntimeError):
@@ -113,14 +113,6 @@ def _die_with_parent() -> None:
     parent killed: a killed node leaves no orphan computing."""
     with contextlib.suppress(Exception):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-
-
-def blank_observation(cfg: Any, profile: Any) -> Observation:
-    """Black images of a model's cameras, the zero configuration with open grippers, "warm up": a warm-up input."""
-    s = np.zeros(profile.action_dim)
-    s[profile.n_config:] = profile.gripper_widths(np.zeros(profile.n_gripper, dtype=bool))
-    img = np.zeros((cfg.image_size, cfg.image_size, 3), dtype=np.uint8)
-    return Observation({c: img for c in cfg.cameras}, s, "warm up")
 
 
 def warm_up(policy: Any, profile: Any) -> None:

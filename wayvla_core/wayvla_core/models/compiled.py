@@ -173,7 +173,8 @@ class Exported(_CheckedFirstCall):
         if size > self.MAX_BYTES:
             raise RuntimeError(f"the graph's weights ({size / 1e9:.1f} GB) exceed ONNX's 2 GB file limit")
         names = list(module.forward.__code__.co_varnames[1: 1 + len(args)])
-        shapes = {n: self.dynamic(args).get(n) for n in names}
+        dynamic = self.dynamic(args)
+        shapes = {n: dynamic.get(n) for n in names}
         # the exporter narrates each phase on stdout and warns of torchvision's missing ops: quiet, a node's log
         # gets the status line instead
         quiet = logging.getLogger("torch.onnx")
