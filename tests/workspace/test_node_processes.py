@@ -106,6 +106,29 @@ def test_node_exits_cleanly_on_sigterm(tmp_path: Path, package: str, executable:
 
 
 @pytest.mark.integration
+@pytest.mark.parametrize(("package", "executable", "args"), [
+    ("wayvla_planner_node", "planner", ["planner_compile:=onnx"]),
+    # an in-process expert (no worker) exports in the node's own warm-up
+    ("wayvla_executor_node", "executor", ["expert_compile:=onnx", "expert_process:=false"]),
+], ids=["planner", "executor"])
+def test_a_node_stopped_while_it_exports_its_graphs_exits_at_once(tmp_path: Path, package: str, executable: str,
+                                                                   args: list[str]) -> None:
+    ros_args = ["--ros-args", "-p", "checkpoint:=random:small"] + [a for kv in args for a in ("-p", kv)]
+    with ros_test_node() as (node, env):
+        proc = NodeProcess(package, executable, ros_args, env, tmp_path / "node.log")
+        try:  # stopped once the warm-up call that exports has begun
+            assert spin_until(node, lambda: "a warm-up" in proc.output(), timeout=60), proc.output()
+            time.sleep(0.5)
+            rc, seconds = proc.stop(signal.SIGTERM)
+        finally:
+            proc.kill()
+    log = proc.output()
+    assert "ONNX Runtime for" not in log, log  # stopped before the export ended: the test can fail
+    assert rc == 0, log
+    assert seconds < 2.0, f"shutdown took {seconds:.2f} s"
+
+
+@pytest.mark.integration
 def test_sigusr1_prints_every_thread_and_the_node_goes_on(tmp_path: Path) -> None:
     """A node that seems stuck is asked where it is (`kill -USR1 PID`): its threads' stacks go to its log, and
     it keeps serving."""

@@ -147,7 +147,9 @@ class ExecutorNode(Node):
                 # the expert's steps only (a shared model's planner is untouched), compiled by a warm-up call here,
                 # not on the first segment
                 self.expert.compile(p["expert_compile"])
-                warm_up(self.expert, self.profile)
+                self.get_logger().info(f"expert denoising: a warm-up call compiles it ({p['expert_compile']}; "
+                                       "seconds)")
+                load_interruptibly(lambda: warm_up(self.expert, self.profile), self.context)  # stoppable meanwhile
                 self.get_logger().info(f"expert denoising: {self.expert.compile_status}")
         p["cameras"] = resolve_cameras(self.expert, p["cameras"])
         self.dt = 1.0 / p["control_rate_hz"]

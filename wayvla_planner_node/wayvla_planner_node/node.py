@@ -101,8 +101,10 @@ class PlannerNode(Node):
         if mode == "eager" or not hasattr(self.planner, "compile"):
             return
         self.planner.compile(mode)
-        cfg = self.planner.model.cfg
-        self.planner.plan(blank_observation(cfg, self.profile), decoder=self.params["decoder"])
+        self.get_logger().info(f"planner passes: a warm-up plan exports them ({mode}; seconds)")
+        obs = blank_observation(self.planner.model.cfg, self.profile)
+        # seconds: a node stopped meanwhile ends now, not after the export (as while its model loads)
+        load_interruptibly(lambda: self.planner.plan(obs, decoder=self.params["decoder"]), self.context)
         self.get_logger().info(f"planner passes: {self.planner.compile_status}")
 
     # ------------------------------------------------------------------ callbacks (never block)
