@@ -219,9 +219,11 @@ def test_onnx_inference_plays_the_eager_episode(capsys):
         assert main(["--checkpoint", "random:tiny", "--task", TASK, "--seeds", "1", "--step-budget", "40",
                      "--workers", "1", "--compile", mode, "--json"]) == 0
         runs[mode] = json.loads(capsys.readouterr().out)
-    w = evaluate._WORKER  # the onnx run's planner passes and expert step ran through ONNX Runtime
-    assert w.planner.compile_status.startswith("ONNX Runtime for 19-token passes"), w.planner.compile_status
+    w = evaluate._WORKER  # the onnx run's prefill, planner passes and expert step ran through ONNX Runtime
+    assert w.planner.compile_status.startswith("ONNX Runtime for the prefill, "), w.planner.compile_status
+    assert "; ONNX Runtime for 19-token passes" in w.planner.compile_status, w.planner.compile_status
     assert w.executor.compile_status.startswith("ONNX Runtime for x (1, "), w.executor.compile_status
+    assert "; ONNX Runtime for the prefill" in w.executor.compile_status, w.executor.compile_status
     assert runs["onnx"]["config"]["compile"] == "onnx"
     eager, onnx = runs["eager"]["episodes"][0], runs["onnx"]["episodes"][0]
     # within float rounding: the same plans, the same commands, so the same episode

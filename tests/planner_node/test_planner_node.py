@@ -4,6 +4,7 @@ injected latency are carried on the plan; and the plain pieces (latency injectio
 from __future__ import annotations
 
 import itertools
+import re
 import time
 from pathlib import Path
 
@@ -147,6 +148,8 @@ def test_a_planner_asked_for_onnx_passes_exports_them_at_start_and_plans(tmp_pat
             stop_all(procs)
     log = procs[1].output()
     # exported by the warm-up plan, before the first request: Block-AR's one pass length
-    assert "planner passes: ONNX Runtime for 19-token passes, exported in" in log, log
+    made = "(exported|read from the cache) in"  # an earlier test's export of these weights may be on disk
+    assert re.search(f"planner passes: ONNX Runtime for the prefill, {made} .*; ONNX Runtime for 19-token passes, "
+                     f"{made}", log), log
     assert log.index("planner passes:") < log.index("planner serving"), log
     assert rec.plans[0][1].decoder == "block_ar" and rec.plans[0][1].backbone_passes >= 2

@@ -115,7 +115,8 @@ def test_a_node_stopped_while_it_exports_its_graphs_exits_at_once(tmp_path: Path
                                                                    args: list[str]) -> None:
     ros_args = ["--ros-args", "-p", "checkpoint:=random:small"] + [a for kv in args for a in ("-p", kv)]
     with ros_test_node() as (node, env):
-        proc = NodeProcess(package, executable, ros_args, env, tmp_path / "node.log")
+        # no export cache: an earlier test's export of these weights would end the warm-up before the stop
+        proc = NodeProcess(package, executable, ros_args, dict(env, WAYVLA_ONNX_CACHE="off"), tmp_path / "node.log")
         try:  # stopped once the warm-up call that exports has begun
             assert spin_until(node, lambda: "a warm-up" in proc.output(), timeout=60), proc.output()
             time.sleep(0.5)

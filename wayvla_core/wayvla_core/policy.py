@@ -215,13 +215,18 @@ class Executor(_PolicyBase):
         """The expert's Euler steps through ``torch.compile`` or ONNX Runtime (``ActionExpert.compile_denoise``:
         ``"step"``, ``"loop"``, ``"onnx"`` or ``"eager"``): the next call compiles or exports (seconds, once per
         process) and checks it against the eager steps, falling back to eager where it cannot. ``compile_status``
-        says which runs."""
+        says which runs. With ``"onnx"`` the prefix (``PlannerModel.compile_prefill``) goes through ONNX Runtime too
+        (co-located, the planner's prefill is the same one)."""
         self.model.expert.compile_denoise(mode)
+        self.model.planner.compile_prefill("onnx" if mode == "onnx" else "eager")
 
     @property
     def compile_status(self) -> str:
-        c = self.model.expert.compiled
-        return "eager (not asked to compile)" if c is None else c.status
+        c, e = self.model.expert.compiled, self.model.planner.compiled_prefill
+        if c is None and e is None:
+            return "eager (not asked to compile)"
+        prefix = "prefix eager" if e is None else e.status if e.fn is not None else f"prefix {e.status}"
+        return f"{'steps eager' if c is None else c.status}; {prefix}"
 
     def _waypoint(self, waypoint: Waypoint) -> tuple[np.ndarray, np.ndarray, int]:
         p = self.profile

@@ -144,13 +144,13 @@ class ExecutorNode(Node):
                     self.get_logger().warning(f"denoise_steps {p['denoise_steps']} ignored: the policy "
                                               f"{type(self.expert).__name__} has no Euler steps to set")
             if p["expert_compile"] != "eager" and hasattr(self.expert, "compile"):
-                # the expert's steps only (a shared model's planner is untouched), compiled by a warm-up call here,
-                # not on the first segment
+                # the expert's steps (and with onnx the prefix: a shared model's planner prefill is that one),
+                # compiled by a warm-up call here, not on the first segment
                 self.expert.compile(p["expert_compile"])
-                self.get_logger().info(f"expert denoising: a warm-up call compiles it ({p['expert_compile']}; "
+                self.get_logger().info(f"expert inference: a warm-up call compiles it ({p['expert_compile']}; "
                                        "seconds)")
                 load_interruptibly(lambda: warm_up(self.expert, self.profile), self.context)  # stoppable meanwhile
-                self.get_logger().info(f"expert denoising: {self.expert.compile_status}")
+                self.get_logger().info(f"expert inference: {self.expert.compile_status}")
         p["cameras"] = resolve_cameras(self.expert, p["cameras"])
         self.dt = 1.0 / p["control_rate_hz"]
         cfg = ControllerConfig(dt=self.dt, replan_mode=p["replan_mode"], lookahead_ticks=p["lookahead_ticks"],

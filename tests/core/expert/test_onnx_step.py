@@ -29,6 +29,7 @@ def test_onnx_runtime_gives_the_eager_actions_for_any_instruction():
     o, w, n = short
     first = ex.actions(o, None, o.state, w, noise=n)  # exports, checks against eager, runs the other steps
     assert ex.compile_status.startswith("ONNX Runtime for x (1, "), ex.compile_status
+    assert "; ONNX Runtime for the prefill, " in ex.compile_status, ex.compile_status  # the prefix too
     # every Euler step of both calls, the longer prefix too
     assert kept_function_matches_eager(ex, (short, long_), eager, first) == 2 * 6
 

@@ -16,17 +16,25 @@ inputs on the first call: each must write before it reads what it writes).
 ``Exported`` does the same for a module whose forward takes tensors only and writes nothing in place (its weights
 and constants bound into it: ``torch.onnx.export``, the dynamo exporter, keeps them as initializers): ONNX Runtime
 runs the graph with its own kernels and a dispatch cost of about a microsecond an op, where eager PyTorch pays
-several. The weights are baked in, so the key must change when they do.
+several. The weights are baked in, so the key must change when they do. An export is kept on disk
+(``$WAYVLA_ONNX_CACHE``, default ``~/.cache/wayvla/onnx``; ``off``: none), named by a hash of what makes the graph:
+the versions of torch and ONNX Runtime, this package's model code, the input shapes and every tensor and constant
+the module bakes in. A later process with the same weights reads it (a fraction of a second, not seconds); the first
+call still checks it against eager.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import logging
+import os
+import tempfile
 import time
 import warnings
 from collections.abc import Callable, Hashable, Sequence
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -71,6 +79,7 @@ class _CheckedFirstCall:
 
     def __init__(self, describe: Callable[[Hashable], str], status: str) -> None:
         self.describe, self.status = describe, status
+        self.how = "made"  # the KEPT line's verb: how the fast function came about
         self.fn: Callable | None = None
         self.key: Hashable | None = None  # what it was made for
         self.eager_only = False  # making it failed or it disagreed: the eager path from now on
@@ -95,7 +104,7 @@ class _CheckedFirstCall:
             self.status = self.MISMATCH.format(err=err, tol=tol)
             return ref
         self.fn, self.key = fn, key
-        self.status = self.KEPT.format(what=self.describe(key), s=self.compile_s, err=err)
+        self.status = self.KEPT.format(what=self.describe(key), s=self.compile_s, err=err, how=self.how)
         return ref
 
 
@@ -144,7 +153,7 @@ class Exported(_CheckedFirstCall):
 
     FAILED = "eager: the ONNX export failed ({why})"
     MISMATCH = "eager: ONNX Runtime's result differs from the eager one by {err:.2e} (> {tol:.1e})"
-    KEPT = "ONNX Runtime for {what}, exported in {s:.1f} s (max diff {err:.1e})"
+    KEPT = "ONNX Runtime for {what}, {how} in {s:.1f} s (max diff {err:.1e})"
 
     def __init__(self, dynamic: Callable[[tuple], dict[str, dict[int, Any]]] = lambda a: {},
                  describe: Callable[[Hashable], str] = str, threads: int | None = None) -> None:
@@ -175,6 +184,38 @@ class Exported(_CheckedFirstCall):
         names = list(module.forward.__code__.co_varnames[1: 1 + len(args)])
         dynamic = self.dynamic(args)
         shapes = {n: dynamic.get(n) for n in names}
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = self.threads or torch.get_num_threads()
+        opts.inter_op_num_threads = 1
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")  # a shared machine: no busy waits
+        path = cache_file(module, args, shapes)
+        sess = None
+        if path is not None and path.is_file():
+            try:
+                sess = ort.InferenceSession(path.read_bytes(), opts, providers=["CPUExecutionProvider"])
+                self.how = "read from the cache"
+            except Exception:  # noqa: BLE001 - a truncated or foreign file: export anew and replace it
+                sess = None
+        if sess is None:
+            model = self._export_proto(module, args, names, shapes)
+            sess = ort.InferenceSession(model, opts, providers=["CPUExecutionProvider"])
+            self.how = "exported"
+            if path is not None:
+                _write_atomically(path, model)
+        inputs = [i.name for i in sess.get_inputs()]
+        if inputs != names:
+            raise RuntimeError(f"the exported graph takes {inputs}, not {names}")
+
+        def run(*tensors: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, ...]:
+            feed = {n: np.ascontiguousarray(t.detach().numpy()) for n, t in zip(names, tensors, strict=True)}
+            outs = [torch.from_numpy(o) for o in sess.run(None, feed)]
+            return outs[0] if len(outs) == 1 else tuple(outs)
+
+        return run
+
+    @staticmethod
+    def _export_proto(module: torch.nn.Module, args: tuple[torch.Tensor, ...], names: list[str],
+                      shapes: dict[str, Any]) -> bytes:
         # the exporter narrates each phase on stdout and warns of torchvision's missing ops: quiet, a node's log
         # gets the status line instead
         quiet = logging.getLogger("torch.onnx")
@@ -188,19 +229,71 @@ class Exported(_CheckedFirstCall):
                                             dynamic_shapes=shapes, dynamo=True, optimize=True, verbose=False)
         finally:
             quiet.setLevel(level)
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = self.threads or torch.get_num_threads()
-        opts.inter_op_num_threads = 1
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")  # a shared machine: no busy waits
-        sess = ort.InferenceSession(program.model_proto.SerializeToString(), opts,
-                                    providers=["CPUExecutionProvider"])
-        inputs = [i.name for i in sess.get_inputs()]
-        if inputs != names:
-            raise RuntimeError(f"the exported graph takes {inputs}, not {names}")
+        return program.model_proto.SerializeToString()
 
-        def run(*tensors: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, ...]:
-            feed = {n: np.ascontiguousarray(t.detach().numpy()) for n, t in zip(names, tensors, strict=True)}
-            outs = [torch.from_numpy(o) for o in sess.run(None, feed)]
-            return outs[0] if len(outs) == 1 else tuple(outs)
 
-        return run
+def cache_dir() -> Path | None:
+    """Where exports are kept: ``$WAYVLA_ONNX_CACHE`` (``off``, ``0`` or empty: nowhere), else
+    ``$XDG_CACHE_HOME/wayvla/onnx`` (``~/.cache/wayvla/onnx``)."""
+    v = os.environ.get("WAYVLA_ONNX_CACHE")
+    if v is not None:
+        return None if v.strip().lower() in ("", "0", "off", "none") else Path(v).expanduser()
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "wayvla" / "onnx"
+
+
+def _baked(module: torch.nn.Module) -> list:
+    """Every tensor and constant a tensors-only module's graph holds: its (and its submodules') parameters and
+    buffers, its plain tensor and number attributes, and the ``baked()`` of what has one (a ``FastStack``)."""
+    out: list = [type(module).__qualname__, *module.state_dict().items()]
+    for name, v in sorted(vars(module).items()):
+        if name.startswith("_"):  # nn.Module's own tables: state_dict has their tensors
+            continue
+        if isinstance(v, torch.Tensor | int | float | str | bool) or v is None:
+            out.append((name, v))
+        elif callable(getattr(v, "baked", None)):
+            out.append((name, *v.baked()))
+    return out
+
+
+def _hash(h: Any, v: Any) -> None:
+    if isinstance(v, tuple | list):
+        h.update(f"({len(v)}".encode())
+        for x in v:
+            _hash(h, x)
+    elif isinstance(v, torch.Tensor):
+        t = v.detach().cpu().contiguous()
+        h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy())
+    else:
+        h.update(repr(v).encode())
+
+
+def cache_file(module: torch.nn.Module, args: tuple[torch.Tensor, ...], shapes: dict[str, Any]) -> Path | None:
+    """The on-disk name of ``module``'s export for ``args`` (None where the cache is off)."""
+    folder = cache_dir()
+    if folder is None:
+        return None
+    import onnxruntime as ort
+
+    h = hashlib.sha256()
+    code = sorted(Path(__file__).parent.glob("*.py"))  # the graphs' code: wayvla_core.models
+    _hash(h, [torch.__version__, ort.__version__, *(f.read_bytes() for f in code)])
+    _hash(h, [(tuple(a.shape), str(a.dtype)) for a in args])
+    _hash(h, sorted((n, sorted((d, repr(x)) for d, x in s.items())) for n, s in shapes.items() if s))
+    _hash(h, _baked(module))
+    return folder / f"{type(module).__name__}-{h.hexdigest()[:32]}.onnx"
+
+
+def _write_atomically(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in its folder (a reader sees all of it or none); a cache
+    that cannot be written (read-only home, full disk) is skipped."""
+    with contextlib.suppress(OSError):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            os.replace(tmp, path)
+        except OSError:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)

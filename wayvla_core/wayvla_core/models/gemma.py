@@ -450,6 +450,11 @@ class FastStack:
         return sum(t.numel() * t.element_size() for b in self.blocks for t in vars(b).values()
                    if isinstance(t, torch.Tensor))
 
+    def baked(self) -> list:
+        """What an exported graph of this stack holds (``compiled.Exported``'s on-disk cache key): its config, whether
+        fused, every derived weight."""
+        return [repr(self.cfg), self.fused, *(v for b in self.blocks for v in vars(b).values())]
+
     @classmethod
     def of(cls, owner: nn.Module, blocks: Sequence[Block], attr: str = "_fast_stack") -> FastStack:
         cached = owner.__dict__.get(attr)
@@ -480,7 +485,7 @@ class FastStack:
         B, T, _ = a.shape
         q, k, v = self._qkv(b, a, cs)
         if isinstance(cache, PrefixKV):
-            kk, vv = torch.cat([cache.ks[i], k], 2), torch.cat([cache.vs[i], v], 2)
+            kk, vv = (k, v) if cache.ks is None else (torch.cat([cache.ks[i], k], 2), torch.cat([cache.vs[i], v], 2))
             if cache.new is not None:
                 cache.new.append((k, v))
         else:

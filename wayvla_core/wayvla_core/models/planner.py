@@ -155,6 +155,34 @@ class PassGraph(nn.Module):
         return rms(x, self.norm, self.eps), torch.stack([k for k, _ in new]), torch.stack([v for _, v in new])
 
 
+TEXT = torch.export.Dim("text", min=1, max=4096)  # instruction tokens of a prefill (the columns any sample uses)
+
+
+class PrefillGraph(nn.Module):
+    """The prefix pass of the inference path: images through the vision tower, instruction and state ids embedded,
+    one bidirectional pass of the backbone's blocks: the tensors-only function that ``Exported`` hands to the ONNX
+    exporter (images [B * n_cam, 3, H, W], text_ids [B, T], state_ids [B, L], cos / sin [B, P, 1, hd], bias
+    [B, 1, P, P]) -> the prefix's K and V [depth, B, KVH, P, hd], for the caller's cache. The vision tower and the
+    embedding table are submodules (the exporter bakes them in); the final norm is not run (no prefix hidden state
+    is read)."""
+
+    def __init__(self, model: PlannerModel, stack: FastStack) -> None:
+        super().__init__()
+        self.vision, self.backbone, self.stack = model.vision, model.backbone, stack
+
+    def nbytes(self) -> int:
+        return self.stack.nbytes() + sum(p.numel() * p.element_size() for p in self.vision.parameters()) + \
+            self.backbone.embed_tokens.weight.numel() * self.backbone.embed_tokens.weight.element_size()
+
+    def forward(self, images: torch.Tensor, text_ids: torch.Tensor, state_ids: torch.Tensor, cos: torch.Tensor,
+                sin: torch.Tensor, bias: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        img = self.vision(images).reshape(state_ids.shape[0], -1, self.backbone.cfg.width)  # [B, n_cam * N, W]
+        emb = torch.cat([img, self.backbone.embed(text_ids), self.backbone.embed(state_ids)], dim=1)
+        new: list[tuple[torch.Tensor, torch.Tensor]] = []
+        self.stack.run(emb, (cos, sin), bias, PrefixKV(None, None, new), 0)
+        return torch.stack([k for k, _ in new]), torch.stack([v for _, v in new])
+
+
 class PlannerModel(nn.Module):
     def __init__(self, cfg: WayvlaConfig, tokenizer: WaypointTokenizer, text_tokenizer: TextTokenizer | None = None):
         super().__init__()
@@ -234,15 +262,21 @@ class PlannerModel(nn.Module):
         Text columns that are padding in every sample are dropped: padding is never attended to and takes no
         RoPE position, so the result is exact and the prefill costs what the instruction's length costs.
         """
+        B = x.images.shape[0]
+        images, text_ids, pad = self._prefix_tokens(x)
+        img = self.vision(images).reshape(B, -1, self.cfg.backbone.width)  # [B, n_cam*N, W]
+        emb = torch.cat([img, self.backbone.embed(text_ids), self.backbone.embed(x.state_ids)], dim=1)
+        return emb, pad
+
+    def _prefix_tokens(self, x: PrefixInputs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> (images [B * n_cam, 3, H, W] in the model's dtype, the used text columns' ids [B, T], pad [B, P])."""
         B, n_cam = x.images.shape[:2]
         used = ~x.text_pad.all(0)
         text_ids, text_pad = x.text_ids[:, used], x.text_pad[:, used]
         images = x.images.flatten(0, 1).to(self.first_query.dtype)  # a bf16 / fp16 model's own dtype
-        img = self.vision(images).reshape(B, -1, self.cfg.backbone.width)  # [B, n_cam*N, W]
         img_pad = x.image_pad[:, :, None].expand(B, n_cam, self.cfg.vision.num_tokens).reshape(B, -1)
-        emb = torch.cat([img, self.backbone.embed(text_ids), self.backbone.embed(x.state_ids)], dim=1)
         pad = torch.cat([img_pad, text_pad, torch.zeros_like(x.state_ids, dtype=torch.bool)], dim=1)
-        return emb, pad
+        return images, text_ids, pad
 
     def first_block_input(self, state_ids: torch.Tensor) -> torch.Tensor:
         """The Block-AR input at block 0: the state block's embeddings + gate * learned query. [B, L, W]."""
@@ -316,16 +350,28 @@ class PlannerModel(nn.Module):
     def _prefill_into(self, x: PrefixInputs, extra: int) -> tuple[PrefixCache, KVCache, FastStack]:
         """The inference path's prefill: the prefix's K/V written into a cache with room for ``extra`` more positions.
         The PrefixCache holds views of the prefix part (decoding writes after it, never into it)."""
-        emb, pad = self.embed_prefix(x)
-        B, P, _ = emb.shape
+        images, text_ids, pad = self._prefix_tokens(x)
+        B, P = pad.shape
         bb = self.backbone
         stack = bb.fast()
         kv = bb.new_cache(B, P + extra)
         pos = torch.cumsum(~pad, dim=1) - 1
         ar = torch.zeros_like(pad)
         c = bb.cfg
-        bias = attention_bias(masks.make_attn_mask(ar, pad), emb.dtype)
-        bb(emb, rope_tables_full(pos, c.head_dim, c.rope_base), bias, cache=kv, stack=stack)
+        bias = attention_bias(masks.make_attn_mask(ar, pad), images.dtype)
+        cs = rope_tables_full(pos, c.head_dim, c.rope_base)
+        run = None
+        if self.compiled_prefill is not None:  # ONNX Runtime; the weights baked in are part of the key
+            key = (tuple(images.shape), tuple(x.state_ids.shape), images.dtype, images.device, stack.signature,
+                   _signature([*self.vision.parameters(), bb.embed_tokens.weight]))
+            run = self.compiled_prefill.pick(key, lambda: PrefillGraph(self, stack))
+        if run is not None:
+            ks, vs = run(images, text_ids, x.state_ids, cs[0], cs[1], bias)
+            kv.k[:, :, :, :P].copy_(ks)
+            kv.v[:, :, :, :P].copy_(vs)
+        else:
+            emb = self.embed_prefix(x)[0]
+            bb(emb, cs, bias, cache=kv, stack=stack)
         cache = PrefixCache(kv=kv.layers(P), pad=pad, ar=ar, next_pos=(~pad).sum(1), state_ids=x.state_ids)
         return cache, kv, stack
 
@@ -374,23 +420,45 @@ class PlannerModel(nn.Module):
         return h
 
     def compile_passes(self, mode: str = "onnx") -> None:
-        """Run the decode passes after the prefill (Token-AR's and Block-AR's alike) through ONNX Runtime
-        (``"onnx"``: each pass length exported on its first pass, checked against eager, eager with the reason where
-        the export fails or disagrees, and for other shapes or weights changed since) or eager (``"eager"``). The
-        cached length is a dynamic dimension: one export serves every pass of that length."""
-        if mode not in PLANNER_COMPILE_MODES:
-            raise ValueError(f"planner compile mode must be one of {PLANNER_COMPILE_MODES}, got {mode!r}")
+        """Run the prefill (``compile_prefill``) and the decode passes after it (Token-AR's and Block-AR's alike)
+        through ONNX Runtime (``"onnx"``: each pass length exported on its first pass, checked against eager, eager
+        with the reason where the export fails or disagrees, and for other shapes or weights changed since) or eager
+        (``"eager"``). The cached length is a dynamic dimension: one export serves every pass of that length."""
+        self.compile_prefill(mode)
         self.__dict__["compiled_passes"] = {} if mode == "onnx" else None
 
+    def compile_prefill(self, mode: str = "onnx") -> None:
+        """Run the inference path's prefill (``prefill_fast``, the planner's first pass and the expert's prefix: vision
+        tower, embeddings and the bidirectional pass, one graph ``PrefillGraph``) through ONNX Runtime (``"onnx"``:
+        exported on its first call, checked against eager, eager with the reason where it cannot, and for another
+        batch, image size or weights changed since) or eager (``"eager"``). The instruction's length is a dynamic
+        dimension: one export serves every instruction. An export already made is kept by a second ``"onnx"`` (a
+        co-located planner and expert share it)."""
+        if mode not in PLANNER_COMPILE_MODES:
+            raise ValueError(f"planner compile mode must be one of {PLANNER_COMPILE_MODES}, got {mode!r}")
+        if mode == "eager":
+            self.__dict__["compiled_prefill"] = None
+        elif self.compiled_prefill is None:
+            n = self.cfg.vision.num_tokens * len(self.cfg.cameras) + self.L  # the prefix's tokens besides the text
+            P = TEXT + n
+            self.__dict__["compiled_prefill"] = Exported(
+                describe=lambda key: "the prefill",
+                dynamic=lambda a: {"text_ids": {1: TEXT}, "cos": {1: P}, "sin": {1: P}, "bias": {2: P, 3: P}})
+
     compiled_passes: dict[int, Exported] | None = None  # pass length -> its export; a plain attribute
+    compiled_prefill: Exported | None = None  # the prefill's export; a plain attribute
 
     @property
     def compile_status(self) -> str:
-        if self.compiled_passes is None:
+        if self.compiled_passes is None and self.compiled_prefill is None:
             return "eager (not asked to compile)"
+        e = self.compiled_prefill
+        prefill = "prefill eager" if e is None else e.status if e.fn is not None else f"prefill {e.status}"
+        if self.compiled_passes is None:
+            return f"{prefill}; decode passes eager"
         if not self.compiled_passes:
-            return "not exported yet (each pass length exports on its first pass)"
-        return "; ".join(e.status for _, e in sorted(self.compiled_passes.items()))
+            return f"{prefill}; decode passes not exported yet (each pass length exports on its first pass)"
+        return "; ".join([prefill, *(e.status for _, e in sorted(self.compiled_passes.items()))])
 
     def _cached_pass(self, cur: _Cursor, emb: torch.Tensor, ar: torch.Tensor) -> torch.Tensor:
         """One backbone pass over n new inputs emb [B, n, W] (causal flags ar [B, n], no padding) attending to

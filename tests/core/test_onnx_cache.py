@@ -1,0 +1,85 @@
+"""ONNX exports kept on disk (``models.compiled``: ``$WAYVLA_ONNX_CACHE``): a second process with the same weights
+reads the first one's export instead of exporting (a node's restart takes a fraction of a second, not seconds),
+checked against eager like an export; other weights, other shapes or another graph get their own file; an
+unreadable file is exported anew and replaced; ``off`` keeps nothing."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from wayvla_core.models.compiled import Exported, cache_dir
+
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/core/conftest.py
+
+
+class Affine(nn.Module):
+    """A tensors-only graph with a parameter and a plain constant, like the model's graphs."""
+
+    def __init__(self, seed: int, scale: float = 2.0) -> None:
+        super().__init__()
+        torch.manual_seed(seed)
+        self.lin, self.scale = nn.Linear(8, 4), scale
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.lin(x)) * self.scale
+
+
+def run(module: nn.Module, x: torch.Tensor) -> tuple[torch.Tensor, str]:
+    """A fresh Exported (what a new process has) picking ``module`` for ``x``: (its first result, its status)."""
+    e = Exported(describe=lambda key: "the affine map")
+    with torch.inference_mode():  # as the models call it
+        out = e.pick("key", lambda: module)(x)
+    assert e.fn is not None, e.status
+    return out, e.status
+
+
+@pytest.fixture()
+def no_export(monkeypatch):
+    def refuse(*a, **k):
+        raise AssertionError("exported although the cache holds this graph")
+
+    return lambda: monkeypatch.setattr(torch.onnx, "export", refuse)
+
+
+def test_the_same_weights_read_the_export_back_and_others_export_their_own(monkeypatch, tmp_path, no_export):
+    monkeypatch.setenv("WAYVLA_ONNX_CACHE", str(tmp_path / "onnx"))
+    assert cache_dir() == tmp_path / "onnx"
+    x = torch.randn(3, 8)
+    ref, status = run(Affine(0), x)
+    assert status.startswith("ONNX Runtime for the affine map, exported in"), status
+    [first] = (tmp_path / "onnx").glob("*.onnx")
+    assert first.name.startswith("Affine-")
+    no_export()
+    got, status = run(Affine(0), x)  # same weights, a new module object (another process)
+    assert status.startswith("ONNX Runtime for the affine map, read from the cache in"), status
+    assert torch.equal(got, ref)
+    monkeypatch.undo()
+    monkeypatch.setenv("WAYVLA_ONNX_CACHE", str(tmp_path / "onnx"))
+    for other, inputs in ((Affine(1), x), (Affine(0, scale=3.0), x), (Affine(0), torch.randn(5, 8))):
+        got, status = run(other, inputs)  # other weights, another constant, another shape: exported, not read
+        assert "exported in" in status, status
+        with torch.no_grad():
+            assert torch.allclose(got, other(inputs), atol=1e-6)
+    assert len(list((tmp_path / "onnx").glob("*.onnx"))) == 4
+    assert not list((tmp_path / "onnx").glob("*.tmp"))  # written through a temporary file, renamed
+
+
+def test_an_unreadable_export_is_exported_anew_and_off_keeps_nothing(monkeypatch, tmp_path):
+    monkeypatch.setenv("WAYVLA_ONNX_CACHE", str(tmp_path))
+    x = torch.randn(2, 8)
+    run(Affine(4), x)
+    [f] = tmp_path.glob("*.onnx")
+    size = f.stat().st_size
+    f.write_bytes(b"half an export")  # a full disk or a killed writer elsewhere
+    got, status = run(Affine(4), x)
+    assert "exported in" in status, status
+    with torch.no_grad():
+        assert torch.allclose(got, Affine(4)(x), atol=1e-6)
+    assert f.stat().st_size == size  # replaced by the new export
+    for off in ("off", ""):
+        monkeypatch.setenv("WAYVLA_ONNX_CACHE", off)
+        assert cache_dir() is None
+        assert "exported in" in run(Affine(5), x)[1]
+    assert len(list(tmp_path.glob("*.onnx"))) == 1
