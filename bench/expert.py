@@ -131,36 +131,41 @@ def main() -> None:
 
 def compiled_rows(ex: Executor, obs: Observation, state: np.ndarray, wp: Waypoint, cmode: str, fl: dict,
                   fl_t: dict, results: dict, a: argparse.Namespace) -> tuple[float, str]:
-    """The ngm expert with its Euler steps compiled (``cmode``), each call beside an eager one and the floors:
-    ``ngm_compiled_<cmode>_*`` rows (total, denoise, CPU time) and the eager totals of the same pairs."""
+    """The ngm expert with its Euler steps compiled (``cmode``; ``onnx``: its prefix exported too), each call beside
+    an eager one and the floors: ``ngm_compiled_<cmode>_*`` rows (total, prefix, denoise, CPU time) and the eager
+    totals of the same pairs."""
     model = ex.model
     ex.compile(cmode)
     t0 = time.perf_counter()
     ex.actions(obs, None, state, wp)  # compiles (torch.compile: cached on disk after the first run on a machine)
     compile_s = time.perf_counter() - t0
-    compiled = model.expert.compiled
-    tot_e, tot_c, den_c, cpu_c = [], [], [], []
+    status = ex.compile_status
+    compiled = (model.expert.compiled, model.planner.compiled_prefill)
+    tot_e, tot_c, pre_c, den_c, cpu_c = [], [], [], [], []
     for i in range(a.warmup + a.repeats):
-        for arm, out in ((None, tot_e), (compiled, tot_c)) if i % 2 else ((compiled, tot_c), (None, tot_e)):
-            model.expert.__dict__["compiled"] = arm
+        for arm, out in (((None, None), tot_e), (compiled, tot_c)) if i % 2 else \
+                ((compiled, tot_c), ((None, None), tot_e)):
+            model.expert.__dict__["compiled"], model.planner.__dict__["compiled_prefill"] = arm
             t0, c0 = time.perf_counter(), time.process_time()
             ex.actions(obs, None, state, wp)
             if i >= a.warmup:
                 out.append(time.perf_counter() - t0)
-                if arm is not None:
+                if arm is compiled:
                     cpu_c.append(time.process_time() - c0)
+                    pre_c.append(ex.last_timing["prefix_s"])
                     den_c.append(ex.last_timing["denoise_s"])
-        for k in ("total", "denoise"):  # the floors of these rounds
+        for k in ("total", "prefix", "denoise"):  # the floors of these rounds
             t0 = time.perf_counter()
             fl[k].run()
             if i >= a.warmup:
                 fl_t.setdefault(f"compiled_{cmode}_{k}", []).append(time.perf_counter() - t0)
-    model.expert.__dict__["compiled"] = None
-    for k in ("total", "denoise"):
+    model.expert.__dict__["compiled"] = model.planner.__dict__["compiled_prefill"] = None
+    for k in ("total", "prefix", "denoise"):
         fl[f"compiled_{cmode}_{k}"] = fl[k]
+    results[f"ngm_compiled_{cmode}_prefix"] = pre_c
     results[f"ngm_compiled_{cmode}_denoise"], results[f"ngm_compiled_{cmode}_total_cpu_time"] = den_c, cpu_c
     results[f"ngm_eager_vs_{cmode}_total"], results[f"ngm_compiled_{cmode}_total"] = tot_e, tot_c
-    return compile_s, compiled.status
+    return compile_s, status
 
 
 if __name__ == "__main__":

@@ -9,9 +9,10 @@ prefill and per-pass times, where Block-AR's time goes, with ``--threads 1`` als
 Beside each latency its floor (``bench/_floor.py``): the call's matrix products alone, run back to back in the
 same rounds (interleaved with the plans, so under the same load); ``*_over_floor`` = median latency / median floor.
 
-Then the same plans with the decode passes through ONNX Runtime (``PlannerModel.compile_passes("onnx")``, the planner
-node's ``planner_compile:=onnx``), both decoders alike, in the same rounds: ``*_onnx_*`` rows, the eager/onnx ratio
-of each decoder and the Token-AR / Block-AR ratio with both on ONNX Runtime (``--no-onnx`` skips them).
+Then the same plans with the prefill and the decode passes through ONNX Runtime (``PlannerModel.compile_passes
+("onnx")``, the planner node's ``planner_compile:=onnx``), both decoders alike, in the same rounds: ``*_onnx_*`` rows,
+the eager/onnx ratio of each decoder and the Token-AR / Block-AR ratio with both on ONNX Runtime (``--no-onnx`` skips
+them).
 
     python bench/planning_cost.py [--config small] [--repeats 15] [--threads 1] [--no-onnx]
 """
@@ -91,8 +92,9 @@ def run(config: str, profile: str, repeats: int, warmup: int, onnx: bool) -> flo
     model, obs = build(config, profile)
     x = model.prepare([obs])
     decoders = ("token_ar", "block_ar", "token_ar_onnx", "block_ar_onnx") if onnx else ("token_ar", "block_ar")
-    model.compile_passes("onnx")
+    model.compile_passes("onnx")  # the prefill's export and each pass length's; the eager rows set them aside
     exported, model.__dict__["compiled_passes"] = model.compiled_passes, None
+    exported_prefill, model.__dict__["compiled_prefill"] = model.compiled_prefill, None
     export_s: dict[str, float] = {}
     lat: dict[str, list[float]] = {d: [] for d in decoders}
     cpu: dict[str, list[float]] = {d: [] for d in decoders}  # this thread's CPU time: robust to a busy machine
@@ -108,6 +110,7 @@ def run(config: str, profile: str, repeats: int, warmup: int, onnx: bool) -> flo
     for r in range(warmup + repeats):
         for d in decoders if r % 2 == 0 else decoders[::-1]:  # interleaved, alternating order
             model.__dict__["compiled_passes"] = exported if d.endswith("_onnx") else None
+            model.__dict__["compiled_prefill"] = exported_prefill if d.endswith("_onnx") else None
             t0, c0 = time.perf_counter(), time.thread_time()
             res = model.decode(x, d.removesuffix("_onnx"), allow_end=False)
             dt, dc = time.perf_counter() - t0, time.thread_time() - c0
@@ -126,10 +129,12 @@ def run(config: str, profile: str, repeats: int, warmup: int, onnx: bool) -> flo
             if r >= warmup:
                 fl_t[k].append(time.perf_counter() - t0)
                 fl_c[k].append(time.thread_time() - c0)
+        model.__dict__["compiled_prefill"] = None  # the eager prefill's CPU time
         c0 = time.thread_time()
         model.prefill_fast(x)
         if r >= warmup:
             pre_cpu.append(time.thread_time() - c0)
+    model.__dict__["compiled_prefill"], model.__dict__["compiled_passes"] = exported_prefill, exported  # the status
     tag = f"{profile}_{config}"
     print(f"params_{tag}: {num_params(model) / 1e6:.2f} M")
     print(f"prefix_tokens_{tag}: {P} tokens")
