@@ -90,10 +90,11 @@ PARAMS = policy_params("expert") + [
           "holds this loop's GIL); false = a thread of this process"),
     Param("expert_timeout_s", 2.0, "an expert answer later than this is a stalled worker process: hold, kill and "
           "restart it", min=0.05, max=600.0),
-    Param("expert_compile", "onnx", "the expert's Euler steps: onnx = one step exported to ONNX Runtime (a segment "
-          "1.25 x less time than eager here; ~8 s at every start), or through torch.compile (fused C++ loops): step "
-          "= one step compiled (1.1 x; a start ~5 s longer, 21 s the first time on a machine), loop = all steps as "
-          "one graph (1.17 x; 5-19 s, 2-4 min the first time), or eager; compiled before the expert is ready and "
+    Param("expert_compile", "onnx", "the expert's Euler steps: onnx = one step and the prefix exported to ONNX "
+          "Runtime (5-17 s the first time, read back from ~/.cache/wayvla/onnx later), or through torch.compile "
+          "(fused C++ loops): step = one step compiled (1.1 x; a start ~5 s longer, 21 s the first time on a "
+          "machine), loop = all steps as one graph (1.17 x; 5-19 s, 2-4 min the first time), or eager; compiled "
+          "before the expert is ready and "
           "checked against eager, which runs instead, with the reason in the log, where it cannot",
           choices=COMPILE_MODES),
     Param("expert_nice", 0, "niceness of the expert worker process (0: a user's own jobs; the control loop is raised "

@@ -42,9 +42,10 @@ PARAMS = policy_params("planner") + [
           choices=MODES),
     Param("command_topic", "/wayvla/joint_command", "the executor's sensor_msgs/JointState commands: the planner "
           "reads the commanded gripper state from them (a gripper closed on an object measures open)"),
-    Param("planner_compile", "onnx", "the decode passes after the prefill: onnx = each pass length exported to ONNX "
-          "Runtime by a warm-up plan at start (~4-7 s each; Block-AR plans 1.2 x less time than eager here, Token-AR "
-          "1.2 x), checked against eager, which runs instead where it cannot (the reason in the log); or eager",
+    Param("planner_compile", "onnx", "the prefill and the decode passes: onnx = the prefill and each pass length "
+          "exported to ONNX Runtime by a warm-up plan at start (5-17 s each the first time, read back from "
+          "~/.cache/wayvla/onnx later), checked against eager, which runs instead where it cannot (the reason in "
+          "the log); or eager",
           choices=PLANNER_COMPILE_MODES),
 ]
 
