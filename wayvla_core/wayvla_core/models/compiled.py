@@ -188,7 +188,10 @@ class Exported(_CheckedFirstCall):
         opts.intra_op_num_threads = self.threads or torch.get_num_threads()
         opts.inter_op_num_threads = 1
         opts.add_session_config_entry("session.intra_op.allow_spinning", "0")  # a shared machine: no busy waits
-        path = cache_file(module, args, shapes)
+        try:
+            path = cache_file(module, args, shapes)
+        except Exception:  # noqa: BLE001 - a graph whose constants cannot be hashed is exported, not kept
+            path = None
         sess = None
         if path is not None and path.is_file():
             try:
