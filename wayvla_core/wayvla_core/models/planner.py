@@ -130,7 +130,24 @@ class _FastCursor:
     times: list[float]
 
 
-CACHED = torch.export.Dim("cached", min=1, max=8192)  # cache positions a decode pass attends to before its own
+def _dim(name: str) -> torch.export.Dim:
+    """A dynamic dimension of an export: the positions a decode pass attends to before its own (``cached``) or the
+    instruction tokens of a prefill (``text``). Made on first use: ``torch.export`` imports sympy, ~0.5 s of every
+    process's start otherwise."""
+    return torch.export.Dim(name, min=1, max=8192 if name == "cached" else 4096)
+
+
+def _pass_dims(args: tuple) -> dict:
+    """A decode pass's dynamic sizes: the cached positions (its bias spans them and its own n)."""
+    cached = _dim("cached")
+    return {"bias": {3: cached + args[0].shape[1]}, "ks": {3: cached}, "vs": {3: cached}}
+
+
+def _prefill_dims(n: int) -> dict:
+    """A prefill's dynamic sizes: the instruction's tokens (its prefix is them and ``n`` image and state tokens)."""
+    text = _dim("text")
+    p = text + n
+    return {"text_ids": {1: text}, "cos": {1: p}, "sin": {1: p}, "bias": {2: p, 3: p}}
 
 
 class PassGraph(nn.Module):
@@ -153,9 +170,6 @@ class PassGraph(nn.Module):
         new: list[tuple[torch.Tensor, torch.Tensor]] = []
         x = self.stack.run(emb, (cos, sin), bias, PrefixKV(ks, vs, new), ks.shape[3])
         return rms(x, self.norm, self.eps), torch.stack([k for k, _ in new]), torch.stack([v for _, v in new])
-
-
-TEXT = torch.export.Dim("text", min=1, max=4096)  # instruction tokens of a prefill (the columns any sample uses)
 
 
 class PrefillGraph(nn.Module):
@@ -405,8 +419,7 @@ class PlannerModel(nn.Module):
         exported = None if self.compiled_passes is None else self.compiled_passes.get(n)
         if exported is None and self.compiled_passes is not None:  # this pass length's first pass exports it
             exported = self.compiled_passes[n] = Exported(describe=lambda key: f"{key[0][1]}-token passes",
-                                                          dynamic=lambda a: {"bias": {3: CACHED + a[0].shape[1]},
-                                                                             "ks": {3: CACHED}, "vs": {3: CACHED}})
+                                                          dynamic=_pass_dims)
         if exported is not None:  # ONNX Runtime; the weights baked in are part of the key
             key = (tuple(emb.shape), emb.dtype, emb.device, cur.stack.signature,
                    _signature([self.backbone.norm.weight]))
@@ -440,10 +453,8 @@ class PlannerModel(nn.Module):
             self.__dict__["compiled_prefill"] = None
         elif self.compiled_prefill is None:
             n = self.cfg.vision.num_tokens * len(self.cfg.cameras) + self.L  # the prefix's tokens besides the text
-            P = TEXT + n
-            self.__dict__["compiled_prefill"] = Exported(
-                describe=lambda key: "the prefill",
-                dynamic=lambda a: {"text_ids": {1: TEXT}, "cos": {1: P}, "sin": {1: P}, "bias": {2: P, 3: P}})
+            self.__dict__["compiled_prefill"] = Exported(describe=lambda key: "the prefill",
+                                                         dynamic=lambda a: _prefill_dims(n))
 
     compiled_passes: dict[int, Exported] | None = None  # pass length -> its export; a plain attribute
     compiled_prefill: Exported | None = None  # the prefill's export; a plain attribute
