@@ -172,6 +172,14 @@ class PassGraph(nn.Module):
         return rms(x, self.norm, self.eps), torch.stack([k for k, _ in new]), torch.stack([v for _, v in new])
 
 
+def prefix_embeddings(vision: nn.Module, backbone: Gemma, images: torch.Tensor, text_ids: torch.Tensor,
+                      state_ids: torch.Tensor) -> torch.Tensor:
+    """Images [B * n_cam, 3, H, W], instruction and state ids -> the prefix embeddings [B, P, W]: image tokens
+    unscaled, ids x sqrt(width) (``Gemma.embed``)."""
+    img = vision(images).reshape(state_ids.shape[0], -1, backbone.cfg.width)  # [B, n_cam * N, W]
+    return torch.cat([img, backbone.embed(text_ids), backbone.embed(state_ids)], dim=1)
+
+
 class PrefillGraph(nn.Module):
     """The prefix pass of the inference path: images through the vision tower, instruction and state ids embedded,
     one bidirectional pass of the backbone's blocks: the tensors-only function that ``Exported`` hands to the ONNX
@@ -190,8 +198,7 @@ class PrefillGraph(nn.Module):
 
     def forward(self, images: torch.Tensor, text_ids: torch.Tensor, state_ids: torch.Tensor, cos: torch.Tensor,
                 sin: torch.Tensor, bias: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        img = self.vision(images).reshape(state_ids.shape[0], -1, self.backbone.cfg.width)  # [B, n_cam * N, W]
-        emb = torch.cat([img, self.backbone.embed(text_ids), self.backbone.embed(state_ids)], dim=1)
+        emb = prefix_embeddings(self.vision, self.backbone, images, text_ids, state_ids)
         new: list[tuple[torch.Tensor, torch.Tensor]] = []
         self.stack.run(emb, (cos, sin), bias, PrefixKV(None, None, new), 0)
         return torch.stack([k for k, _ in new]), torch.stack([v for _, v in new])
@@ -276,11 +283,8 @@ class PlannerModel(nn.Module):
         Text columns that are padding in every sample are dropped: padding is never attended to and takes no
         RoPE position, so the result is exact and the prefill costs what the instruction's length costs.
         """
-        B = x.images.shape[0]
         images, text_ids, pad = self._prefix_tokens(x)
-        img = self.vision(images).reshape(B, -1, self.cfg.backbone.width)  # [B, n_cam*N, W]
-        emb = torch.cat([img, self.backbone.embed(text_ids), self.backbone.embed(x.state_ids)], dim=1)
-        return emb, pad
+        return prefix_embeddings(self.vision, self.backbone, images, text_ids, x.state_ids), pad
 
     def _prefix_tokens(self, x: PrefixInputs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """-> (images [B * n_cam, 3, H, W] in the model's dtype, the used text columns' ids [B, T], pad [B, P])."""
@@ -384,8 +388,7 @@ class PlannerModel(nn.Module):
             kv.k[:, :, :, :P].copy_(ks)
             kv.v[:, :, :, :P].copy_(vs)
         else:
-            emb = self.embed_prefix(x)[0]
-            bb(emb, cs, bias, cache=kv, stack=stack)
+            bb(prefix_embeddings(self.vision, bb, images, text_ids, x.state_ids), cs, bias, cache=kv, stack=stack)
         cache = PrefixCache(kv=kv.layers(P), pad=pad, ar=ar, next_pos=(~pad).sum(1), state_ids=x.state_ids)
         return cache, kv, stack
 
