@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from wayvla_core.checkpoint import load_checkpoint
+from wayvla_core.models.compiled import status_line
 from wayvla_core.models.configs import get_config
 from wayvla_core.models.planner import DECODERS, PrefixCache
 from wayvla_core.models.vla import WayvlaModel
@@ -225,8 +226,7 @@ class Executor(_PolicyBase):
         c, e = self.model.expert.compiled, self.model.planner.compiled_prefill
         if c is None and e is None:
             return "eager (not asked to compile)"
-        prefix = "prefix eager" if e is None else e.status if e.fn is not None else f"prefix {e.status}"
-        return f"{'steps eager' if c is None else c.status}; {prefix}"
+        return f"{'steps eager' if c is None else c.status}; {status_line(e, 'prefix')}"
 
     def _waypoint(self, waypoint: Waypoint) -> tuple[np.ndarray, np.ndarray, int]:
         p = self.profile

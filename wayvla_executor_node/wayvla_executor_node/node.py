@@ -94,8 +94,8 @@ PARAMS = policy_params("expert") + [
           "Runtime (5-17 s the first time, read back from ~/.cache/wayvla/onnx later), or through torch.compile "
           "(fused C++ loops): step = one step compiled (1.1 x; a start ~5 s longer, 21 s the first time on a "
           "machine), loop = all steps as one graph (1.17 x; 5-19 s, 2-4 min the first time), or eager; compiled "
-          "before the expert is ready and "
-          "checked against eager, which runs instead, with the reason in the log, where it cannot",
+          "before the expert is ready and checked against eager, which runs instead, with the reason in the log, "
+          "where it cannot",
           choices=COMPILE_MODES),
     Param("expert_nice", 0, "niceness of the expert worker process (0: a user's own jobs; the control loop is raised "
           "above it where the OS allows: control_nice / control_rt_priority)", min=0, max=19),

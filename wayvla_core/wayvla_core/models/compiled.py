@@ -108,6 +108,14 @@ class _CheckedFirstCall:
         return ref
 
 
+def status_line(fast: _CheckedFirstCall | None, what: str) -> str:
+    """``fast``'s status as one part of a status line naming ``what`` runs: "<what> eager" where nothing was asked,
+    the kept line (which names it) as it is, else "<what> <why not>"."""
+    if fast is None:
+        return f"{what} eager"
+    return fast.status if fast.fn is not None else f"{what} {fast.status}"
+
+
 class Compiled(_CheckedFirstCall):
     """``fn`` through ``torch.compile`` for the key of its first call (see the module docstring).
 

@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from wayvla_core.models import masks
-from wayvla_core.models.compiled import Exported, PrefixKV
+from wayvla_core.models.compiled import Exported, PrefixKV, status_line
 from wayvla_core.models.configs import OWN_VOCAB, WayvlaConfig
 from wayvla_core.models.conv_vision import make_encoder
 from wayvla_core.models.gemma import (
@@ -466,8 +466,7 @@ class PlannerModel(nn.Module):
     def compile_status(self) -> str:
         if self.compiled_passes is None and self.compiled_prefill is None:
             return "eager (not asked to compile)"
-        e = self.compiled_prefill
-        prefill = "prefill eager" if e is None else e.status if e.fn is not None else f"prefill {e.status}"
+        prefill = status_line(self.compiled_prefill, "prefill")
         if self.compiled_passes is None:
             return f"{prefill}; decode passes eager"
         if not self.compiled_passes:
