@@ -11,8 +11,10 @@ setup:
 lint: setup
 	@$(ENV) && ruff check .
 
+# The suite on pytest-xdist workers, one a core up to 4 (each in a ROS domain of its own), a test module to a worker
+# (module fixtures start once). PYTEST_ARGS: more pytest flags, e.g. PYTEST_ARGS="-n 0 -k planner".
 test: setup
-	@$(ENV) && ruff check . && python -m pytest tests
+	@$(ENV) && ruff check . && python -m pytest tests -n auto --maxprocesses 4 --dist loadscope $(PYTEST_ARGS)
 
 # TASK=pepper_banana | pepper_swap | shelf_placement (default pepper_banana), SEED=N (default: the task's first
 # evaluation seed), ARGS: demo.sh's other flags.
