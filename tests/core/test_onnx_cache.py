@@ -1,7 +1,8 @@
 """ONNX exports kept on disk (``models.compiled``: ``$WAYVLA_ONNX_CACHE``): a second process with the same weights
 reads the first one's export instead of exporting (a node's restart takes a fraction of a second, not seconds),
 checked against eager like an export; other weights, other shapes or another graph get their own file; an
-unreadable file is exported anew and replaced; ``off`` keeps nothing."""
+unreadable file is exported anew and replaced; ``off`` keeps nothing; a new export keeps the folder under
+``$WAYVLA_ONNX_CACHE_MB``, removing the least recently used."""
 
 from __future__ import annotations
 
@@ -33,6 +34,14 @@ def run(module: nn.Module, x: torch.Tensor) -> tuple[torch.Tensor, str]:
         out = e.pick("key", lambda: module)(x)
     assert e.fn is not None, e.status
     return out, e.status
+
+
+def run_status(module: nn.Module, x: torch.Tensor) -> str:
+    """The status of a fresh Exported after its first call, whatever ran."""
+    e = Exported(describe=lambda key: "the affine map")
+    with torch.inference_mode():
+        e.pick("key", lambda: module)(x)
+    return e.status
 
 
 @pytest.fixture()
@@ -83,3 +92,28 @@ def test_an_unreadable_export_is_exported_anew_and_off_keeps_nothing(monkeypatch
         assert cache_dir() is None
         assert "exported in" in run(Affine(5), x)[1]
     assert len(list(tmp_path.glob("*.onnx"))) == 1
+
+
+def test_a_new_export_evicts_the_least_recently_used_beyond_the_limit(monkeypatch, tmp_path):
+    import os
+
+    monkeypatch.setenv("WAYVLA_ONNX_CACHE", str(tmp_path))
+    x = torch.randn(2, 8)
+    run(Affine(6), x)
+    [used] = tmp_path.glob("*.onnx")
+    size = used.stat().st_size
+    old = [tmp_path / f"Old-{i}.onnx" for i in range(3)]  # other checkpoints' graphs, from days before
+    for i, f in enumerate(old):
+        f.write_bytes(b"x" * size)
+        os.utime(f, (1e9 + i, 1e9 + i))
+    os.utime(used, (1e9 - 1, 1e9 - 1))  # exported first of all ...
+    assert "read from the cache" in run(Affine(6), x)[1]  # ... and read just now: the last to go
+    # room for three graphs: the new export stays, with the one read just now and the newest of the old
+    monkeypatch.setenv("WAYVLA_ONNX_CACHE_MB", str(3.5 * size / 2**20))
+    assert "exported in" in run(Affine(7), x)[1]
+    left = set(tmp_path.glob("*.onnx"))
+    assert used in left and old[2] in left and len(left) == 3, sorted(f.name for f in left)
+    monkeypatch.setenv("WAYVLA_ONNX_CACHE_MB", "a lot")  # a bad limit: said, eager, nothing removed
+    status = run_status(Affine(8), x)
+    assert "WAYVLA_ONNX_CACHE_MB must be a number of megabytes, got 'a lot'" in status, status
+    assert set(tmp_path.glob("*.onnx")) == left

@@ -20,7 +20,8 @@ several. The weights are baked in, so the key must change when they do. An expor
 (``$WAYVLA_ONNX_CACHE``, default ``~/.cache/wayvla/onnx``; ``off``: none), named by a hash of what makes the graph:
 the versions of torch and ONNX Runtime, this package's model code, the input shapes and every tensor and constant
 the module bakes in. A later process with the same weights reads it (a fraction of a second, not seconds); the first
-call still checks it against eager.
+call still checks it against eager. The folder is kept under ``$WAYVLA_ONNX_CACHE_MB`` (default 2048): a new export
+removes the least recently used ones beyond it (each checkpoint adds ~10-20 MB of ``small`` graphs).
 """
 
 from __future__ import annotations
@@ -196,6 +197,7 @@ class Exported(_CheckedFirstCall):
         opts.intra_op_num_threads = self.threads or torch.get_num_threads()
         opts.inter_op_num_threads = 1
         opts.add_session_config_entry("session.intra_op.allow_spinning", "0")  # a shared machine: no busy waits
+        limit = cache_limit()  # a bad setting fails here, before seconds of export
         try:
             path = cache_file(module, args, shapes)
         except Exception:  # noqa: BLE001 - a graph whose constants cannot be hashed is exported, not kept
@@ -205,6 +207,8 @@ class Exported(_CheckedFirstCall):
             try:
                 sess = ort.InferenceSession(path.read_bytes(), opts, providers=["CPUExecutionProvider"])
                 self.how = "read from the cache"
+                with contextlib.suppress(OSError):  # used now: the last to be evicted
+                    os.utime(path)
             except Exception:  # noqa: BLE001 - a truncated or foreign file: export anew and replace it
                 sess = None
         if sess is None:
@@ -213,6 +217,7 @@ class Exported(_CheckedFirstCall):
             self.how = "exported"
             if path is not None:
                 _write_atomically(path, model)
+                evict(path.parent, limit, keep=path)
         inputs = [i.name for i in sess.get_inputs()]
         if inputs != names:
             raise RuntimeError(f"the exported graph takes {inputs}, not {names}")
@@ -250,6 +255,39 @@ def cache_dir() -> Path | None:
     if v is not None:
         return None if v.strip().lower() in ("", "0", "off", "none") else Path(v).expanduser()
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "wayvla" / "onnx"
+
+
+def cache_limit() -> int:
+    """The cache folder's size limit in bytes: ``$WAYVLA_ONNX_CACHE_MB`` (default 2048 MB)."""
+    v = os.environ.get("WAYVLA_ONNX_CACHE_MB", "2048")
+    try:
+        mb = float(v)
+    except ValueError:
+        raise ValueError(f"WAYVLA_ONNX_CACHE_MB must be a number of megabytes, got {v!r}") from None
+    if not mb >= 0:
+        raise ValueError(f"WAYVLA_ONNX_CACHE_MB must be >= 0, got {v!r}")
+    return int(mb * 2**20)
+
+
+def evict(folder: Path, limit: int, keep: Path | None = None) -> list[Path]:
+    """Remove the least recently used exports (by modification time: a read from the cache refreshes it) until the
+    folder's ``*.onnx`` files fit in ``limit`` bytes; ``keep`` (the export just written) stays. -> the removed."""
+    files = []
+    for f in folder.glob("*.onnx"):
+        with contextlib.suppress(OSError):  # another process may remove it meanwhile
+            st = f.stat()
+            files.append((st.st_mtime, st.st_size, f))
+    total, removed = sum(size for _, size, _ in files), []
+    for _, size, f in sorted(files, key=lambda e: e[0]):
+        if total <= limit:
+            break
+        if keep is not None and f == keep:
+            continue
+        with contextlib.suppress(OSError):
+            f.unlink()
+            removed.append(f)
+        total -= size
+    return removed
 
 
 def _baked(module: torch.nn.Module) -> list:
