@@ -6,6 +6,8 @@ unreadable file is exported anew and replaced; ``off`` keeps nothing; a new expo
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 from torch import nn
@@ -27,21 +29,19 @@ class Affine(nn.Module):
         return torch.tanh(self.lin(x)) * self.scale
 
 
-def run(module: nn.Module, x: torch.Tensor) -> tuple[torch.Tensor, str]:
-    """A fresh Exported (what a new process has) picking ``module`` for ``x``: (its first result, its status)."""
+def first_call(module: nn.Module, x: torch.Tensor) -> tuple[Exported, torch.Tensor]:
+    """A fresh Exported (what a new process has) after picking ``module`` for ``x``, and the call's result."""
     e = Exported(describe=lambda key: "the affine map")
     with torch.inference_mode():  # as the models call it
         out = e.pick("key", lambda: module)(x)
+    return e, out
+
+
+def run(module: nn.Module, x: torch.Tensor) -> tuple[torch.Tensor, str]:
+    """``first_call`` where ONNX Runtime must run: (its first result, its status)."""
+    e, out = first_call(module, x)
     assert e.fn is not None, e.status
     return out, e.status
-
-
-def run_status(module: nn.Module, x: torch.Tensor) -> str:
-    """The status of a fresh Exported after its first call, whatever ran."""
-    e = Exported(describe=lambda key: "the affine map")
-    with torch.inference_mode():
-        e.pick("key", lambda: module)(x)
-    return e.status
 
 
 @pytest.fixture()
@@ -95,8 +95,6 @@ def test_an_unreadable_export_is_exported_anew_and_off_keeps_nothing(monkeypatch
 
 
 def test_a_new_export_evicts_the_least_recently_used_beyond_the_limit(monkeypatch, tmp_path):
-    import os
-
     monkeypatch.setenv("WAYVLA_ONNX_CACHE", str(tmp_path))
     x = torch.randn(2, 8)
     run(Affine(6), x)
@@ -114,6 +112,6 @@ def test_a_new_export_evicts_the_least_recently_used_beyond_the_limit(monkeypatc
     left = set(tmp_path.glob("*.onnx"))
     assert used in left and old[2] in left and len(left) == 3, sorted(f.name for f in left)
     monkeypatch.setenv("WAYVLA_ONNX_CACHE_MB", "a lot")  # a bad limit: said, eager, nothing removed
-    status = run_status(Affine(8), x)
+    status = first_call(Affine(8), x)[0].status
     assert "WAYVLA_ONNX_CACHE_MB must be a number of megabytes, got 'a lot'" in status, status
     assert set(tmp_path.glob("*.onnx")) == left
