@@ -197,7 +197,7 @@ class Exported(_CheckedFirstCall):
         opts.intra_op_num_threads = self.threads or torch.get_num_threads()
         opts.inter_op_num_threads = 1
         opts.add_session_config_entry("session.intra_op.allow_spinning", "0")  # a shared machine: no busy waits
-        limit = cache_limit()  # a bad setting fails here, before seconds of export
+        limit = cache_limit() if cache_dir() is not None else 0  # a bad setting fails here, before the export
         try:
             path = cache_file(module, args, shapes)
         except Exception:  # noqa: BLE001 - a graph whose constants cannot be hashed is exported, not kept
