@@ -2,7 +2,7 @@
 executor node's ``expert_compile:=onnx``) against the eager steps: the same actions within float32 rounding, for the
 instruction it was exported with and for another (another prefix length: one export serves both), eager for
 weights changed since (its graph holds the old ones; for other shapes see test_compiled_step.py), and eager with
-the reason where the export or ONNX Runtime fails or disagrees."""
+the reason where the export or ONNX Runtime fails, disagrees or answers in another shape."""
 
 from __future__ import annotations
 
@@ -80,6 +80,21 @@ def test_an_onnx_runtime_step_that_disagrees_is_not_used(monkeypatch):
                                         "(> 1.0e-04)"), ex.compile_status
     assert ex.model.expert.compiled.fn is None
     np.testing.assert_allclose(got, expected, atol=1e-6, rtol=0)
+
+
+def test_an_onnx_runtime_result_of_another_shape_is_not_used_and_nothing_crashes(monkeypatch):
+    torch.manual_seed(5)
+    ex = Executor(random_init("tiny", "dual_arm", conditioning="ngm"), steps=3, seed=0)
+    o, w, n = scene(ex, "warm up")
+    expected = ex.actions(o, None, o.state, w, noise=n)
+    export = Exported._export
+    monkeypatch.setattr(Exported, "_export", lambda self, m, a: (lambda run: lambda *t: run(*t)[None])(
+        export(self, m, a)))  # a graph whose output gained a dimension: broadcasting must not compare it
+    ex.compile("onnx")
+    np.testing.assert_allclose(ex.actions(o, None, o.state, w, noise=n), expected, atol=1e-6, rtol=0)
+    assert ex.compile_status.startswith("eager: the ONNX export failed (ValueError: its output 0 has shape (1, 1, "), \
+        ex.compile_status
+    assert ex.model.expert.compiled.fn is None
 
 
 def test_a_stack_too_large_for_one_onnx_file_runs_eager_without_exporting(monkeypatch):

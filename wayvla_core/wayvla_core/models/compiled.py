@@ -65,6 +65,12 @@ def _close(got: torch.Tensor | tuple, ref: torch.Tensor | tuple, tolerance: floa
     """Whether ``got`` is ``ref`` within ``tolerance`` (or 4 ulps of ref's largest value), output by output."""
     if isinstance(ref, torch.Tensor):
         got, ref = (got,), (ref,)
+    got = (got,) if isinstance(got, torch.Tensor) else tuple(got)
+    if len(got) != len(ref):
+        raise ValueError(f"it returns {len(got)} outputs, eager {len(ref)}")
+    for i, (g, r) in enumerate(zip(got, ref, strict=True)):
+        if tuple(g.shape) != tuple(r.shape):
+            raise ValueError(f"its output {i} has shape {tuple(g.shape)}, eager's {tuple(r.shape)}")
     err = max(float((g.float() - r.float()).abs().max()) for g, r in zip(got, ref, strict=True))
     tol = max(max(tolerance, 4 * torch.finfo(r.dtype).eps * float(r.float().abs().max())) for r in ref)
     return err <= tol, err, tol
@@ -99,7 +105,12 @@ class _CheckedFirstCall:
             return eager(*args)
         self.compile_s = time.perf_counter() - t0
         ref = eager(*args)
-        ok, err, tol = _close(got, ref, self.TOLERANCE)
+        try:
+            ok, err, tol = _close(got, ref, self.TOLERANCE)
+        except Exception as e:  # noqa: BLE001 - results that cannot be compared: the eager path, and why
+            self.eager_only = True
+            self.status = self.FAILED.format(why=f"{type(e).__name__}: {str(e).strip()[:200]}")
+            return ref
         if not ok:
             self.eager_only = True
             self.status = self.MISMATCH.format(err=err, tol=tol)
