@@ -47,7 +47,9 @@ def _started(tmp_path: Path, package: str, executable: str, name: str) -> Iterat
 def test_node_starts_serves_and_stops(tmp_path: Path, package: str, executable: str, name: str,
                                       topics: set[str]) -> None:
     with _started(tmp_path, package, executable, name) as (node, proc):
-        assert spin_until(node, lambda: topics <= topic_names(node), timeout=20), (
+        # the planner and executor create their topics after their warm-up, which exports the bundle's ONNX graphs
+        # the first time (5-17 s each here; one CI run beside other tests took over 20 s)
+        assert spin_until(node, lambda: topics <= topic_names(node), timeout=180), (
             f"missing topics {topics - topic_names(node)}\n{proc.output()}")
         assert _delivers_a_message(node, executable), proc.output()
         time.sleep(0.5)
