@@ -66,35 +66,24 @@ def test_an_export_that_fails_leaves_the_eager_step_and_says_why(monkeypatch):
     np.testing.assert_allclose(ex.actions(o, None, o.state, w, noise=n), expected, atol=1e-6, rtol=0)
 
 
-def test_an_onnx_runtime_step_that_disagrees_is_not_used(monkeypatch):
+@pytest.mark.parametrize(("spoil", "status"), [
+    (lambda x: x + 1e-2, "eager: ONNX Runtime's result differs from the eager one by 1.00e-02 (> 1.0e-04)"),
+    # an output that gained a dimension: broadcasting must not compare it, and nothing may crash
+    (lambda x: x[None], "eager: the ONNX export failed (ValueError: its output 0 has shape (1, 1, "),
+], ids=["disagrees", "another_shape"])
+def test_an_onnx_runtime_step_that_disagrees_or_has_another_shape_is_not_used(monkeypatch, spoil, status):
     torch.manual_seed(3)
     ex = Executor(random_init("tiny", "dual_arm", conditioning="ngm"), steps=3, seed=0)
     o, w, n = scene(ex, "warm up")
     expected = ex.actions(o, None, o.state, w, noise=n)
     export = Exported._export
-    monkeypatch.setattr(Exported, "_export", lambda self, m, a: (lambda run: lambda *t: run(*t) + 1e-2)(
+    monkeypatch.setattr(Exported, "_export", lambda self, m, a: (lambda run: lambda *t: spoil(run(*t)))(
         export(self, m, a)))
     ex.compile("onnx")
     got = ex.actions(o, None, o.state, w, noise=n)
-    assert ex.compile_status.startswith("eager: ONNX Runtime's result differs from the eager one by 1.00e-02 "
-                                        "(> 1.0e-04)"), ex.compile_status
+    assert ex.compile_status.startswith(status), ex.compile_status
     assert ex.model.expert.compiled.fn is None
     np.testing.assert_allclose(got, expected, atol=1e-6, rtol=0)
-
-
-def test_an_onnx_runtime_result_of_another_shape_is_not_used_and_nothing_crashes(monkeypatch):
-    torch.manual_seed(5)
-    ex = Executor(random_init("tiny", "dual_arm", conditioning="ngm"), steps=3, seed=0)
-    o, w, n = scene(ex, "warm up")
-    expected = ex.actions(o, None, o.state, w, noise=n)
-    export = Exported._export
-    monkeypatch.setattr(Exported, "_export", lambda self, m, a: (lambda run: lambda *t: run(*t)[None])(
-        export(self, m, a)))  # a graph whose output gained a dimension: broadcasting must not compare it
-    ex.compile("onnx")
-    np.testing.assert_allclose(ex.actions(o, None, o.state, w, noise=n), expected, atol=1e-6, rtol=0)
-    assert ex.compile_status.startswith("eager: the ONNX export failed (ValueError: its output 0 has shape (1, 1, "), \
-        ex.compile_status
-    assert ex.model.expert.compiled.fn is None
 
 
 def test_a_stack_too_large_for_one_onnx_file_runs_eager_without_exporting(monkeypatch):
