@@ -63,9 +63,8 @@ class PrefixKV(NamedTuple):
 
 def _close(got: torch.Tensor | tuple, ref: torch.Tensor | tuple, tolerance: float) -> tuple[bool, float, float]:
     """Whether ``got`` is ``ref`` within ``tolerance`` (or 4 ulps of ref's largest value), output by output."""
-    if isinstance(ref, torch.Tensor):
-        got, ref = (got,), (ref,)
     got = (got,) if isinstance(got, torch.Tensor) else tuple(got)
+    ref = (ref,) if isinstance(ref, torch.Tensor) else tuple(ref)
     if len(got) != len(ref):
         raise ValueError(f"it returns {len(got)} outputs, eager {len(ref)}")
     for i, (g, r) in enumerate(zip(got, ref, strict=True)):
@@ -280,25 +279,23 @@ def cache_limit() -> int:
     return int(mb * 2**20)
 
 
-def evict(folder: Path, limit: int, keep: Path | None = None) -> list[Path]:
+def evict(folder: Path, limit: int, keep: Path | None = None) -> None:
     """Remove the least recently used exports (by modification time: a read from the cache refreshes it) until the
-    folder's ``*.onnx`` files fit in ``limit`` bytes; ``keep`` (the export just written) stays. -> the removed."""
+    folder's ``*.onnx`` files fit in ``limit`` bytes; ``keep`` (the export just written) stays."""
     files = []
     for f in folder.glob("*.onnx"):
         with contextlib.suppress(OSError):  # another process may remove it meanwhile
             st = f.stat()
             files.append((st.st_mtime, st.st_size, f))
-    total, removed = sum(size for _, size, _ in files), []
+    total = sum(size for _, size, _ in files)
     for _, size, f in sorted(files, key=lambda e: e[0]):
         if total <= limit:
             break
         if keep is not None and f == keep:
             continue
-        with contextlib.suppress(OSError):
+        with contextlib.suppress(OSError):  # gone already (another process's eviction): counted as removed
             f.unlink()
-            removed.append(f)
         total -= size
-    return removed
 
 
 def _baked(module: torch.nn.Module) -> list:
