@@ -34,6 +34,25 @@ def test_onnx_runtime_gives_the_eager_actions_for_any_instruction():
     assert kept_function_matches_eager(ex, (short, long_), eager, first) == 2 * 6
 
 
+def test_a_batch_of_flow_samples_with_every_modulation_term_runs_through_onnx_runtime():
+    # every norm's (scale, shift, gate) and the goal route away from their zero init: a step fed another norm's
+    # terms, or a sample another's, answers differently
+    torch.manual_seed(2)
+    model = random_init("tiny", "dual_arm", conditioning="ngm")
+    with torch.no_grad():
+        for name, p in model.expert.named_parameters():
+            if ".dense." in name or name.startswith(("ngm.out", "final_norm")):
+                p.normal_(std=0.1)
+    ex = Executor(model, steps=4, seed=0, samples=3)
+    o, w, _ = scene(ex, "warm up")
+    eager = ex.actions(o, None, o.state, w)
+    ex.compile("onnx")
+    ex.generator.manual_seed(0)  # the same three draws of the noise
+    got = ex.actions(o, None, o.state, w)
+    assert ex.compile_status.startswith("ONNX Runtime for x (3, "), ex.compile_status
+    np.testing.assert_allclose(got, eager, atol=1e-5, rtol=0)
+
+
 def test_weights_changed_since_the_export_run_the_eager_step():
     # (other batch sizes and step sizes: test_compiled_step.py's shapes test, run for onnx too)
     torch.manual_seed(1)

@@ -124,6 +124,58 @@ def test_fast_expert_equals_the_training_network(config, mode):
     assert not torch.allclose(fast, noise, atol=1e-2)
 
 
+def test_the_expert_modulation_schedule_follows_the_weights_and_the_step_count():
+    """The cached per-step modulation (``ModSchedule``) is rebuilt when the time MLP or a norm's modulation changes
+    in place (an optimizer step) and for another number of steps."""
+    model = random_init("tiny", conditioning="ngm")
+    ex, pm, p = model.expert, model.planner, model.profile
+    with torch.no_grad():
+        for n, q in ex.named_parameters():
+            if ".dense." in n or n.startswith("ngm.out"):
+                q.normal_(std=0.1)
+    x = pm.prepare([observation(model, 7, "go")])
+    g = torch.Generator().manual_seed(3)
+    state, q = torch.rand(1, p.action_dim, generator=g) * 2 - 1, torch.rand(1, p.n_config, generator=g) * 2 - 1
+    closed, dur = torch.zeros(1, p.n_gripper, dtype=torch.long), torch.tensor([9])
+    noise = torch.randn(1, ex.horizon, ex.action_dim, generator=g)
+
+    def both(steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.inference_mode():
+            cache = pm.prefill_fast(x)
+            return tuple(ex.sample(cache.kv, cache.pad, state, q, closed, dur, noise=noise, steps=steps, fast=f)
+                         for f in (True, False))
+
+    fast, ref = both(6)
+    assert torch.allclose(fast, ref, atol=ACTION_ATOL)
+    with torch.no_grad():
+        ex.time_in.weight.mul_(2.0)
+        ex.blocks[0].input_layernorm.dense.bias.add_(0.3)
+    changed, ref2 = both(6)
+    assert not torch.allclose(changed, fast, atol=1e-3) and torch.allclose(changed, ref2, atol=ACTION_ATOL)
+    other, ref3 = both(3)
+    assert torch.allclose(other, ref3, atol=ACTION_ATOL)
+
+
+def test_grouped_attention_is_sdpa_for_every_head_grouping():
+    """The attention written out for exported graphs (query heads grouped per K/V head, nothing expanded) is SDPA's
+    with ``enable_gqa``, a masked key included."""
+    import torch.nn.functional as F
+
+    from wayvla_core.models.gemma import grouped_attention
+
+    g = torch.Generator().manual_seed(0)
+    for heads, kv_heads, t, keys in ((2, 1, 36, 81), (8, 1, 1, 300), (4, 4, 5, 20), (8, 2, 7, 30)):
+        q = torch.randn(2, heads, t, 16, generator=g)
+        k, v = torch.randn(2, 2, kv_heads, keys, 16, generator=g).unbind(0)
+        bias = torch.zeros(2, 1, t, keys)
+        bias[..., -3:] = float("-inf")
+        want = F.scaled_dot_product_attention(q, k, v, attn_mask=bias, scale=0.25, enable_gqa=heads != kv_heads)
+        assert torch.allclose(grouped_attention(q, k, v, bias, 0.25), want, atol=1e-6)
+        assert torch.allclose(grouped_attention(q, k, v, None, 0.25),
+                              F.scaled_dot_product_attention(q, k, v, scale=0.25, enable_gqa=heads != kv_heads),
+                              atol=1e-6)
+
+
 def test_batched_flow_samples_run_on_the_fast_path():
     model = random_init("tiny")
     planner_ = Planner(model)

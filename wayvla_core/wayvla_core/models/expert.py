@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
@@ -28,13 +29,16 @@ from wayvla_core.models.gemma import (
     FastStack,
     GemmaConfig,
     KVCache,
+    Rope,
     _signature,
     attention_bias,
     init_weights,
+    pad_keyed,
+    params_of,
     rms,
     rope_tables_full,
 )
-from wayvla_core.models.ngm import Goal, GoalModulation, check_mode, modulated_condition, perturb_goal
+from wayvla_core.models.ngm import Goal, GoalModulation, check_mode, modulated_condition, perturb_goal, phase_gate
 from wayvla_core.types import COMPILE_MODES
 
 KV = list[tuple[torch.Tensor, torch.Tensor]]  # per layer (k, v): [B, num_kv_heads, T_prefix, head_dim]
@@ -229,55 +233,59 @@ class ActionExpert(nn.Module):
         wd = self.action_in.weight.dtype  # a bf16 / fp16 expert computes in its own dtype, answers in the inputs'
         state, q, x = state.to(wd), q.to(wd), x.to(wd)
         ctok, r = self._routes(state, q, closed, duration)  # the goal routes do not depend on t
-        layout = self.layout(prefix_pad, self.horizon)
         if fast:
-            return self._denoise_fast(prefix_kv, x, ctok, r, layout, steps).to(out_dtype)
+            return self._denoise_fast(prefix_kv, x, ctok, r, self._tables(prefix_pad, x.dtype), steps).to(out_dtype)
+        layout = self.layout(prefix_pad, self.horizon)
         dt = 1.0 / steps
         for k in range(steps):
             t = torch.full((B,), 1.0 - k * dt, device=x.device, dtype=x.dtype)
             x = x - dt * self.velocity(prefix_kv, prefix_pad, x, t, ctok, r, layout)
         return x.to(out_dtype)
 
+    def _tables(self, prefix_pad: torch.Tensor, dtype: torch.dtype) -> tuple[Rope, torch.Tensor]:
+        """The suffix's RoPE tables and attention bias [B, 1, S, P + S] over the prefix (``pad_keyed``)."""
+        def make() -> tuple[Rope, torch.Tensor]:
+            mask, positions = self.layout(prefix_pad, self.horizon)
+            return rope_tables_full(positions, self.cfg.head_dim, self.cfg.rope_base), attention_bias(mask, dtype)
+
+        return pad_keyed(self, "_suffix_tables", prefix_pad, (self.horizon, dtype), make)
+
     def _denoise_fast(
         self, prefix_kv: KV, x: torch.Tensor, ctok: torch.Tensor, r: torch.Tensor | None,
-        layout: tuple[torch.Tensor, torch.Tensor], steps: int,
+        tables: tuple[Rope, torch.Tensor], steps: int,
     ) -> torch.Tensor:
         """``steps`` Euler steps of exactly ``velocity``'s network, for inference. The time schedule is known in
-        advance, so φ(t) (+ g(t)·r) and every layer's AdaRMS (scale, shift, gate) for all steps come from two MLP
-        calls and one matmul; the RoPE tables and the attention bias are built once; the prefix K/V is copied once
-        into a cache with room for the suffix, whose K/V every step writes in place; q|k|v and gate|up run as one
-        matmul each (``FastStack``, derived weights). Per step only the blocks' matrix products, attention and a few
-        elementwise ops remain."""
-        c, (mask, positions) = self.cfg, layout
-        B, dev, dt = x.shape[0], x.device, 1.0 / steps
-        ts = torch.tensor([1.0 - k * dt for k in range(steps)], device=dev, dtype=x.dtype).repeat_interleave(B)
-        cond = self.condition(ts, None if r is None else r.repeat(steps, 1))  # [steps*B, w]
-        norms = [n for b in self.blocks for n in (b.input_layernorm, b.post_attention_layernorm)] + [self.final_norm]
-        w_all = torch.cat([n.dense.weight for n in norms])
-        b_all = torch.cat([n.dense.bias for n in norms])
-        mods = F.linear(cond, w_all, b_all).view(steps, B, len(norms), 3, 1, c.width)  # (scale, shift, gate)
-        off = torch.tensor([1.0, 0.0, float(self.gate_offset)], device=dev, dtype=mods.dtype)[:, None, None, None]
-        mods = (mods.permute(0, 2, 3, 1, 4, 5) + off).contiguous()  # [steps, n_norms, 3, B, 1, w]: (1 + s, t, g)
+        advance, so every layer's AdaRMS (scale, shift, gate) for all steps is a cached schedule plus the goal route's
+        part, one small matmul (``ModSchedule``); the RoPE tables and the attention bias are built once per prefix
+        layout (``_tables``); the prefix K/V is copied once into a cache with room for the suffix, whose K/V every
+        step writes in place; q|k|v and gate|up run as one matmul each (``FastStack``, derived weights). Per step
+        only the blocks' matrix products, attention and a few elementwise ops remain."""
+        c, (cs, bias) = self.cfg, tables
+        B, dt = x.shape[0], 1.0 / steps
+        flat = self._schedule(steps, x.dtype, x.device).mods(r, B)  # [steps, B, n_norms 3 w]: (1 + s, t, g)
         stack = FastStack.of(self, self.blocks)
-        cs = rope_tables_full(positions, c.head_dim, c.rope_base)
-        bias = attention_bias(mask, x.dtype)
         act_bias = self.action_in.bias + self.type_embed[N_COND_TOKENS]  # the action tokens' input bias, once
         out = (self.action_in.weight, act_bias, self.action_out, self.final_norm.eps)
         compiled, key = self.compiled, (tuple(x.shape), x.dtype, x.device, dt)
         if isinstance(compiled, Exported):  # ONNX Runtime, its weights baked in: they are part of the key
             # the graph's constants: the blocks' derived weights (a new FastStack when they change) and the action
-            # projections (``parameters()`` would cost 0.5 ms a call)
+            # projections
             key = (*key, stack.signature, _signature([self.action_in.weight, self.action_in.bias, self.type_embed,
-                                                      *self.action_out.parameters()]))
+                                                      *params_of([self.action_out])]))
             graph = lambda: EulerStepGraph(stack, out, dt)  # noqa: E731
             if compiled.pick(key, graph) is not None:
                 ks = torch.stack([k.expand(B, -1, -1, -1) for k, _ in prefix_kv])  # [depth, B, KVH, P, hd]
                 vs = torch.stack([v.expand(B, -1, -1, -1) for _, v in prefix_kv])
-                for k in range(steps):  # picked each step: the first call's first step exports (or falls back)
-                    x = (compiled.pick(key, graph) or graph())(x, ctok, cs[0], cs[1], bias, ks, vs, mods[k])
+                step_mods = flat[:, :, None]  # [steps, B, 1, n_norms 3 w]: the graph splits it with one node
+                run = None
+                for k in range(steps):  # picked again after the first step: the first call's first step exports
+                    if k < 2:
+                        run = compiled.pick(key, graph) or graph()
+                    x = run(x, ctok, cs[0], cs[1], bias, ks, vs, step_mods[k])
                 return x
             compiled = None  # not exported for this key: the eager steps below
-        P, S = prefix_kv[0][0].shape[2], mask.shape[1]
+        mods = flat.view(steps, B, -1, 3, 1, c.width).permute(0, 2, 3, 1, 4, 5).contiguous()  # [steps, n, 3, B, 1, w]
+        P, S = prefix_kv[0][0].shape[2], bias.shape[2]
         kv0 = prefix_kv[0][0]
         cache = KVCache(c.depth, B, c.num_kv_heads, P + S, c.head_dim, kv0.dtype, kv0.device)
         cache.put([(k.expand(B, -1, -1, -1), v.expand(B, -1, -1, -1)) for k, v in prefix_kv])
@@ -295,6 +303,25 @@ class ActionExpert(nn.Module):
             else:  # the cache as its two stacked tensors: in-place writes to one input each, not to 2 x depth views
                 x = step(stack, x, ctok, cs, bias, StackedCache(cache.k, cache.v), mods[k], out, dt)
         return x
+
+    def _schedule(self, steps: int, dtype: torch.dtype, device: torch.device) -> ModSchedule:
+        """The modulation of ``steps`` Euler steps less its goal part (cached; rebuilt when a weight it reads
+        changes)."""
+        norms = [n for b in self.blocks for n in (b.input_layernorm, b.post_attention_layernorm)] + [self.final_norm]
+        sig = (steps, dtype, device, _signature([*params_of([self.time_in, self.time_out, *norms]), self.gate_offset]))
+        cached = self.__dict__.get("_mod_schedule")
+        if cached is not None and cached.signature == sig:
+            return cached
+        with torch.inference_mode(False), torch.no_grad():  # plain tensors, whatever mode the caller is in
+            ts = torch.tensor([1.0 - k / steps for k in range(steps)], device=device, dtype=dtype)
+            phi = self.condition(ts, None)  # [steps, w]
+            w = torch.cat([n.dense.weight for n in norms])  # [n_norms 3 w, w]
+            off = torch.tensor([1.0, 0.0, float(self.gate_offset)], device=device, dtype=w.dtype)[:, None]
+            base = (F.linear(phi, w, torch.cat([n.dense.bias for n in norms])).view(steps, len(norms), 3, -1) + off)
+            route = {"suffix": torch.zeros_like(ts), "naive": torch.ones_like(ts)}.get(self.mode, phase_gate(ts))
+            cached = ModSchedule(sig, base.view(steps, 1, -1), route.to(w.dtype).view(steps, 1, 1), w.detach())
+        self.__dict__["_mod_schedule"] = cached  # a plain attribute: never in the state dict
+        return cached
 
     # --- compiled inference -----------------------------------------------------------------------------------
     def compile_denoise(self, mode: str = "step") -> None:
@@ -325,6 +352,24 @@ class ActionExpert(nn.Module):
     compiled: Compiled | Exported | None = None  # a plain attribute: never in the state dict
 
 
+@dataclass
+class ModSchedule:
+    """Every norm's AdaRMS (1 + scale, shift, gate) at each step of a fixed Euler schedule, less its goal part. The
+    modulation is linear in its condition φ(t_k) + g(t_k)·r, and φ(t_k) is known once the step count is: per call
+    only the route r's part W r remains (one small matmul instead of the time MLP and the norms' matmul)."""
+
+    signature: tuple
+    base: Tensor  # [steps, 1, M]: W φ(t_k) + b + (1, 0, gate offset); M = n_norms 3 w, (norm, (s, t, g), w) order
+    route: Tensor  # [steps, 1, 1]: the route's weight at t_k (ngm g(t_k), naive 1, suffix 0)
+    w: Tensor  # [M, w]: the norms' modulation matrices, stacked
+
+    def mods(self, r: Tensor | None, batch: int) -> Tensor:
+        """-> [steps, B, M] for the routes r [B, w] (None: no route)."""
+        if r is None:
+            return self.base.expand(-1, batch, -1).contiguous()
+        return torch.addcmul(self.base, self.route, F.linear(r, self.w)[None])
+
+
 def euler_step(stack: FastStack, x: torch.Tensor, ctok: torch.Tensor, cs: tuple[torch.Tensor, torch.Tensor],
                bias: torch.Tensor, cache: KVCache | StackedCache | PrefixKV,
                mods: Sequence[tuple[torch.Tensor, ...]], out: tuple, dt: float) -> torch.Tensor:
@@ -353,7 +398,7 @@ def euler_loop(stack: FastStack, x: torch.Tensor, ctok: torch.Tensor, cs: tuple[
 class EulerStepGraph(nn.Module):
     """``euler_step`` over a ``PrefixKV`` with its weights and step size bound: the tensors-only function that
     ``Exported`` hands to the ONNX exporter (``x`` [B, D, A], cos / sin [B, S, 1, hd], bias [B, 1, S, P + S], ks /
-    vs [depth, B, KVH, P, hd], mods: this step's [n_norms, 3, B, 1, w])."""
+    vs [depth, B, KVH, P, hd], mods: this step's (1 + scale, shift, gate) of every norm, [B, 1, n_norms 3 w])."""
 
     def __init__(self, stack: FastStack, out: tuple, dt: float) -> None:
         super().__init__()
@@ -368,7 +413,9 @@ class EulerStepGraph(nn.Module):
     def forward(self, x: Tensor, ctok: Tensor, cos: Tensor, sin: Tensor, bias: Tensor, ks: Tensor, vs: Tensor,
                 mods: Tensor) -> Tensor:
         out = (self.w_in, self.b_in, self.action_out, self.eps)
-        return euler_step(self.stack, x, ctok, (cos, sin), bias, PrefixKV(ks, vs), mods, out, self.dt)
+        m = mods.split(self.stack.cfg.width, -1)  # 3 [B, 1, w] a norm: one Split node, no rank to squeeze away
+        norms = [m[i: i + 3] for i in range(0, len(m), 3)]
+        return euler_step(self.stack, x, ctok, (cos, sin), bias, PrefixKV(ks, vs), norms, out, self.dt)
 
 
 OPENPI_NAMES = {"action_in_proj": "action_in", "action_out_proj": "action_out", "time_mlp_in": "time_in",

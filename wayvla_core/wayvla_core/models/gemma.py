@@ -24,8 +24,10 @@ Two ways through the same weights:
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -319,6 +321,29 @@ def attention_bias(mask: torch.Tensor, dtype: torch.dtype = torch.float32) -> to
     return torch.zeros(mask.shape, dtype=dtype, device=mask.device).masked_fill_(~mask, NEG_INF)[:, None]
 
 
+PAD_KEYED_ENTRIES = 8
+
+
+def pad_keyed(owner: nn.Module, attr: str, pad: torch.Tensor, key: tuple, make: Callable[[], Any]) -> Any:
+    """``make()`` (tensors that follow from a padding mask's values alone: attention biases, RoPE tables), kept on
+    ``owner`` for the last ``PAD_KEYED_ENTRIES`` masks seen: a node's segments share one instruction, so one prefix
+    layout, and each build is a dozen small ops. Built as plain tensors (whatever the caller's mode); callers never
+    write to them. A CUDA mask builds anew each call (reading its values would wait for the device)."""
+    if pad.device.type != "cpu":
+        return make()
+    cache: OrderedDict = owner.__dict__.setdefault(attr, OrderedDict())  # a plain attribute: not in the state dict
+    full = (key, tuple(pad.shape), pad.numpy().tobytes())
+    hit = cache.get(full)
+    if hit is None:
+        with torch.inference_mode(False), torch.no_grad():
+            hit = cache[full] = make()
+        while len(cache) > PAD_KEYED_ENTRIES:
+            cache.popitem(last=False)
+    else:
+        cache.move_to_end(full)
+    return hit
+
+
 def rope_tables_full(positions: torch.Tensor, head_dim: int, base: float) -> Rope:
     """The tables of ``rope_tables`` in the layout of the inference path: (cos|cos, -sin|sin), each
     [B, T, 1, head_dim] float32, so that rope(x) = x * c + swap_halves(x) * s for x [B, T, heads, head_dim]."""
@@ -327,9 +352,28 @@ def rope_tables_full(positions: torch.Tensor, head_dim: int, base: float) -> Rop
     return torch.cat([cos, cos], -1), torch.cat([-sin, sin], -1)
 
 
+def grouped_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, bias: torch.Tensor | None,
+                      scale: float) -> torch.Tensor:
+    """softmax(q kᵀ scale + bias) v of q [B, H, T, hd] over k, v [B, KVH, K, hd] (bias [B, 1, T, K]): SDPA with
+    ``enable_gqa``, written out for export. Each K/V head's G = H / KVH query heads are one [G T, hd] matrix, so K and V
+    are never expanded to H heads: an exported graph of it has half the nodes of SDPA's decomposition (which builds
+    the expanded K/V through runtime shape arithmetic)."""
+    B, H, T, hd = q.shape
+    kvh = k.shape[1]
+    s = torch.matmul(q.reshape(B, kvh, (H // kvh) * T, hd), k.transpose(-1, -2)) * scale  # [B, KVH, G T, K]
+    s = s.view(B, H, T, -1)
+    if bias is not None:
+        s = s + bias
+    p = torch.softmax(s, -1, dtype=torch.float32).to(q.dtype).view(B, kvh, (H // kvh) * T, -1)
+    return torch.matmul(p, v).view(B, H, T, hd)
+
+
 def rms(x: torch.Tensor, weight: torch.Tensor | None, eps: float) -> torch.Tensor:
     """x / rms(x) (* weight): ``RMSNorm._normalize``'s formula, op for op (``F.rms_norm`` on a CPU decomposes into
     more ops, with float32 copies)."""
+    if x.dtype == torch.float32 and torch.compiler.is_exporting():  # ONNX Runtime fuses this form into one node
+        w = torch.ones(x.shape[-1], dtype=x.dtype, device=x.device) if weight is None else weight
+        return x / torch.sqrt(torch.mean(x.pow(2), -1, keepdim=True) + eps) * w  # (SimplifiedLayerNormalization)
     y = x * torch.rsqrt(torch.mean(x * x, -1, keepdim=True) + eps)
     return y if weight is None else y * weight
 
@@ -405,6 +449,26 @@ def _one_plus(norm: nn.Module) -> torch.Tensor:
     return (1.0 + norm.weight.float()).to(norm.weight.dtype).detach().clone()
 
 
+def params_of(modules: Sequence[nn.Module]) -> list[nn.Parameter]:
+    """Every parameter of ``modules`` in ``parameters()``'s order (pre-order, each once): a plain walk of the
+    modules' dicts, a quarter of ``parameters()``'s cost, which the signature checks below pay on every call."""
+    out: list[nn.Parameter] = []
+    seen: set[int] = set()
+
+    def walk(m: nn.Module) -> None:
+        for q in m._parameters.values():
+            if q is not None and id(q) not in seen:
+                seen.add(id(q))
+                out.append(q)
+        for c in m._modules.values():
+            if c is not None:
+                walk(c)
+
+    for m in modules:
+        walk(m)
+    return out
+
+
 def _signature(params: Sequence[torch.Tensor]) -> tuple:
     # inference tensors (a model built under inference_mode) have no version counter: their storage decides
     return tuple((p.data_ptr(), -1 if p.is_inference() else p._version, p.dtype, p.device) for p in params)
@@ -418,7 +482,7 @@ class FastStack:
     The stored parameters keep their names and shapes, so every checkpoint layout loads as before."""
 
     def __init__(self, blocks: Sequence[Block], fuse: bool | None = None):
-        params = [p for b in blocks for p in b.parameters()]
+        params = params_of(blocks)
         self.signature = _signature(params)
         if fuse is None:
             fuse = sum(p.numel() for p in params) <= FUSE_MAX_PARAMS
@@ -458,7 +522,7 @@ class FastStack:
     @classmethod
     def of(cls, owner: nn.Module, blocks: Sequence[Block], attr: str = "_fast_stack") -> FastStack:
         cached = owner.__dict__.get(attr)
-        if cached is None or cached.signature != _signature([p for b in blocks for p in b.parameters()]):
+        if cached is None or cached.signature != _signature(params_of(blocks)):
             cached = cls(blocks)
             owner.__dict__[attr] = cached  # a plain attribute: never in the state dict, never moved by .to()
         return cached
@@ -493,8 +557,11 @@ class FastStack:
             cache.ks[i].narrow(2, start, T).copy_(k)
             cache.vs[i].narrow(2, start, T).copy_(v)
             kk, vv = cache.ks[i].narrow(2, 0, end), cache.vs[i].narrow(2, 0, end)
-        out = F.scaled_dot_product_attention(q, kk, vv, attn_mask=bias, scale=c.head_dim**-0.5,
-                                             enable_gqa=c.num_heads != c.num_kv_heads)
+        if torch.compiler.is_exporting():  # an ONNX graph: SDPA's decomposition expands K/V to every head
+            out = grouped_attention(q, kk, vv, bias, c.head_dim**-0.5)
+        else:
+            out = F.scaled_dot_product_attention(q, kk, vv, attn_mask=bias, scale=c.head_dim**-0.5,
+                                                 enable_gqa=c.num_heads != c.num_kv_heads)
         return torch.matmul(out.transpose(1, 2).reshape(B, T, c.num_heads * c.head_dim), b.o)
 
     @staticmethod

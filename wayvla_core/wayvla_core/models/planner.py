@@ -39,8 +39,11 @@ from wayvla_core.models.gemma import (
     FastStack,
     Gemma,
     KVCache,
+    Rope,
     _signature,
     attention_bias,
+    pad_keyed,
+    params_of,
     rms,
     rope_tables_full,
 )
@@ -373,15 +376,19 @@ class PlannerModel(nn.Module):
         bb = self.backbone
         stack = bb.fast()
         kv = bb.new_cache(B, P + extra)
-        pos = torch.cumsum(~pad, dim=1) - 1
-        ar = torch.zeros_like(pad)
         c = bb.cfg
-        bias = attention_bias(masks.make_attn_mask(ar, pad), images.dtype)
-        cs = rope_tables_full(pos, c.head_dim, c.rope_base)
+        ar = torch.zeros_like(pad)
+
+        def tables() -> tuple[torch.Tensor, Rope]:  # the prefix's attention bias and RoPE tables
+            pos = torch.cumsum(~pad, dim=1) - 1
+            return attention_bias(masks.make_attn_mask(ar, pad), images.dtype), rope_tables_full(pos, c.head_dim,
+                                                                                                 c.rope_base)
+
+        bias, cs = pad_keyed(self, "_prefix_tables", pad, (images.dtype,), tables)
         run = None
         if self.compiled_prefill is not None:  # ONNX Runtime; the weights baked in are part of the key
             key = (tuple(images.shape), tuple(x.state_ids.shape), images.dtype, images.device, stack.signature,
-                   _signature([*self.vision.parameters(), bb.embed_tokens.weight]))
+                   _signature([*params_of([self.vision]), bb.embed_tokens.weight]))
             run = self.compiled_prefill.pick(key, lambda: PrefillGraph(self, stack))
         if run is not None:
             ks, vs = run(images, text_ids, x.state_ids, cs[0], cs[1], bias)
