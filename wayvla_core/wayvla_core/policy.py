@@ -18,11 +18,11 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
 from wayvla_core.checkpoint import load_checkpoint
+from wayvla_core.images import resize_area
 from wayvla_core.models.compiled import status_line
 from wayvla_core.models.configs import get_config
 from wayvla_core.models.planner import DECODERS, PrefixCache
@@ -87,8 +87,8 @@ class _PolicyBase:
                            stamp_s=observation.stamp_s, gripper_closed=closed)
 
     def _images(self, images: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """The model's cameras, resized to its input size the way the training cache was built (cv2 INTER_AREA
-        on uint8, ``data.dataset.decode_resize``): the same pixels as in training, and cheap."""
+        """The model's cameras, resized to its input size the way the training cache was built (``resize_area``,
+        cv2 INTER_AREA's result on uint8, as ``data.dataset.decode_resize``): the same pixels as in training."""
         size, out = self.model.cfg.image_size, {}
         for cam in self.model.cfg.cameras:
             if cam not in images:
@@ -98,7 +98,7 @@ class _PolicyBase:
             if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
                 raise ValueError(f"camera {cam!r}: expected an (H, W, 3) uint8 RGB image, got {img.shape} {img.dtype}")
             if img.shape[:2] != (size, size):
-                img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
+                img = resize_area(img, (size, size))
             out[cam] = img
         return out
 
@@ -223,10 +223,11 @@ class Executor(_PolicyBase):
 
     @property
     def compile_status(self) -> str:
-        c, e = self.model.expert.compiled, self.model.planner.compiled_prefill
+        c, e, r = self.model.expert.compiled, self.model.planner.compiled_prefill, self.model.expert.compiled_routes
         if c is None and e is None:
             return "eager (not asked to compile)"
-        return f"{'steps eager' if c is None else c.status}; {status_line(e, 'prefix')}"
+        routes = "" if r is None else f"; {status_line(r, 'goal routes')}"
+        return f"{'steps eager' if c is None else c.status}; {status_line(e, 'prefix')}{routes}"
 
     def _waypoint(self, waypoint: Waypoint) -> tuple[np.ndarray, np.ndarray, int]:
         p = self.profile

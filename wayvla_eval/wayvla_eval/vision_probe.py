@@ -40,6 +40,7 @@ import torch
 from tqdm import tqdm
 
 from wayvla_core.data.dataset import MAX_OBJECTS, object_labels
+from wayvla_core.images import resize_area
 from wayvla_core.models.configs import config_names, get_config
 from wayvla_core.models.conv_vision import make_encoder
 from wayvla_core.models.vision import preprocess_image
@@ -198,8 +199,7 @@ def probe_plan(path: str, tasks: tuple[str, ...], per_task: int, seed_start: int
 
 
 def resize(images: np.ndarray, size: int) -> torch.Tensor:
-    small = [cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA) if im.shape[0] != size else im
-             for im in images]
+    small = [resize_area(im, (size, size)) if im.shape[0] != size else im for im in images]
     return torch.stack([preprocess_image(im, size) for im in small])
 
 

@@ -34,7 +34,7 @@ def test_onnx_runtime_gives_the_eager_actions_for_any_instruction():
     assert kept_function_matches_eager(ex, (short, long_), eager, first) == 2 * 6
 
 
-def test_a_batch_of_flow_samples_with_every_modulation_term_runs_through_onnx_runtime():
+def test_a_batch_of_flow_samples_and_the_goal_routes_run_through_onnx_runtime():
     # every norm's (scale, shift, gate) and the goal route away from their zero init: a step fed another norm's
     # terms, or a sample another's, answers differently
     torch.manual_seed(2)
@@ -50,7 +50,19 @@ def test_a_batch_of_flow_samples_with_every_modulation_term_runs_through_onnx_ru
     ex.generator.manual_seed(0)  # the same three draws of the noise
     got = ex.actions(o, None, o.state, w)
     assert ex.compile_status.startswith("ONNX Runtime for x (3, "), ex.compile_status
+    assert "; ONNX Runtime for the goal routes, " in ex.compile_status, ex.compile_status
     np.testing.assert_allclose(got, eager, atol=1e-5, rtol=0)
+    with torch.no_grad():  # the goal route's weights change: its graph holds the old ones, the eager routes run
+        model.expert.ngm.fc1.weight.mul_(1.5)
+        model.expert.goal_in.bias.add_(0.2)
+    ex.generator.manual_seed(0)
+    got = ex.actions(o, None, o.state, w)
+    model.expert.compile_denoise("eager")
+    model.planner.compile_prefill("eager")
+    ex.generator.manual_seed(0)
+    want = ex.actions(o, None, o.state, w)
+    assert not np.allclose(want, eager, atol=1e-3)
+    np.testing.assert_allclose(got, want, atol=1e-5, rtol=0)
 
 
 def test_weights_changed_since_the_export_run_the_eager_step():

@@ -45,6 +45,7 @@ from wayvla_core.data.windows import (
     valid_shifts,
     window_targets,
 )
+from wayvla_core.images import resize_area
 from wayvla_core.profiles import RobotProfile, get_profile
 from wayvla_core.tokenizer import NormStats, WaypointTokenizer
 from wayvla_core.types import Waypoint
@@ -118,7 +119,7 @@ def decode_resize(jpeg: bytes, hw: tuple[int, int]) -> np.ndarray:
     if bgr is None:
         raise ValueError("an image in the bag is not a decodable JPEG/PNG")
     if bgr.shape[:2] != hw:
-        bgr = cv2.resize(bgr, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
+        bgr = resize_area(bgr, hw)
     return np.ascontiguousarray(bgr[..., ::-1])
 
 

@@ -232,9 +232,12 @@ class ActionExpert(nn.Module):
             raise ValueError(f"noise must have shape {shape}, got {tuple(x.shape)}")
         wd = self.action_in.weight.dtype  # a bf16 / fp16 expert computes in its own dtype, answers in the inputs'
         state, q, x = state.to(wd), q.to(wd), x.to(wd)
-        ctok, r = self._routes(state, q, closed, duration)  # the goal routes do not depend on t
         if fast:
-            return self._denoise_fast(prefix_kv, x, ctok, r, self._tables(prefix_pad, x.dtype), steps).to(out_dtype)
+            sched = self._schedule(steps, x.dtype, x.device)
+            ctok, rw = self._routes_fast(state, q, closed, duration, sched.w)
+            flat = sched.mods(rw, x.shape[0])  # [steps, B, n_norms 3 w]: every norm's (1 + s, t, g)
+            return self._denoise_fast(prefix_kv, x, ctok, flat, self._tables(prefix_pad, x.dtype), steps).to(out_dtype)
+        ctok, r = self._routes(state, q, closed, duration)  # the goal routes do not depend on t
         layout = self.layout(prefix_pad, self.horizon)
         dt = 1.0 / steps
         for k in range(steps):
@@ -250,8 +253,24 @@ class ActionExpert(nn.Module):
 
         return pad_keyed(self, "_suffix_tables", prefix_pad, (self.horizon, dtype), make)
 
+    def _routes_fast(self, state: torch.Tensor, q: torch.Tensor, closed: torch.Tensor, duration: torch.Tensor,
+                     w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(conditioning tokens [B, 4, w], the goal route through the norms' modulation W r [B, M] or None): two
+        dozen small ops eager, one ONNX Runtime call once exported (``compile_denoise("onnx")``)."""
+        compiled = self.compiled_routes
+        if compiled is not None:
+            routes = [m for n, m in self._modules.items() if n not in ("blocks", "action_in", "action_out")]
+            key = (tuple(state.shape), tuple(q.shape), tuple(closed.shape), state.dtype, state.device,
+                   _signature([*params_of(routes), *self._parameters.values(), self.sigma_delta, w]))
+            run = compiled.pick(key, lambda: RoutesGraph(self, w))
+            if run is not None:
+                out = run(state, q, closed.long(), duration.long())
+                return (out[0], out[1]) if isinstance(out, tuple) else (out, None)
+        ctok, r = self._routes(state, q, closed, duration)
+        return ctok, None if r is None else F.linear(r, w)
+
     def _denoise_fast(
-        self, prefix_kv: KV, x: torch.Tensor, ctok: torch.Tensor, r: torch.Tensor | None,
+        self, prefix_kv: KV, x: torch.Tensor, ctok: torch.Tensor, flat: torch.Tensor,
         tables: tuple[Rope, torch.Tensor], steps: int,
     ) -> torch.Tensor:
         """``steps`` Euler steps of exactly ``velocity``'s network, for inference. The time schedule is known in
@@ -262,7 +281,6 @@ class ActionExpert(nn.Module):
         only the blocks' matrix products, attention and a few elementwise ops remain."""
         c, (cs, bias) = self.cfg, tables
         B, dt = x.shape[0], 1.0 / steps
-        flat = self._schedule(steps, x.dtype, x.device).mods(r, B)  # [steps, B, n_norms 3 w]: (1 + s, t, g)
         stack = FastStack.of(self, self.blocks)
         act_bias = self.action_in.bias + self.type_embed[N_COND_TOKENS]  # the action tokens' input bias, once
         out = (self.action_in.weight, act_bias, self.action_out, self.final_norm.eps)
@@ -336,12 +354,14 @@ class ActionExpert(nn.Module):
         instruction."""
         if mode not in COMPILE_MODES:
             raise ValueError(f"compile mode must be one of {COMPILE_MODES}, got {mode!r}")
+        self.__dict__["compiled_routes"] = None
         if mode == "onnx":
             P = torch.export.Dim("prefix", min=1, max=4096)
             self.__dict__["compiled"] = Exported(
                 describe=lambda key: f"x {key[0]}, one step",
                 dynamic=lambda a: {"bias": {3: P + a[4].shape[2]}, "ks": {3: P}, "vs": {3: P}},  # P + S keys
             )
+            self.__dict__["compiled_routes"] = Exported(describe=lambda key: "the goal routes")
             return
         fn = {"step": euler_step, "loop": euler_loop}.get(mode)
         self.__dict__["compiled"] = None if fn is None else Compiled(
@@ -350,6 +370,7 @@ class ActionExpert(nn.Module):
         )
 
     compiled: Compiled | Exported | None = None  # a plain attribute: never in the state dict
+    compiled_routes: Exported | None = None  # the goal routes' export (with ``"onnx"``); a plain attribute
 
 
 @dataclass
@@ -363,11 +384,11 @@ class ModSchedule:
     route: Tensor  # [steps, 1, 1]: the route's weight at t_k (ngm g(t_k), naive 1, suffix 0)
     w: Tensor  # [M, w]: the norms' modulation matrices, stacked
 
-    def mods(self, r: Tensor | None, batch: int) -> Tensor:
-        """-> [steps, B, M] for the routes r [B, w] (None: no route)."""
-        if r is None:
+    def mods(self, rw: Tensor | None, batch: int) -> Tensor:
+        """-> [steps, B, M] for the routes through the norms' modulation, W r [B, M] (None: no route)."""
+        if rw is None:
             return self.base.expand(-1, batch, -1).contiguous()
-        return torch.addcmul(self.base, self.route, F.linear(r, self.w)[None])
+        return torch.addcmul(self.base, self.route, rw[None])
 
 
 def euler_step(stack: FastStack, x: torch.Tensor, ctok: torch.Tensor, cs: tuple[torch.Tensor, torch.Tensor],
@@ -416,6 +437,22 @@ class EulerStepGraph(nn.Module):
         m = mods.split(self.stack.cfg.width, -1)  # 3 [B, 1, w] a norm: one Split node, no rank to squeeze away
         norms = [m[i: i + 3] for i in range(0, len(m), 3)]
         return euler_step(self.stack, x, ctok, (cos, sin), bias, PrefixKV(ks, vs), norms, out, self.dt)
+
+
+class RoutesGraph(nn.Module):
+    """The inference path's goal routes (``ActionExpert._routes``) and the deep route through every norm's modulation
+    matrix ``w``, as a tensors-only module for ``Exported``: (state [B, A], q [B, n], closed [B, n_g] long, duration
+    [B] long) -> (conditioning tokens [B, 4, w], W r [B, M]), the tokens alone for a suffix expert."""
+
+    def __init__(self, expert: ActionExpert, w: Tensor) -> None:
+        super().__init__()
+        self.expert = expert
+        with torch.inference_mode(False):  # a constant of the graph, not an inference tensor
+            self.w = w.detach().clone()
+
+    def forward(self, state: Tensor, q: Tensor, closed: Tensor, duration: Tensor) -> Tensor | tuple[Tensor, Tensor]:
+        ctok, r = self.expert._routes(state, q, closed, duration)
+        return ctok if r is None else (ctok, F.linear(r, self.w))
 
 
 OPENPI_NAMES = {"action_in_proj": "action_in", "action_out_proj": "action_out", "time_mlp_in": "time_in",
