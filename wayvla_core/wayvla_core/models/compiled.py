@@ -232,8 +232,10 @@ class Exported(_CheckedFirstCall):
         if inputs != names:
             raise RuntimeError(f"the exported graph takes {inputs}, not {names}")
 
-        def run(*tensors: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, ...]:
-            feed = {n: np.ascontiguousarray(t.detach().numpy()) for n, t in zip(names, tensors, strict=True)}
+        def run(*tensors: torch.Tensor | np.ndarray) -> torch.Tensor | tuple[torch.Tensor, ...]:
+            # arrays pass as they are: a caller feeding the same inputs call after call converts them once
+            feed = {n: t if isinstance(t, np.ndarray) else np.ascontiguousarray(t.detach().numpy())
+                    for n, t in zip(names, tensors, strict=True)}
             outs = [torch.from_numpy(o) for o in sess.run(None, feed)]
             return outs[0] if len(outs) == 1 else tuple(outs)
 

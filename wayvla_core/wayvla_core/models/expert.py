@@ -16,6 +16,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -295,11 +296,14 @@ class ActionExpert(nn.Module):
                 ks = torch.stack([k.expand(B, -1, -1, -1) for k, _ in prefix_kv])  # [depth, B, KVH, P, hd]
                 vs = torch.stack([v.expand(B, -1, -1, -1) for _, v in prefix_kv])
                 step_mods = flat[:, :, None]  # [steps, B, 1, n_norms 3 w]: the graph splits it with one node
-                run = None
+                run, fixed = None, (ctok, cs[0], cs[1], bias, ks, vs)
                 for k in range(steps):  # picked again after the first step: the first call's first step exports
-                    if k < 2:
+                    if k == 1 and (run := compiled.pick(key, graph)) is not None:  # ONNX Runtime: its feed, once
+                        fixed = tuple(np.ascontiguousarray(t.numpy()) for t in fixed)
+                        step_mods = np.ascontiguousarray(step_mods.numpy())
+                    elif k < 2:
                         run = compiled.pick(key, graph) or graph()
-                    x = run(x, ctok, cs[0], cs[1], bias, ks, vs, step_mods[k])
+                    x = run(x, *fixed, step_mods[k])
                 return x
             compiled = None  # not exported for this key: the eager steps below
         mods = flat.view(steps, B, -1, 3, 1, c.width).permute(0, 2, 3, 1, 4, 5).contiguous()  # [steps, n, 3, B, 1, w]
