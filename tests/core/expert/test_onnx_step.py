@@ -129,3 +129,17 @@ def test_a_stack_too_large_for_one_onnx_file_runs_eager_without_exporting(monkey
     assert ex.compile_status.startswith("eager: the ONNX export failed (RuntimeError: the graph's weights ("), \
         ex.compile_status
     assert "exceed ONNX's 2 GB file limit" in ex.compile_status
+
+
+def test_a_bfloat16_model_runs_eager_without_trying_an_export(monkeypatch):
+    # ONNX Runtime's CPU kernels take no bfloat16: a pi0.5 checkpoint in bf16 would spend seconds a graph on exports
+    # that fail; it runs eager at once and the status says why
+    torch.manual_seed(5)
+    ex = Executor(random_init("tiny", "dual_arm", conditioning="ngm").to(torch.bfloat16), steps=2, seed=0)
+    o, w, n = scene(ex, "warm up")
+    expected = ex.actions(o, None, o.state, w, noise=n)
+    monkeypatch.setattr(torch.onnx, "export", lambda *a, **k: pytest.fail("tried to export a bfloat16 graph"))
+    ex.compile("onnx")
+    np.testing.assert_allclose(ex.actions(o, None, o.state, w, noise=n), expected, atol=0, rtol=0)
+    why = "the ONNX export failed (RuntimeError: ONNX Runtime's CPU kernels do not take bfloat16"
+    assert ex.compile_status.count(why) == 3, ex.compile_status  # the steps, the prefix, the goal routes

@@ -197,6 +197,9 @@ class Exported(_CheckedFirstCall):
         devices = sorted({str(a.device) for a in args if a.device.type != "cpu"})
         if devices:  # the CPU provider; a GPU's passes run eager (bench/gpu.py)
             raise RuntimeError(f"ONNX Runtime runs on the CPU here; the inputs are on {', '.join(devices)}")
+        half = sorted({str(a.dtype).removeprefix("torch.") for a in args if a.dtype in (torch.bfloat16, torch.float16)})
+        if half:  # its CPU kernels (Mul, Sub, Conv, ...) have no such types: an export would fail after seconds
+            raise RuntimeError(f"ONNX Runtime's CPU kernels do not take {', '.join(half)}; float32 models export")
         size = getattr(module, "nbytes", lambda: 0)()
         if size > self.MAX_BYTES:
             raise RuntimeError(f"the graph's weights ({size / 1e9:.1f} GB) exceed ONNX's 2 GB file limit")
