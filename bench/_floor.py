@@ -161,12 +161,18 @@ def interleaved(calls: dict[str, Callable[[], object]], repeats: int, warmup: in
 
 
 def report(tag: str, latency_s: Sequence[float], floor_s: Sequence[float], floor_flops: int) -> float:
-    """Print ``{tag}_floor`` and ``{tag}_over_floor`` lines (medians, with the floor's GFLOP and GFLOP/s);
+    """Print ``{tag}_floor`` and ``{tag}_over_floor`` lines (medians, with the floor's GFLOP and GFLOP/s; where the
+    call and its floor ran in the same rounds, the spread of the rounds' own ratios: a shared machine's noise);
     -> the ratio."""
     lat, fl = float(np.median(latency_s)), float(np.median(floor_s))
     q1, q3 = np.percentile(floor_s, [25, 75])
     print(f"{tag}_floor: {fl * 1e3:.3f} ms ({floor_flops / 1e9:.4f} GFLOP at {floor_flops / fl / 1e9:.1f} GFLOP/s "
           f"measured for these shapes; IQR {(q3 - q1) * 1e3:.3f} ms)")
     ratio = lat / fl
-    print(f"{tag}_over_floor: {ratio:.2f} x")
+    spread = ""
+    if len(latency_s) == len(floor_s) and len(latency_s) >= 5:  # measured round by round: each round's own ratio
+        r = np.asarray(latency_s) / np.asarray(floor_s)
+        spread = f" (round by round: median {np.median(r):.2f}, p10..p90 {np.percentile(r, 10):.2f}.." \
+                 f"{np.percentile(r, 90):.2f})"
+    print(f"{tag}_over_floor: {ratio:.2f} x{spread}")
     return ratio
