@@ -156,6 +156,28 @@ def test_the_expert_modulation_schedule_follows_the_weights_and_the_step_count()
     assert torch.allclose(other, ref3, atol=ACTION_ATOL)
 
 
+def test_mask_tables_kept_per_layout_stay_bounded_and_right_after_eviction():
+    """A node that hears many instructions keeps the tables of the last few prefix layouts only (``pad_keyed``), and a
+    layout evicted and seen again gives the reference prefix."""
+    from wayvla_core.models.gemma import PAD_KEYED_ENTRIES
+
+    m = planner("tiny", "dual_arm")
+    texts = ["g" * (i + 1) for i in range(PAD_KEYED_ENTRIES + 4)]  # one prefix length each (tiny: up to 16 bytes)
+    with torch.inference_mode():
+        for t in texts:
+            m.prefill_fast(m.prepare([observation(m, 1, t)]))
+        assert len(m.__dict__["_prefix_tables"]) == PAD_KEYED_ENTRIES
+        batches = [[texts[0]],  # evicted long ago
+                   ["ggg", "ggggg"], ["ggggg", "ggg"]]  # one shape, two paddings: the values are the key
+        for batch in batches:
+            x = m.prepare([observation(m, i, t) for i, t in enumerate(batch)])
+            fast, ref = m.prefill_fast(x), m.prefill(x)
+            valid = ~ref.pad[:, None, :, None]  # padded positions' K/V are never read
+            for (kf, vf), (kr, vr) in zip(fast.kv, ref.kv, strict=True):
+                assert torch.allclose(kf * valid, kr * valid, atol=1e-5), batch
+                assert torch.allclose(vf * valid, vr * valid, atol=1e-5), batch
+
+
 def test_grouped_attention_is_sdpa_for_every_head_grouping():
     """The attention written out for exported graphs (query heads grouped per K/V head, nothing expanded) is SDPA's
     with ``enable_gqa``, a masked key included."""
