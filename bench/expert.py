@@ -1,7 +1,7 @@
 """Per-segment latency of the action expert: one prefix prefill + N Euler denoising steps (paper §5: 160 ms on its GPU
 for the 300M expert; our target: under one 30 Hz control period, 33 ms, so the executor never stalls a tick).
 
-    python bench/expert.py [--config small] [--repeats 30] [--threads 1] [--device cpu]
+    python bench/expert.py [--config small] [--repeats 30] [--threads 1] [--device cpu] [--frame 480x640]
 
 Measures through the policy object a node calls (Executor.actions: image resize/normalization, tokenization,
 prefill, denoising, unnormalization) for each conditioning mode side by side, and the planner-prefix reuse of a
@@ -40,12 +40,20 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="2+ threads spin-wait badly on a shared machine")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--frame", default="480x640", help="HxW of the camera frames fed to the policy, which resizes them "
+                                                      "(a real camera's 480x640; the sim renders 224x224)")
     ap.add_argument("--no-compile", dest="compile", action="store_false",
                     help="skip the compiled denoising rows (torch.compile: the executor node's expert_compile step / "
                          "loop / onnx)")
     ap.add_argument("--compile-modes", nargs="+", default=["step", "loop", "onnx"], choices=COMPILE_MODES[1:],
                     help="which compiled modes to measure (loop's first compile on a machine takes minutes)")
     a = ap.parse_args()
+    try:
+        frame = tuple(int(v) for v in a.frame.lower().split("x"))
+        if len(frame) != 2 or min(frame) < 1:
+            raise ValueError
+    except ValueError:
+        ap.error(f"--frame must be HxW, e.g. 480x640, got {a.frame!r}")
     torch.set_num_threads(a.threads)
     dev = torch.device(a.device)
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
@@ -60,7 +68,7 @@ def main() -> None:
         p = model.profile
         lim = p.limits()
         state = (lim.position_lo + lim.position_hi) / 2
-        obs = Observation({c: rng.integers(0, 255, (480, 640, 3), dtype=np.uint8) for c in model.cfg.cameras},
+        obs = Observation({c: rng.integers(0, 255, (*frame, 3), dtype=np.uint8) for c in model.cfg.cameras},
                           state, "put the pepper on the shelf")
         wp = Waypoint(state[: p.n_config] + 0.05, np.array([False] * p.n_gripper), 12)
         P = ex.prefix(obs).cache.pad.shape[1]
@@ -105,7 +113,7 @@ def main() -> None:
     n_params = sum(p.numel() for p in model.expert.parameters())
     print(f"load average: {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} CPUs")
     print(f"config: {a.config} ({a.profile}), expert {n_params / 1e6:.2f}M params, {a.steps} Euler steps, "
-          f"{a.threads} thread(s), device {dev}, {a.repeats} repeats")
+          f"{a.threads} thread(s), device {dev}, {a.repeats} repeats, {frame[0]}x{frame[1]} frames")
     head = "ngm_total"
     order = [k for k in results if k != head] + [head]
     for k in order:
