@@ -138,18 +138,22 @@ def test_a_planner_asked_for_onnx_passes_exports_them_at_start_and_plans(tmp_pat
         procs = [fake_sim(env, tmp_path / "sim.log", static=True),
                  node("wayvla_planner_node", "planner", ["checkpoint:=random:tiny", "planner_compile:=onnx"], env,
                       tmp_path / "planner.log")]
+        decoded = lambda: [m for _, m in rec.plans if m.backbone_passes]  # noqa: E731
         try:
-            for rid in range(1, 60):  # the start exports first: requests go unanswered until it is done
+            # the start exports first: requests go unanswered until it is done; one that comes before the planner
+            # has the sim's first frames gets an empty plan (a start that reads its export from the cache is quick)
+            for rid in range(1, 60):
                 pub.publish(PlanRequest(request_id=rid))
-                if rec.wait_for(lambda: bool(rec.plans), timeout=3.0):
+                if rec.wait_for(lambda: bool(decoded()), timeout=3.0):
                     break
-            assert rec.plans, procs[1].output()
+            assert decoded(), procs[1].output()
         finally:
             stop_all(procs)
+        assert all(not m.waypoints for _, m in rec.plans if not m.backbone_passes)
     log = procs[1].output()
     # exported by the warm-up plan, before the first request: Block-AR's one pass length
     made = "(exported|read from the cache) in"  # an earlier test's export of these weights may be on disk
     assert re.search(f"planner passes: ONNX Runtime for the prefill, {made} .*; ONNX Runtime for 19-token passes, "
                      f"{made}", log), log
     assert log.index("planner passes:") < log.index("planner serving"), log
-    assert rec.plans[0][1].decoder == "block_ar" and rec.plans[0][1].backbone_passes >= 2
+    assert decoded()[0].decoder == "block_ar" and decoded()[0].backbone_passes >= 2
